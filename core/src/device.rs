@@ -1,0 +1,104 @@
+//! Devices: where a node runs. There is one wgpu device per process,
+//! created on first use and shared by every GPU node (and, once the network
+//! nodes arrive, handed to burn so there is one device and one wgpu).
+
+use std::fmt;
+use std::sync::{Arc, OnceLock};
+
+/// The placement a graph asks for (`device = ...` on a node).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeviceChoice {
+    /// GPU when the node supports it and an adapter exists, else CPU.
+    Auto,
+    Cpu,
+    Gpu,
+}
+
+impl DeviceChoice {
+    pub const NAMES: [&'static str; 3] = ["auto", "cpu", "gpu"];
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "auto" => Some(DeviceChoice::Auto),
+            "cpu" => Some(DeviceChoice::Cpu),
+            "gpu" => Some(DeviceChoice::Gpu),
+            _ => None,
+        }
+    }
+}
+
+/// Where a node instance actually runs.
+#[derive(Clone)]
+pub enum Placement {
+    Cpu,
+    Gpu(Arc<GpuContext>),
+}
+
+impl Placement {
+    pub fn is_gpu(&self) -> bool {
+        matches!(self, Placement::Gpu(_))
+    }
+}
+
+impl fmt::Display for Placement {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Placement::Cpu => f.write_str("cpu"),
+            Placement::Gpu(g) => write!(f, "gpu ({})", g.name),
+        }
+    }
+}
+
+impl fmt::Debug for Placement {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Display::fmt(self, f)
+    }
+}
+
+/// The process's GPU: a wgpu adapter, device and queue.
+pub struct GpuContext {
+    /// Adapter name and graphics API, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan)`.
+    pub name: String,
+    #[cfg(feature = "gpu")]
+    pub device: wgpu::Device,
+    #[cfg(feature = "gpu")]
+    pub queue: wgpu::Queue,
+}
+
+static GPU: OnceLock<Result<Arc<GpuContext>, String>> = OnceLock::new();
+
+/// The shared GPU, created on the first call; `Err` says why there is none.
+/// `MVSFLOW_NO_GPU=1` hides any adapter (to test the CPU fallback).
+pub fn gpu() -> Result<Arc<GpuContext>, String> {
+    GPU.get_or_init(|| {
+        if std::env::var_os("MVSFLOW_NO_GPU").is_some_and(|v| v != "0") {
+            return Err("GPU disabled by MVSFLOW_NO_GPU".into());
+        }
+        create_gpu().map(Arc::new)
+    })
+    .clone()
+}
+
+#[cfg(feature = "gpu")]
+fn create_gpu() -> Result<GpuContext, String> {
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+        power_preference: wgpu::PowerPreference::HighPerformance,
+        ..Default::default()
+    }))
+    .map_err(|e| format!("no GPU adapter found (wgpu: {e}); install a Vulkan, Metal or DX12 driver"))?;
+    let info = adapter.get_info();
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some("mvsflow"),
+        ..Default::default()
+    }))
+    .map_err(|e| format!("GPU adapter `{}` refused a device: {e}", info.name))?;
+    let name = format!("{} ({:?})", info.name, info.backend);
+    tracing::info!(adapter = %name, "GPU device created");
+    Ok(GpuContext { name, device, queue })
+}
+
+#[cfg(not(feature = "gpu"))]
+fn create_gpu() -> Result<GpuContext, String> {
+    Err("mvsflow was built without the `gpu` feature".into())
+}

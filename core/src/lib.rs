@@ -1,0 +1,24 @@
+//! mvsflow-core: the graph language, the type system of ports, the node
+//! contract, the registry and the executor. Nothing here knows about
+//! multi-view stereo; every MVS concept lives in `mvsflow-nodes`.
+
+pub mod device;
+pub mod diag;
+pub mod executor;
+pub mod graph;
+pub mod node;
+pub mod output;
+pub mod param;
+pub mod registry;
+pub mod value;
+
+pub use device::{DeviceChoice, GpuContext, Placement};
+pub use diag::{Diagnostic, Diagnostics, SourceMap};
+
+pub use node::{
+    BuildCtx, GatherInputs, GatherNode, Inputs, ItemKey, MapNode, NodeDescriptor, NodeError,
+    NodeFactory, NodeImpl, NodeKind, Outputs, ParamSpec, PortSpec, RunCtx, SourceNode,
+};
+pub use param::{ParamType, ParamValue, Params, PathKind};
+pub use registry::Registry;
+pub use value::{PortType, PortValue, Value};

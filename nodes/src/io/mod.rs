@@ -1,0 +1,1 @@
+//! Scene loaders, readers and writers.

@@ -1,0 +1,186 @@
+//! The values scene nodes exchange: cameras, views, view sets (a reference
+//! view with its neighbours), depth maps and point clouds, with the port
+//! types that name them. Conventions (formats.md): x right, y down, z
+//! forward; poses are `cam_from_world`; depth is planar z; pixel (col,row)
+//! has its centre at integer coordinates (MVSNet/OpenCV).
+
+use std::sync::Arc;
+
+use image::RgbImage;
+use mvsflow_core::{PortType, PortValue};
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
+
+pub const VIEW_SET: PortType = PortType("ViewSet");
+pub const DEPTH_MAP: PortType = PortType("DepthMap");
+pub const POINT_CLOUD: PortType = PortType("PointCloud");
+
+/// A pinhole camera: intrinsics in pixels and a world-to-camera pose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Camera {
+    /// K: (fx, 0, cx; 0, fy, cy; 0, 0, 1), pixel centres at integers.
+    pub pixel_from_cam: Matrix3<f64>,
+    /// The MVSNet "extrinsic".
+    pub cam_from_world: Matrix4<f64>,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Camera {
+    pub fn world_from_cam(&self) -> Option<Matrix4<f64>> {
+        self.cam_from_world.try_inverse()
+    }
+
+    /// Camera centre in world coordinates, `-Rᵀ t`.
+    pub fn center(&self) -> Vector3<f64> {
+        let r = self.cam_from_world.fixed_view::<3, 3>(0, 0);
+        let t = self.cam_from_world.fixed_view::<3, 1>(0, 3);
+        -(r.transpose() * t)
+    }
+
+    pub fn point_in_cam(&self, point_in_world: &Vector3<f64>) -> Vector3<f64> {
+        let p = self.cam_from_world * Vector4::new(point_in_world.x, point_in_world.y, point_in_world.z, 1.0);
+        Vector3::new(p.x, p.y, p.z)
+    }
+
+    /// Pixel (col, row) and depth of a world point; `None` behind the camera.
+    pub fn project(&self, point_in_world: &Vector3<f64>) -> Option<(f64, f64, f64)> {
+        let pc = self.point_in_cam(point_in_world);
+        if pc.z <= 0.0 {
+            return None;
+        }
+        let uv = self.pixel_from_cam * pc;
+        Some((uv.x / uv.z, uv.y / uv.z, pc.z))
+    }
+
+    /// The world point seen at pixel (col, row) with planar depth `depth`.
+    /// `world_from_cam` is passed in so callers invert the pose once.
+    pub fn backproject(&self, world_from_cam: &Matrix4<f64>, col: f64, row: f64, depth: f64) -> Vector3<f64> {
+        let k = &self.pixel_from_cam;
+        let x = (col - k[(0, 2)]) / k[(0, 0)] * depth;
+        let y = (row - k[(1, 2)]) / k[(1, 1)] * depth;
+        let p = world_from_cam * Vector4::new(x, y, depth, 1.0);
+        Vector3::new(p.x, p.y, p.z)
+    }
+}
+
+/// One calibrated image of a scene.
+#[derive(Clone, Debug)]
+pub struct View {
+    /// Index of the view in its scene (MVSNet id, or COLMAP order).
+    pub index: usize,
+    /// Stable name for output files (`00000003`, or the COLMAP image stem).
+    pub name: String,
+    /// 8-bit RGB, true channel order.
+    pub image: Arc<RgbImage>,
+    pub camera: Camera,
+    /// Depth range (min, max) from the scene description, when known.
+    pub depth_range: Option<(f64, f64)>,
+    /// Exact or measured ground-truth depth, when the scene has it.
+    pub gt_depth: Option<Arc<DepthMap>>,
+}
+
+/// A reference view and its neighbours (pair.txt order): the item of the stream.
+#[derive(Clone, Debug)]
+pub struct ViewSet {
+    pub reference: Arc<View>,
+    pub neighbours: Vec<Arc<View>>,
+    /// Scene scale `s` (cer-mvs-reference.md "Input preparation"): pose
+    /// translations are multiplied by it before the network runs.
+    pub scale: f64,
+}
+
+impl PortValue for ViewSet {
+    fn port_type(&self) -> PortType {
+        VIEW_SET
+    }
+    fn bytes(&self) -> usize {
+        // Neighbour images are shared with other items (Arc), so only the
+        // reference view is counted as this item's memory.
+        view_bytes(&self.reference)
+    }
+}
+
+fn view_bytes(v: &View) -> usize {
+    v.image.as_raw().len() + v.gt_depth.as_ref().map_or(0, |d| d.data.len() * 4)
+}
+
+/// A dense depth map, row-major, top row first. `0` marks no depth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DepthMap {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<f32>,
+}
+
+impl DepthMap {
+    pub fn new(width: u32, height: u32) -> Self {
+        DepthMap { width, height, data: vec![0.0; width as usize * height as usize] }
+    }
+    pub fn get(&self, col: u32, row: u32) -> f32 {
+        self.data[row as usize * self.width as usize + col as usize]
+    }
+    pub fn set(&mut self, col: u32, row: u32, v: f32) {
+        let w = self.width as usize;
+        self.data[row as usize * w + col as usize] = v;
+    }
+    /// (min, max) over valid (finite, > 0) pixels.
+    pub fn valid_range(&self) -> Option<(f32, f32)> {
+        let mut it = self.data.iter().copied().filter(|d| d.is_finite() && *d > 0.0);
+        let first = it.next()?;
+        Some(it.fold((first, first), |(lo, hi), d| (lo.min(d), hi.max(d))))
+    }
+}
+
+impl PortValue for DepthMap {
+    fn port_type(&self) -> PortType {
+        DEPTH_MAP
+    }
+    fn bytes(&self) -> usize {
+        self.data.len() * 4
+    }
+}
+
+/// A coloured point cloud in world coordinates.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PointCloud {
+    pub positions: Vec<[f32; 3]>,
+    /// True RGB order.
+    pub colors: Vec<[u8; 3]>,
+}
+
+impl PointCloud {
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+}
+
+impl PortValue for PointCloud {
+    fn port_type(&self) -> PortType {
+        POINT_CLOUD
+    }
+    fn bytes(&self) -> usize {
+        self.positions.len() * 15
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn project_backproject_round_trip() {
+        let k = Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0);
+        let mut pose = Matrix4::identity();
+        pose[(0, 3)] = 0.3;
+        pose[(2, 3)] = 2.0;
+        let cam = Camera { pixel_from_cam: k, cam_from_world: pose, width: 640, height: 480 };
+        let p = Vector3::new(0.1, -0.2, 1.5);
+        let (c, r, d) = cam.project(&p).unwrap();
+        let back = cam.backproject(&cam.world_from_cam().unwrap(), c, r, d);
+        assert!((back - p).norm() < 1e-9);
+        assert!((cam.center() - Vector3::new(-0.3, 0.0, -2.0)).norm() < 1e-12);
+    }
+}
