@@ -1,1 +1,643 @@
-//! Executor.
+//! The executor, the only scheduler: it builds the nodes of a validated
+//! graph, streams items (reference views) through the per-item nodes on a
+//! rayon pool or the GPU queue, bounds the items in flight (count and
+//! memory budget), feeds gather nodes once every item has passed, and
+//! stops at the first failure keeping everything already written.
+
+use std::collections::{BTreeMap, HashMap};
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, Sender};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use crate::device::{self, DeviceChoice, Placement};
+use crate::graph::{Graph, Rate};
+use crate::node::{BuildCtx, GatherInputs, Inputs, ItemKey, NodeError, NodeImpl, NodeKind, Outputs, RunCtx};
+use crate::output::OutputLog;
+use crate::value::Value;
+
+#[derive(Clone, Debug)]
+pub struct ExecOptions {
+    pub out_dir: PathBuf,
+    /// CPU worker threads; 0 = one per core.
+    pub threads: usize,
+    /// Most items (reference views) in flight at once.
+    pub max_in_flight: usize,
+    /// Bound on the bytes held by items in flight; one item is always admitted.
+    pub memory_budget: Option<u64>,
+    /// Skip the work of items whose outputs already exist.
+    pub resume: bool,
+    /// Show progress bars (they are hidden anyway when stderr is not a terminal).
+    pub progress: bool,
+}
+
+impl ExecOptions {
+    pub fn new(out_dir: impl Into<PathBuf>) -> Self {
+        ExecOptions {
+            out_dir: out_dir.into(),
+            threads: 0,
+            max_in_flight: 4,
+            memory_budget: None,
+            resume: false,
+            progress: true,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExecError {
+    #[error("cannot write to the output directory `{}`: {source}", path.display())]
+    OutputDir {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("node `{node}`: {source}")]
+    Build {
+        node: String,
+        #[source]
+        source: NodeError,
+    },
+    #[error("node `{node}` failed{}: {source}", item.as_ref().map(|i| format!(" on item {i}")).unwrap_or_default())]
+    Node {
+        node: String,
+        item: Option<String>,
+        #[source]
+        source: NodeError,
+    },
+    #[error("node `{node}` panicked{}: {message}", item.as_ref().map(|i| format!(" on item {i}")).unwrap_or_default())]
+    Panic { node: String, item: Option<String>, message: String },
+    #[error("{0}")]
+    Plan(String),
+}
+
+/// What a run did.
+#[derive(Debug, Default, Clone)]
+pub struct RunReport {
+    pub out_dir: PathBuf,
+    /// Every file written, sorted.
+    pub files: Vec<PathBuf>,
+    pub items: usize,
+    /// Items skipped entirely by `--resume`.
+    pub items_skipped: usize,
+    /// Most items that were in flight at one time.
+    pub max_items_in_flight: usize,
+    /// Per node id: runs and total time.
+    pub node_stats: Vec<(String, usize, Duration)>,
+}
+
+/// A run that stopped on an error; `report` lists what was written before.
+#[derive(Debug)]
+pub struct RunFailure {
+    pub error: ExecError,
+    pub report: RunReport,
+}
+
+struct Done {
+    node: usize,
+    item: Option<usize>,
+    result: Result<Outputs, ExecError>,
+    elapsed: Duration,
+}
+
+struct ItemState {
+    values: HashMap<(usize, String), Value>,
+    bytes: u64,
+    needed: Vec<bool>,
+    started: Vec<bool>,
+    remaining: usize,
+}
+
+type Job = Box<dyn FnOnce() + Send>;
+
+/// Run a validated graph.
+pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailure>> {
+    let log = Arc::new(OutputLog::default());
+    let mut report = RunReport { out_dir: opts.out_dir.clone(), ..Default::default() };
+    let fail = |error: ExecError, report: RunReport, log: &OutputLog| {
+        Box::new(RunFailure { error, report: RunReport { files: log.files(), ..report } })
+    };
+    if let Err(e) = check_out_dir(&opts.out_dir) {
+        return Err(fail(e, report, &log));
+    }
+    let placements = place(graph);
+    let mut built = Vec::with_capacity(graph.nodes.len());
+    for (i, n) in graph.nodes.iter().enumerate() {
+        let ctx = BuildCtx {
+            node_id: &n.id,
+            weights: n.weights.as_ref(),
+            graph_dir: &n.graph_dir,
+            placement: &placements[i],
+        };
+        match n.factory.build(&n.params, &ctx) {
+            Ok(b) => built.push(Arc::new(b)),
+            Err(source) => return Err(fail(ExecError::Build { node: n.id.clone(), source }, report, &log)),
+        }
+    }
+    let items = match plan_items(graph, &built) {
+        Ok(items) => items,
+        Err(e) => return Err(fail(e, report, &log)),
+    };
+    report.items = items.len();
+    let mut sched = Scheduler::new(graph, opts, built, placements, items, log.clone());
+    let result = sched.run();
+    report.items_skipped = sched.items_skipped;
+    report.max_items_in_flight = sched.max_in_flight_seen;
+    report.node_stats = graph
+        .nodes
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.id.clone(), sched.runs[i], sched.time[i]))
+        .collect();
+    report.files = log.files();
+    match result {
+        Ok(()) => Ok(report),
+        Err(error) => Err(Box::new(RunFailure { error, report })),
+    }
+}
+
+fn check_out_dir(dir: &Path) -> Result<(), ExecError> {
+    let err = |source| ExecError::OutputDir { path: dir.to_path_buf(), source };
+    std::fs::create_dir_all(dir).map_err(err)?;
+    let probe = dir.join(".mvsflow-write-probe");
+    crate::output::write_atomic(&probe, |w| w.write_all(b"ok")).map_err(err)?;
+    std::fs::remove_file(&probe).map_err(err)
+}
+
+/// Decide each node's device. `auto` takes the GPU when the node has a GPU
+/// implementation and an adapter exists, and says so when it falls back.
+fn place(graph: &Graph) -> Vec<Placement> {
+    graph
+        .nodes
+        .iter()
+        .map(|n| match n.device {
+            DeviceChoice::Cpu => Placement::Cpu,
+            DeviceChoice::Gpu | DeviceChoice::Auto if n.descriptor.gpu => match device::gpu() {
+                Ok(g) => Placement::Gpu(g),
+                Err(why) => {
+                    tracing::info!(node = %n.id, "no GPU ({why}); running on the CPU");
+                    Placement::Cpu
+                }
+            },
+            _ => Placement::Cpu,
+        })
+        .collect()
+}
+
+/// The items of the run: every source must list the same ones.
+fn plan_items(graph: &Graph, built: &[Arc<NodeImpl>]) -> Result<Vec<ItemKey>, ExecError> {
+    let mut items: Option<(usize, Vec<ItemKey>)> = None;
+    for (i, b) in built.iter().enumerate() {
+        if let NodeImpl::Source(s) = b.as_ref() {
+            let these = s.items().to_vec();
+            match &items {
+                None => items = Some((i, these)),
+                Some((j, first)) if *first != these => {
+                    return Err(ExecError::Plan(format!(
+                        "sources `{}` ({} items) and `{}` ({} items) emit different items; \
+                         every source of a graph must describe the same views",
+                        graph.nodes[*j].id,
+                        first.len(),
+                        graph.nodes[i].id,
+                        these.len()
+                    )));
+                }
+                Some(_) => {}
+            }
+        }
+    }
+    Ok(items.map(|(_, v)| v).unwrap_or_default())
+}
+
+struct Scheduler<'g> {
+    graph: &'g Graph,
+    opts: &'g ExecOptions,
+    built: Vec<Arc<NodeImpl>>,
+    placements: Vec<Placement>,
+    items: Vec<ItemKey>,
+    log: Arc<OutputLog>,
+    /// Per node: (input port, source node, source port).
+    inputs: Vec<Vec<(String, usize, String)>>,
+    stream_nodes: Vec<usize>,
+    once_nodes: Vec<usize>,
+    feeds_scene: Vec<bool>,
+    active: BTreeMap<usize, ItemState>,
+    next_item: usize,
+    once_values: HashMap<(usize, String), Value>,
+    once_started: Vec<bool>,
+    once_done: Vec<bool>,
+    gathered: HashMap<usize, Vec<(ItemKey, Inputs)>>,
+    in_flight: usize,
+    runs: Vec<usize>,
+    time: Vec<Duration>,
+    items_skipped: usize,
+    max_in_flight_seen: usize,
+    bars: Vec<Option<ProgressBar>>,
+    tx: Sender<Done>,
+    rx: Receiver<Done>,
+    gpu_tx: Option<Sender<Job>>,
+}
+
+impl<'g> Scheduler<'g> {
+    fn new(
+        graph: &'g Graph,
+        opts: &'g ExecOptions,
+        built: Vec<Arc<NodeImpl>>,
+        placements: Vec<Placement>,
+        items: Vec<ItemKey>,
+        log: Arc<OutputLog>,
+    ) -> Self {
+        let n = graph.nodes.len();
+        let mut inputs = vec![Vec::new(); n];
+        let mut feeds_scene = vec![false; n];
+        for e in &graph.edges {
+            inputs[e.to].push((e.to_port.clone(), e.from, e.from_port.clone()));
+            if graph.nodes[e.to].rate == Rate::Once {
+                feeds_scene[e.from] = true;
+            }
+        }
+        let stream_nodes: Vec<usize> =
+            graph.order.iter().copied().filter(|&i| graph.nodes[i].rate == Rate::Stream).collect();
+        let once_nodes: Vec<usize> =
+            graph.order.iter().copied().filter(|&i| graph.nodes[i].rate == Rate::Once).collect();
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let bars = progress_bars(graph, opts, items.len());
+        Scheduler {
+            graph,
+            opts,
+            built,
+            placements,
+            items,
+            log,
+            inputs,
+            stream_nodes,
+            once_nodes,
+            feeds_scene,
+            active: BTreeMap::new(),
+            next_item: 0,
+            once_values: HashMap::new(),
+            once_started: vec![false; n],
+            once_done: vec![false; n],
+            gathered: HashMap::new(),
+            in_flight: 0,
+            runs: vec![0; n],
+            time: vec![Duration::ZERO; n],
+            items_skipped: 0,
+            max_in_flight_seen: 0,
+            bars,
+            tx,
+            rx,
+            gpu_tx: None,
+        }
+    }
+
+    fn run(&mut self) -> Result<(), ExecError> {
+        let threads = if self.opts.threads == 0 {
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)
+        } else {
+            self.opts.threads
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("mvsflow-cpu-{i}"))
+            .build()
+            .map_err(|e| ExecError::Plan(format!("cannot start {threads} worker threads: {e}")))?;
+        let gpu_thread = if self.placements.iter().any(Placement::is_gpu) {
+            // The GPU queue: one thread submits GPU nodes in order, so the
+            // device sees one command stream while the CPU pool works on.
+            let (gtx, grx) = crossbeam_channel::unbounded::<Job>();
+            self.gpu_tx = Some(gtx);
+            Some(
+                std::thread::Builder::new()
+                    .name("mvsflow-gpu".into())
+                    .spawn(move || {
+                        for job in grx {
+                            job();
+                        }
+                    })
+                    .map_err(|e| ExecError::Plan(format!("cannot start the GPU queue thread: {e}")))?,
+            )
+        } else {
+            None
+        };
+        let result = self.main_loop(&pool);
+        self.gpu_tx = None;
+        if let Some(t) = gpu_thread {
+            let _ = t.join();
+        }
+        for bar in self.bars.iter().flatten() {
+            bar.finish_and_clear();
+        }
+        result
+    }
+
+    fn main_loop(&mut self, pool: &rayon::ThreadPool) -> Result<(), ExecError> {
+        let mut failure: Option<ExecError> = None;
+        loop {
+            if failure.is_none() {
+                self.admit();
+                self.schedule(pool);
+            }
+            if self.in_flight == 0 {
+                if failure.is_some() || self.finished() {
+                    break;
+                }
+                return Err(ExecError::Plan(
+                    "the executor has no runnable task left but the graph is not finished (internal error)".into(),
+                ));
+            }
+            let Ok(done) = self.rx.recv() else {
+                return Err(ExecError::Plan("worker channel closed unexpectedly (internal error)".into()));
+            };
+            self.in_flight -= 1;
+            self.runs[done.node] += 1;
+            self.time[done.node] += done.elapsed;
+            match done.result {
+                Err(e) => {
+                    if failure.is_none() {
+                        tracing::error!("{e}; waiting for {} running task(s) to finish", self.in_flight);
+                        failure = Some(e);
+                    }
+                }
+                Ok(outputs) => self.complete(done.node, done.item, outputs),
+            }
+        }
+        match failure {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    fn finished(&self) -> bool {
+        self.next_item >= self.items.len() && self.active.is_empty() && self.once_nodes.iter().all(|&i| self.once_done[i])
+    }
+
+    fn held_bytes(&self) -> u64 {
+        self.active.values().map(|s| s.bytes).sum()
+    }
+
+    /// Start new items while the in-flight bound and memory budget allow.
+    fn admit(&mut self) {
+        while self.next_item < self.items.len() && self.active.len() < self.opts.max_in_flight.max(1) {
+            if let Some(budget) = self.opts.memory_budget
+                && !self.active.is_empty()
+                && self.held_bytes() >= budget
+            {
+                break;
+            }
+            let idx = self.next_item;
+            self.next_item += 1;
+            let needed = self.needed_for(idx);
+            let remaining = needed.iter().filter(|&&b| b).count();
+            if remaining == 0 {
+                self.items_skipped += 1;
+                tracing::info!(item = %self.items[idx], "outputs exist; skipped (--resume)");
+                for bar in self.bars.iter().flatten() {
+                    if bar.length() == Some(self.items.len() as u64) {
+                        bar.inc(1);
+                    }
+                }
+                continue;
+            }
+            let n = self.graph.nodes.len();
+            self.active.insert(
+                idx,
+                ItemState { values: HashMap::new(), bytes: 0, needed, started: vec![false; n], remaining },
+            );
+            self.max_in_flight_seen = self.max_in_flight_seen.max(self.active.len());
+        }
+    }
+
+    /// Which per-item nodes must run for item `idx`: with `--resume`, a
+    /// writer whose files exist is skipped, and so is everything only it needed.
+    fn needed_for(&self, idx: usize) -> Vec<bool> {
+        let n = self.graph.nodes.len();
+        let mut needed = vec![false; n];
+        let item = &self.items[idx];
+        for &i in self.stream_nodes.iter().rev() {
+            let consumers_needed = self.graph.edges.iter().any(|e| e.from == i && needed[e.to]);
+            let is_sink = !self.graph.edges.iter().any(|e| e.from == i);
+            let base = if self.feeds_scene[i] || !self.opts.resume {
+                true
+            } else if is_sink {
+                match self.built[i].as_ref() {
+                    NodeImpl::Map(m) => {
+                        let ctx = RunCtx {
+                            node_id: &self.graph.nodes[i].id,
+                            item: Some(item),
+                            placement: &self.placements[i],
+                            out_dir: &self.opts.out_dir,
+                            outputs: &self.log,
+                        };
+                        !m.outputs_exist(&ctx)
+                    }
+                    _ => true,
+                }
+            } else {
+                false
+            };
+            needed[i] = base || consumers_needed;
+        }
+        needed
+    }
+
+    fn schedule(&mut self, pool: &rayon::ThreadPool) {
+        // Per-item nodes, oldest item first so items drain in order.
+        let mut ready: Vec<(usize, usize, Inputs)> = Vec::new();
+        for (&idx, state) in &self.active {
+            for &i in &self.stream_nodes {
+                if !state.needed[i] || state.started[i] {
+                    continue;
+                }
+                if let Some(inputs) = self.collect_inputs(i, Some(state)) {
+                    ready.push((i, idx, inputs));
+                }
+            }
+        }
+        for (i, idx, inputs) in ready {
+            if let Some(state) = self.active.get_mut(&idx) {
+                state.started[i] = true;
+            }
+            self.spawn(pool, i, Some(idx), TaskInput::Item(inputs));
+        }
+        // Scene-level nodes.
+        let all_items_done = self.next_item >= self.items.len() && self.active.is_empty();
+        for k in 0..self.once_nodes.len() {
+            let i = self.once_nodes[k];
+            if self.once_started[i] {
+                continue;
+            }
+            let is_gather = self.graph.nodes[i].descriptor.kind == NodeKind::Gather;
+            if is_gather && !all_items_done {
+                continue;
+            }
+            let Some(inputs) = self.collect_inputs(i, None) else { continue };
+            self.once_started[i] = true;
+            let task = if is_gather {
+                let mut items = self.gathered.remove(&i).unwrap_or_default();
+                items.sort_by(|a, b| a.0.cmp(&b.0));
+                // Scene-level inputs of a gather are given to every item.
+                for (_, item_inputs) in &mut items {
+                    for (port, v) in inputs.iter() {
+                        item_inputs.insert(port.clone(), v.clone());
+                    }
+                }
+                TaskInput::Gather(GatherInputs { items })
+            } else {
+                TaskInput::Item(inputs)
+            };
+            self.spawn(pool, i, None, task);
+        }
+    }
+
+    /// The inputs of node `i`, or `None` while one is not available yet.
+    /// For a gather, only its scene-level inputs (per-item ones are gathered).
+    fn collect_inputs(&self, i: usize, state: Option<&ItemState>) -> Option<Inputs> {
+        let mut inputs = Inputs::new();
+        for (port, from, from_port) in &self.inputs[i] {
+            let key = (*from, from_port.clone());
+            let v = match self.graph.nodes[*from].rate {
+                Rate::Stream => match state {
+                    Some(s) => s.values.get(&key)?.clone(),
+                    None => continue,
+                },
+                Rate::Once => self.once_values.get(&key)?.clone(),
+            };
+            inputs.insert(port.clone(), v);
+        }
+        Some(inputs)
+    }
+
+    fn spawn(&mut self, pool: &rayon::ThreadPool, i: usize, item: Option<usize>, input: TaskInput) {
+        self.in_flight += 1;
+        let node = self.built[i].clone();
+        let id = self.graph.nodes[i].id.clone();
+        let placement = self.placements[i].clone();
+        let key = item.map(|idx| self.items[idx].clone());
+        let out_dir = self.opts.out_dir.clone();
+        let log = self.log.clone();
+        let tx = self.tx.clone();
+        let job = move || {
+            let start = Instant::now();
+            let ctx = RunCtx { node_id: &id, item: key.as_ref(), placement: &placement, out_dir: &out_dir, outputs: &log };
+            let outcome = catch_unwind(AssertUnwindSafe(|| match (node.as_ref(), &input) {
+                (NodeImpl::Source(s), _) => match key.as_ref() {
+                    Some(k) => s.load(&ctx, k),
+                    None => Err(NodeError::msg("a source node was scheduled without an item (internal error)")),
+                },
+                (NodeImpl::Map(m), TaskInput::Item(inputs)) => m.run(&ctx, inputs),
+                (NodeImpl::Gather(g), TaskInput::Gather(inputs)) => g.run(&ctx, inputs),
+                _ => Err(NodeError::msg("node scheduled with the wrong kind of input (internal error)")),
+            }));
+            let item_name = key.as_ref().map(|k| k.name.clone());
+            let result = match outcome {
+                Ok(Ok(out)) => Ok(out),
+                Ok(Err(source)) => Err(ExecError::Node { node: id.clone(), item: item_name, source }),
+                Err(panic) => Err(ExecError::Panic { node: id.clone(), item: item_name, message: panic_message(&panic) }),
+            };
+            // The receiver lives until every task has reported.
+            let _ = tx.send(Done { node: i, item, result, elapsed: start.elapsed() });
+        };
+        match (&self.placements[i], &self.gpu_tx) {
+            (Placement::Gpu(_), Some(gtx)) => {
+                if let Err(e) = gtx.send(Box::new(job)) {
+                    // The GPU thread is gone; run the job here rather than lose it.
+                    (e.into_inner())();
+                }
+            }
+            _ => pool.spawn(job),
+        }
+    }
+
+    fn complete(&mut self, i: usize, item: Option<usize>, outputs: Outputs) {
+        let declared = &self.graph.nodes[i].descriptor.outputs;
+        if let Some(bar) = &self.bars[i] {
+            bar.inc(1);
+        }
+        match item {
+            Some(idx) => {
+                let item_name = self.items[idx].name.clone();
+                let Some(state) = self.active.get_mut(&idx) else { return };
+                for (port, v) in outputs.values {
+                    if declared.iter().any(|p| p.name == port) {
+                        state.bytes += v.bytes() as u64;
+                        state.values.insert((i, port), v);
+                    }
+                }
+                state.remaining -= 1;
+                tracing::debug!(node = %self.graph.nodes[i].id, item = %item_name, "done");
+                if state.remaining == 0 {
+                    self.retire(idx);
+                }
+            }
+            None => {
+                self.once_done[i] = true;
+                for (port, v) in outputs.values {
+                    self.once_values.insert((i, port), v);
+                }
+                tracing::debug!(node = %self.graph.nodes[i].id, "done");
+            }
+        }
+    }
+
+    /// Every per-item node is done for item `idx`: hand its values to the
+    /// gather nodes and free the rest.
+    fn retire(&mut self, idx: usize) {
+        let Some(state) = self.active.remove(&idx) else { return };
+        for &g in &self.once_nodes {
+            if self.graph.nodes[g].descriptor.kind != NodeKind::Gather {
+                continue;
+            }
+            let mut inputs = Inputs::new();
+            for (port, from, from_port) in &self.inputs[g] {
+                if let Some(v) = state.values.get(&(*from, from_port.clone())) {
+                    inputs.insert(port.clone(), v.clone());
+                }
+            }
+            self.gathered.entry(g).or_default().push((self.items[idx].clone(), inputs));
+        }
+    }
+}
+
+enum TaskInput {
+    Item(Inputs),
+    Gather(GatherInputs),
+}
+
+fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
+    if let Some(s) = p.downcast_ref::<&str>() {
+        s.to_string()
+    } else if let Some(s) = p.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "unknown panic payload".into()
+    }
+}
+
+fn progress_bars(graph: &Graph, opts: &ExecOptions, items: usize) -> Vec<Option<ProgressBar>> {
+    let target = if opts.progress { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() };
+    let multi = MultiProgress::with_draw_target(target);
+    let style = ProgressStyle::with_template("{prefix:>24.bold} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    graph
+        .nodes
+        .iter()
+        .map(|n| {
+            // One bar per long stage: per-item nodes and gathers. Writers and
+            // cheap scene-level nodes stay silent.
+            let len = match (n.rate, n.descriptor.kind) {
+                (Rate::Stream, _) if items > 1 => items as u64,
+                (Rate::Once, NodeKind::Gather) => 1,
+                _ => return None,
+            };
+            let bar = multi.add(ProgressBar::new(len));
+            bar.set_style(style.clone());
+            bar.set_prefix(n.id.clone());
+            Some(bar)
+        })
+        .collect()
+}

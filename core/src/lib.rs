@@ -14,6 +14,8 @@ pub mod value;
 
 pub use device::{DeviceChoice, GpuContext, Placement};
 pub use diag::{Diagnostic, Diagnostics, SourceMap};
+pub use executor::{ExecError, ExecOptions, RunFailure, RunReport};
+pub use graph::{Graph, Loaded, WeightsRef};
 
 pub use node::{
     BuildCtx, GatherInputs, GatherNode, Inputs, ItemKey, MapNode, NodeDescriptor, NodeError,

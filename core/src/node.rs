@@ -141,6 +141,8 @@ pub struct NodeDescriptor {
     pub params: Vec<ParamSpec>,
     /// Whether the node has a GPU implementation (`device = "gpu"` allowed).
     pub gpu: bool,
+    /// Whether the node borrows learnable parameters (`weights = "res:prefix"`).
+    pub weights: bool,
 }
 
 impl NodeDescriptor {
@@ -153,6 +155,7 @@ impl NodeDescriptor {
             outputs: vec![],
             params: vec![],
             gpu: false,
+            weights: false,
         }
     }
     pub fn input(mut self, p: PortSpec) -> Self {
@@ -169,6 +172,10 @@ impl NodeDescriptor {
     }
     pub fn with_gpu(mut self) -> Self {
         self.gpu = true;
+        self
+    }
+    pub fn with_weights(mut self) -> Self {
+        self.weights = true;
         self
     }
     pub fn input_spec(&self, name: &str) -> Option<&PortSpec> {
@@ -249,6 +256,9 @@ impl Inputs {
     }
     pub fn value(&self, port: &str) -> Option<&Value> {
         self.values.get(port)
+    }
+    pub fn iter(&self) -> impl Iterator<Item = (&String, &Value)> {
+        self.values.iter()
     }
     pub fn has(&self, port: &str) -> bool {
         self.values.contains_key(port)
@@ -339,6 +349,8 @@ impl RunCtx<'_> {
 /// What a node sees while it is built from its parameters.
 pub struct BuildCtx<'a> {
     pub node_id: &'a str,
+    /// The checkpoint this node borrows parameters from, if any.
+    pub weights: Option<&'a crate::graph::WeightsRef>,
     /// Directory of the graph file that declared the node.
     pub graph_dir: &'a Path,
     pub placement: &'a Placement,

@@ -1,1 +1,82 @@
-//! Graph language.
+//! The graph language: TOML files with `[graph]`, `[params]`,
+//! `[weights.NAME]` and `[nodes.ID]` tables, flattened (subgraphs
+//! inlined) and validated against the registry before anything runs.
+//! See the README section "Writing a graph" for the language itself.
+
+mod check;
+mod load;
+mod tv;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+pub use load::WeightsRef;
+pub use tv::Loc;
+
+use crate::device::DeviceChoice;
+use crate::diag::{Diagnostics, SourceMap};
+use crate::node::{NodeDescriptor, NodeFactory};
+use crate::param::Params;
+use crate::registry::Registry;
+
+/// Whether a node runs once per item (view) or once per scene.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rate {
+    Stream,
+    Once,
+}
+
+/// A validated, flattened graph.
+pub struct Graph {
+    pub name: String,
+    pub description: String,
+    pub nodes: Vec<GraphNode>,
+    pub edges: Vec<Edge>,
+    /// Node indices in topological order.
+    pub order: Vec<usize>,
+}
+
+pub struct GraphNode {
+    /// Flat id (`net1/fnet` inside subgraph node `net1`).
+    pub id: String,
+    pub type_name: String,
+    pub descriptor: NodeDescriptor,
+    pub factory: Arc<dyn NodeFactory>,
+    pub params: Params,
+    pub device: DeviceChoice,
+    /// Directory of the file that declared the node.
+    pub graph_dir: PathBuf,
+    pub weights: Option<WeightsRef>,
+    pub loc: Loc,
+    pub type_loc: Loc,
+    pub rate: Rate,
+}
+
+#[derive(Clone, Debug)]
+pub struct Edge {
+    pub from: usize,
+    pub from_port: String,
+    pub to: usize,
+    pub to_port: String,
+    pub loc: Loc,
+}
+
+/// The result of reading a graph: the sources (for rendering diagnostics),
+/// every diagnostic, and the graph when there was no error.
+pub struct Loaded {
+    pub sources: SourceMap,
+    pub diagnostics: Diagnostics,
+    pub graph: Option<Graph>,
+}
+
+/// Read, flatten and validate the graph at `path` with `--set` overrides.
+pub fn load(path: &Path, sets: &[(String, String)], registry: &Registry) -> Loaded {
+    let mut sources = SourceMap::new();
+    let mut diagnostics = Diagnostics::default();
+    let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    let flat = load::Loader::new(&mut sources, &mut diagnostics).load_top(&abs, sets);
+    let graph = flat.and_then(|f| check::check(f, registry, &mut diagnostics));
+    diagnostics.sort();
+    let graph = if diagnostics.has_errors() { None } else { graph };
+    Loaded { sources, diagnostics, graph }
+}
