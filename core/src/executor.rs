@@ -109,6 +109,8 @@ struct ItemState {
     needed: Vec<bool>,
     started: Vec<bool>,
     remaining: usize,
+    /// Source nodes of this item still loading (its size is not known yet).
+    loading: usize,
 }
 
 type Job = Box<dyn FnOnce() + Send>;
@@ -235,6 +237,8 @@ struct Scheduler<'g> {
     time: Vec<Duration>,
     items_skipped: usize,
     max_in_flight_seen: usize,
+    /// Largest memory held by one item so far (for the budget).
+    max_item_bytes: u64,
     bars: Vec<Option<ProgressBar>>,
     tx: Sender<Done>,
     rx: Receiver<Done>,
@@ -287,6 +291,7 @@ impl<'g> Scheduler<'g> {
             time: vec![Duration::ZERO; n],
             items_skipped: 0,
             max_in_flight_seen: 0,
+            max_item_bytes: 0,
             bars,
             tx,
             rx,
@@ -382,9 +387,13 @@ impl<'g> Scheduler<'g> {
     /// Start new items while the in-flight bound and memory budget allow.
     fn admit(&mut self) {
         while self.next_item < self.items.len() && self.active.len() < self.opts.max_in_flight.max(1) {
+            // The memory budget: admit an item only when the largest item
+            // seen so far still fits beside those in flight. While an item
+            // is loading its size is unknown, so wait for it.
             if let Some(budget) = self.opts.memory_budget
                 && !self.active.is_empty()
-                && self.held_bytes() >= budget
+                && (self.active.values().any(|s| s.loading > 0)
+                    || self.held_bytes() + self.max_item_bytes > budget)
             {
                 break;
             }
@@ -403,9 +412,14 @@ impl<'g> Scheduler<'g> {
                 continue;
             }
             let n = self.graph.nodes.len();
+            let loading = self
+                .stream_nodes
+                .iter()
+                .filter(|&&i| needed[i] && self.graph.nodes[i].descriptor.kind == NodeKind::Source)
+                .count();
             self.active.insert(
                 idx,
-                ItemState { values: HashMap::new(), bytes: 0, needed, started: vec![false; n], remaining },
+                ItemState { values: HashMap::new(), bytes: 0, needed, started: vec![false; n], remaining, loading },
             );
             self.max_in_flight_seen = self.max_in_flight_seen.max(self.active.len());
         }
@@ -568,6 +582,10 @@ impl<'g> Scheduler<'g> {
                     }
                 }
                 state.remaining -= 1;
+                if self.graph.nodes[i].descriptor.kind == NodeKind::Source {
+                    state.loading = state.loading.saturating_sub(1);
+                }
+                self.max_item_bytes = self.max_item_bytes.max(state.bytes);
                 tracing::debug!(node = %self.graph.nodes[i].id, item = %item_name, "done");
                 if state.remaining == 0 {
                     self.retire(idx);

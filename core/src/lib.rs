@@ -24,3 +24,5 @@ pub use node::{
 pub use param::{ParamType, ParamValue, Params, PathKind};
 pub use registry::Registry;
 pub use value::{PortType, PortValue, Value};
+#[cfg(test)]
+mod tests;

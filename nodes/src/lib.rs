@@ -1,5 +1,28 @@
-//! mvsflow-nodes: every built-in node, grouped by concern.
+//! mvsflow-nodes: every built-in node, grouped by concern (`io`: scene
+//! loaders and writers; `fusion`: depth maps to point clouds).
+
+use std::sync::Arc;
+
+use mvsflow_core::Registry;
 
 pub mod fusion;
 pub mod io;
 pub mod scene;
+
+/// Add every built-in node type to `registry`.
+pub fn register_builtin(registry: &mut Registry) {
+    registry.register(Arc::new(io::synthetic_scene::Factory));
+    registry.register(Arc::new(io::mvsnet_scene::Factory));
+    registry.register(Arc::new(io::colmap_scene::Factory));
+    registry.register(Arc::new(io::pfm_writer::Factory));
+    registry.register(Arc::new(io::depth_png::Factory));
+    registry.register(Arc::new(io::ply_writer::Factory));
+    registry.register(Arc::new(fusion::backproject::Factory));
+}
+
+/// A registry holding the built-in nodes.
+pub fn builtin_registry() -> Registry {
+    let mut r = Registry::new();
+    register_builtin(&mut r);
+    r
+}

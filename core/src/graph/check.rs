@@ -225,7 +225,7 @@ fn check_params(node: &FlatNode, specs: &[ParamSpec], type_name: &str, diags: &m
     for e in &node.params {
         let Some(spec) = specs.iter().find(|s| s.name == e.key) else {
             let mut names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
-            names.extend(RESERVED_NODE_KEYS.iter().filter(|k| **k != "file"));
+            names.extend(RESERVED_NODE_KEYS.iter());
             let d = Diagnostic::error(format!("node `{}`: unknown parameter `{}` for `{type_name}`", node.id, e.key))
                 .at_opt(e.key_loc.pair());
             let params_list: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
@@ -237,6 +237,10 @@ fn check_params(node: &FlatNode, specs: &[ParamSpec], type_name: &str, diags: &m
             }));
             continue;
         };
+        if e.value.as_str().is_some_and(|s| s.starts_with("${") && s.ends_with('}')) {
+            // An unknown `${param}`: already reported where it was substituted.
+            continue;
+        }
         if let Some(v) = convert(&e.value, spec, &node.id, &node.graph_dir, diags) {
             params.insert(&spec.name, v);
         }

@@ -10,7 +10,7 @@ use super::tv::{self, Entry, Loc, Tv, TvKind};
 use crate::diag::{Diagnostic, Diagnostics, FileId, SourceMap};
 
 /// Keys of a node table that are not parameters.
-pub const RESERVED_NODE_KEYS: [&str; 5] = ["type", "inputs", "device", "weights", "file"];
+pub const RESERVED_NODE_KEYS: [&str; 4] = ["type", "inputs", "device", "weights"];
 const TOP_LEVEL_KEYS: [&str; 4] = ["graph", "params", "weights", "nodes"];
 const GRAPH_KEYS: [&str; 4] = ["name", "description", "inputs", "outputs"];
 
@@ -90,7 +90,11 @@ pub struct Flattened {
 pub fn suggest<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<String> {
     let mut best: Option<(f64, &str)> = None;
     for c in candidates {
-        let score = strsim::jaro_winkler(name, c);
+        // Jaro-Winkler catches shared prefixes; edit distance catches
+        // transpositions in short names (`cre` for `cer`).
+        let edits = strsim::damerau_levenshtein(name, c);
+        let close = edits <= (name.len().max(c.len()) / 3).max(1);
+        let score = strsim::jaro_winkler(name, c).max(if close { 0.81 } else { 0.0 });
         if score > 0.8 && best.is_none_or(|(s, _)| score > s) {
             best = Some((score, c));
         }
@@ -132,6 +136,7 @@ impl<'a> Loader<'a> {
     /// Read `path` as the top-level graph with `--set` overrides.
     pub fn load_top(mut self, path: &Path, sets: &[(String, String)]) -> Option<Flattened> {
         let raw = self.parse_file(path, None)?;
+        self.stack.push(path.canonicalize().unwrap_or_else(|_| path.to_path_buf()));
         self.out.name = raw.name.clone();
         self.out.description = raw.description.clone();
         let mut overrides = Vec::new();
@@ -389,17 +394,10 @@ impl<'a> Loader<'a> {
             };
             let device = str_field(self, "device");
             let weights_field = str_field(self, "weights");
-            let file = str_field(self, "file");
-
             if type_name.as_ref().is_some_and(|(t, _)| t == "graph") {
+                let file = str_field(self, "file");
                 self.instantiate_subgraph(raw, &flat_id, &table, file, inputs, &weights);
                 continue;
-            }
-            if let Some((_, loc)) = &file {
-                self.diags.push(
-                    Diagnostic::error(format!("node `{flat_id}`: `file` is only for nodes of type \"graph\""))
-                        .at_opt(loc.pair()),
-                );
             }
             let params = table.iter().filter(|e| !RESERVED_NODE_KEYS.contains(&e.key.as_str())).cloned().collect();
             self.out.nodes.push(FlatNode {
@@ -455,8 +453,11 @@ impl<'a> Loader<'a> {
         let Some(child) = self.parse_file(&path, Some(&file_loc)) else { return };
         self.stack.push(canonical);
 
-        let overrides: Vec<Entry> =
-            table.iter().filter(|e| !RESERVED_NODE_KEYS.contains(&e.key.as_str())).cloned().collect();
+        let overrides: Vec<Entry> = table
+            .iter()
+            .filter(|e| e.key != "file" && !RESERVED_NODE_KEYS.contains(&e.key.as_str()))
+            .cloned()
+            .collect();
         let child_prefix = format!("{flat_id}/");
         // Bind the subgraph's declared inputs to the parent's sources.
         let declared: Vec<&str> = child.inputs.iter().map(|i| i.name.as_str()).collect();

@@ -1,1 +1,3 @@
-//! Point-cloud producing nodes.
+//! Nodes that turn depth maps into point clouds.
+
+pub mod backproject;
