@@ -1,1 +1,9 @@
+//! Integration tests: one binary (every file directly in tests/ would be a
+//! separate binary linking everything), one module per concern.
 
+mod bad_input;
+mod cli;
+mod common;
+mod graphs;
+mod readme;
+mod scenes;

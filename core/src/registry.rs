@@ -43,3 +43,87 @@ impl Registry {
         self.nodes.values().map(|n| &n.descriptor)
     }
 }
+
+impl Registry {
+    /// The registry as a readable table (for `mvsflow nodes`).
+    pub fn render_table(&self) -> String {
+        let mut out = String::new();
+        for d in self.descriptors() {
+            out.push_str(&render_node_text(d));
+            out.push('\n');
+        }
+        out
+    }
+
+    /// The registry as Markdown (the README's node reference is this text).
+    pub fn render_markdown(&self) -> String {
+        let mut out = String::new();
+        for d in self.descriptors() {
+            out.push_str(&format!("### `{}` ({})\n\n{}\n\n", d.name, d.kind, d.doc));
+            let ports = |title: &str, ports: &[crate::node::PortSpec], out: &mut String| {
+                if ports.is_empty() {
+                    return;
+                }
+                out.push_str(&format!("{title}: "));
+                let items: Vec<String> = ports
+                    .iter()
+                    .map(|p| format!("`{}`: {}{}", p.name, p.ty, if p.optional { " (optional)" } else { "" }))
+                    .collect();
+                out.push_str(&items.join(", "));
+                out.push_str("\n\n");
+            };
+            ports("Inputs", &d.inputs, &mut out);
+            ports("Outputs", &d.outputs, &mut out);
+            if !d.params.is_empty() {
+                out.push_str("| parameter | type | default | range | description |\n|---|---|---|---|---|\n");
+                for p in &d.params {
+                    out.push_str(&format!(
+                        "| `{}` | {} | {} | {} | {} |\n",
+                        p.name,
+                        p.ty,
+                        p.default.as_ref().map(|v| format!("`{v}`")).unwrap_or_else(|| "required".into()),
+                        p.range.map(|(lo, hi)| format!("{lo} – {hi}")).unwrap_or_default(),
+                        p.doc
+                    ));
+                }
+                out.push('\n');
+            }
+        }
+        out
+    }
+}
+
+/// One node type as text: header, ports, then an aligned parameter table.
+pub fn render_node_text(d: &NodeDescriptor) -> String {
+    let mut out = format!("{}  [{}{}]\n  {}\n", d.name, d.kind, if d.gpu { ", gpu" } else { "" }, d.doc);
+    for (title, ports) in [("in ", &d.inputs), ("out", &d.outputs)] {
+        for p in ports.iter() {
+            let opt = if p.optional { " (optional)" } else { "" };
+            out.push_str(&format!("  {title} {:<14} {:<12} {}{opt}\n", p.name, p.ty.0, p.doc));
+        }
+    }
+    if !d.params.is_empty() {
+        let rows: Vec<[String; 4]> = d
+            .params
+            .iter()
+            .map(|p| {
+                [
+                    p.name.clone(),
+                    p.ty.to_string(),
+                    match (&p.default, p.range) {
+                        (Some(v), Some((lo, hi))) => format!("= {v}  in [{lo}, {hi}]"),
+                        (Some(v), None) => format!("= {v}"),
+                        (None, _) => "required".into(),
+                    },
+                    p.doc.clone(),
+                ]
+            })
+            .collect();
+        let w: Vec<usize> = (0..3).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
+        out.push_str("  parameters:\n");
+        for r in rows {
+            out.push_str(&format!("    {:<w0$}  {:<w1$}  {:<w2$}  {}\n", r[0], r[1], r[2], r[3], w0 = w[0], w1 = w[1], w2 = w[2]));
+        }
+    }
+    out
+}

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub use load::WeightsRef;
+pub use load::suggest;
 pub use tv::Loc;
 
 use crate::device::DeviceChoice;

@@ -1,0 +1,123 @@
+//! The command line: validate, nodes, run options and messages.
+
+use crate::common::{expect_clean_failure, mvsflow, mvsflow_in, stderr, stdout, write_graph};
+
+#[test]
+fn validate_prints_five_mistakes_with_locations() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = write_graph(
+        dir.path(),
+        "five.toml",
+        r#"[graph]
+name = "five"
+
+[nodes.scene]
+type = "io.synthetic_scene"
+veiws = 3
+
+[nodes.depth]
+type = "io.pfm_writter"
+inputs = { depth = "scene.depth" }
+
+[nodes.cloud]
+type = "fusion.backproject"
+inputs = { depth = "scne.depth", views = "scene.views" }
+stride = 0
+
+[nodes.ply]
+type = "io.ply_writer"
+inputs = { points = "scene.views" }
+"#,
+    );
+    let o = mvsflow_in(dir.path(), &["validate", "five.toml"]);
+    let err = expect_clean_failure(&o);
+    for needle in [
+        "unknown parameter `veiws`",
+        "did you mean `views`?",
+        "five.toml:6:1",
+        "unknown node type `io.pfm_writter`",
+        "did you mean `io.pfm_writer`?",
+        "five.toml:9:8",
+        "unknown source node `scne`",
+        "five.toml:14:20",
+        "`stride` = 0 is out of range [1, 64]",
+        "five.toml:15:10",
+        "port type mismatch: `scene.views` gives `ViewSet`, the input takes `PointCloud`",
+        "five.toml:19:21",
+        "five.toml: 5 errors",
+    ] {
+        assert!(err.contains(needle), "missing `{needle}` in:\n{err}");
+    }
+    assert_eq!(o.status.code(), Some(1));
+    let _ = g;
+}
+
+#[test]
+fn nodes_lists_every_type_as_text_and_json() {
+    let o = mvsflow(&["nodes"]);
+    assert!(o.status.success());
+    let text = stdout(&o);
+    for name in ["io.synthetic_scene", "io.mvsnet_scene", "io.colmap_scene", "io.pfm_writer", "io.depth_png", "io.ply_writer", "fusion.backproject"] {
+        assert!(text.contains(name), "{name} missing from `mvsflow nodes`");
+    }
+    let o = mvsflow(&["nodes", "--json"]);
+    let json: serde_json::Value = serde_json::from_slice(&o.stdout).expect("valid JSON");
+    let arr = json.as_array().unwrap();
+    assert_eq!(arr.len(), 7);
+    let scene = arr.iter().find(|n| n["name"] == "io.synthetic_scene").unwrap();
+    assert_eq!(scene["kind"], "source");
+    let width = scene["params"].as_array().unwrap().iter().find(|p| p["name"] == "width").unwrap();
+    assert_eq!(width["default"], 160);
+    assert_eq!(width["type"]["kind"], "int");
+
+    let o = mvsflow(&["nodes", "io.ply_writter"]);
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("did you mean `io.ply_writer`?"), "{err}");
+}
+
+#[test]
+fn set_overrides_and_unknown_set_is_an_error() {
+    let o = mvsflow(&["validate", "graphs/demo.toml", "--set", "veiws=3"]);
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("--set veiws=3: the graph has no parameter `veiws`"), "{err}");
+    assert!(err.contains("did you mean `views`?"), "{err}");
+    let o = mvsflow(&["validate", "graphs/demo.toml", "--set", "views=1"]);
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("`views` = 1 is out of range"), "{err}");
+}
+
+#[test]
+fn default_output_dir_is_out_graph_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = crate::common::project_root().join("graphs/demo.toml");
+    let o = mvsflow_in(
+        dir.path(),
+        &["run", demo.to_str().unwrap(), "--set", "views=2", "--set", "width=32", "--set", "height=24", "--no-progress"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(dir.path().join("out/demo/points.ply").is_file());
+    assert!(stdout(&o).contains("out/demo/"), "{}", stdout(&o));
+}
+
+#[test]
+fn memory_budget_and_resume_flags() {
+    let out = tempfile::tempdir().unwrap();
+    let args = |extra: &[&str]| {
+        let mut a = vec!["run", "graphs/demo.toml", "--out", out.path().to_str().unwrap()];
+        a.extend(["--set", "views=3", "--set", "width=32", "--set", "height=24"]);
+        a.extend(extra.iter().copied());
+        a.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let run = |extra: &[&str]| {
+        let a = args(extra);
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        mvsflow(&refs)
+    };
+    let o = run(&["--memory-budget", "1K", "--max-in-flight", "2", "--threads", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = run(&["--resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = run(&["--memory-budget", "lots"]);
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("expected a size like 512M or 4G"), "{err}");
+}

@@ -1,0 +1,62 @@
+//! Every graph in graphs/ validates and runs end to end on a tiny scene.
+
+use mvsflow_nodes::io::{pfm, ply};
+use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
+
+use crate::common::{mvsflow, project_root, stderr, stdout};
+
+fn graph_files() -> Vec<std::path::PathBuf> {
+    let mut v: Vec<_> = walk(&project_root().join("graphs"));
+    v.sort();
+    v
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else if p.extension().is_some_and(|x| x == "toml") {
+            out.push(p);
+        }
+    }
+    out
+}
+
+#[test]
+fn every_graph_validates() {
+    let files = graph_files();
+    assert!(!files.is_empty());
+    for f in files {
+        let o = mvsflow(&["validate", f.to_str().unwrap()]);
+        assert!(o.status.success(), "{}:\n{}", f.display(), stderr(&o));
+        assert_eq!(stdout(&o).trim(), "ok");
+    }
+}
+
+#[test]
+fn demo_runs_end_to_end() {
+    let out = tempfile::tempdir().unwrap();
+    let o = mvsflow(&[
+        "run", "graphs/demo.toml", "--out", out.path().to_str().unwrap(),
+        "--set", "views=3", "--set", "width=64", "--set", "height=48", "--set", "seed=5",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("3 views; wrote 7 files"), "{text}");
+    assert!(text.contains("points.ply"), "the run ends by saying what it wrote: {text}");
+
+    // The PFMs are the scene's exact depth, row order and all.
+    let scene = SyntheticScene::new(SceneParams { width: 64, height: 48, views: 3, neighbours: 4, seed: 5, ..Default::default() });
+    for i in 0..3 {
+        let written = pfm::read_pfm(out.path().join(format!("depth/{i:08}.pfm"))).unwrap();
+        let truth = scene.render(i).unwrap();
+        assert_eq!(&written, truth.gt_depth.as_deref().unwrap());
+        assert!(out.path().join(format!("depth_png/{i:08}.png")).is_file());
+    }
+    let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
+    // stride 2 over 3 views of 64x48, every pixel has depth.
+    assert_eq!(cloud.len(), 3 * 32 * 24);
+    assert!(cloud.colors.iter().any(|c| c != &cloud.colors[0]), "the cloud is coloured");
+}
