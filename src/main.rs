@@ -6,10 +6,14 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use mvsflow_core::executor::{self, ExecOptions};
-use mvsflow_core::{graph, output, registry, Registry};
+use mvsflow_core::{Registry, graph, output, registry};
 
 #[derive(Parser)]
-#[command(name = "mvsflow", version, about = "Learned multi-view stereo as declarative node graphs")]
+#[command(
+    name = "mvsflow",
+    version,
+    about = "Learned multi-view stereo as declarative node graphs"
+)]
 struct Cli {
     /// More log output (-v: info, -vv: debug, -vvv: trace). RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
@@ -75,9 +79,13 @@ fn parse_set(s: &str) -> Result<(String, String), String> {
 /// `512M`, `4G`, `1.5GB`, `2GiB`, or plain bytes.
 fn parse_bytes(s: &str) -> Result<u64, String> {
     let t = s.trim();
-    let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let split = t
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(t.len());
     let (num, unit) = t.split_at(split);
-    let x: f64 = num.parse().map_err(|_| format!("expected a size like 512M or 4G, found `{s}`"))?;
+    let x: f64 = num
+        .parse()
+        .map_err(|_| format!("expected a size like 512M or 4G, found `{s}`"))?;
     let mult = match unit.trim().to_ascii_uppercase().as_str() {
         "" | "B" => 1.0,
         "K" | "KB" => 1e3,
@@ -87,7 +95,11 @@ fn parse_bytes(s: &str) -> Result<u64, String> {
         "G" | "GB" => 1e9,
         "GIB" => 1024.0 * 1024.0 * 1024.0,
         "T" | "TB" => 1e12,
-        other => return Err(format!("unknown size unit `{other}` in `{s}` (use K, M, G or T)")),
+        other => {
+            return Err(format!(
+                "unknown size unit `{other}` in `{s}` (use K, M, G or T)"
+            ));
+        }
     };
     Ok((x * mult) as u64)
 }
@@ -121,7 +133,11 @@ fn load(path: &Path, sets: &[(String, String)], reg: &Registry) -> Option<graph:
     }
     if loaded.graph.is_none() {
         let n = loaded.diagnostics.error_count();
-        eprintln!("{}: {n} error{}", path.display(), if n == 1 { "" } else { "s" });
+        eprintln!(
+            "{}: {n} error{}",
+            path.display(),
+            if n == 1 { "" } else { "s" }
+        );
     }
     loaded.graph
 }
@@ -137,9 +153,24 @@ fn main() -> ExitCode {
             }
             None => ExitCode::FAILURE,
         },
-        Command::Nodes { name, json, markdown } => nodes(name.as_deref(), json, markdown),
-        Command::Run { graph, sets, out, resume, memory_budget, max_in_flight, threads, no_progress } => {
-            let Some(g) = load(&graph, &sets, &registry()) else { return ExitCode::FAILURE };
+        Command::Nodes {
+            name,
+            json,
+            markdown,
+        } => nodes(name.as_deref(), json, markdown),
+        Command::Run {
+            graph,
+            sets,
+            out,
+            resume,
+            memory_budget,
+            max_in_flight,
+            threads,
+            no_progress,
+        } => {
+            let Some(g) = load(&graph, &sets, &registry()) else {
+                return ExitCode::FAILURE;
+            };
             let out_dir = out.unwrap_or_else(|| Path::new("out").join(&g.name));
             let opts = ExecOptions {
                 out_dir: out_dir.clone(),
@@ -172,7 +203,11 @@ fn main() -> ExitCode {
                     eprintln!("error: {}", error_chain(&failure.error));
                     let n = failure.report.files.len();
                     if n > 0 {
-                        eprintln!("kept {n} file{} already written in {}/:", if n == 1 { "" } else { "s" }, out_dir.display());
+                        eprintln!(
+                            "kept {n} file{} already written in {}/:",
+                            if n == 1 { "" } else { "s" },
+                            out_dir.display()
+                        );
                         eprint!("{}", output::summarize(&out_dir, &failure.report.files));
                     }
                     ExitCode::FAILURE

@@ -3,7 +3,9 @@
 
 use std::path::Path;
 
-use crate::common::{expect_clean_failure, mvsflow_in, small_scene, write_colmap, write_graph, write_mvsnet};
+use crate::common::{
+    expect_clean_failure, mvsflow_in, small_scene, write_colmap, write_graph, write_mvsnet,
+};
 
 const MVSNET_GRAPH: &str = "[nodes.scene]\ntype = \"io.mvsnet_scene\"\ndir = \"scene\"\n";
 const COLMAP_GRAPH: &str = "[nodes.scene]\ntype = \"io.colmap_scene\"\ndir = \"ws\"\n";
@@ -11,7 +13,16 @@ const COLMAP_GRAPH: &str = "[nodes.scene]\ntype = \"io.colmap_scene\"\ndir = \"w
 fn run(dir: &Path, graph: &str) -> String {
     write_graph(dir, "g.toml", graph);
     let out = dir.join("out");
-    expect_clean_failure(&mvsflow_in(dir, &["run", "g.toml", "--out", out.to_str().unwrap(), "--no-progress"]))
+    expect_clean_failure(&mvsflow_in(
+        dir,
+        &[
+            "run",
+            "g.toml",
+            "--out",
+            out.to_str().unwrap(),
+            "--no-progress",
+        ],
+    ))
 }
 
 fn mvsnet_dir() -> tempfile::TempDir {
@@ -24,14 +35,20 @@ fn mvsnet_dir() -> tempfile::TempDir {
 fn malformed_toml() {
     let dir = tempfile::tempdir().unwrap();
     let err = run(dir.path(), "[nodes.scene\ntype = \"io.synthetic_scene\"\n");
-    assert!(err.contains("invalid TOML") && err.contains("g.toml:1:"), "{err}");
+    assert!(
+        err.contains("invalid TOML") && err.contains("g.toml:1:"),
+        "{err}"
+    );
 }
 
 #[test]
 fn unknown_node_type() {
     let dir = tempfile::tempdir().unwrap();
     let err = run(dir.path(), "[nodes.scene]\ntype = \"io.synthetic_scen\"\n");
-    assert!(err.contains("unknown node type `io.synthetic_scen`") && err.contains("g.toml:2:8"), "{err}");
+    assert!(
+        err.contains("unknown node type `io.synthetic_scen`") && err.contains("g.toml:2:8"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -68,7 +85,10 @@ fn cam_txt_with_11_numbers() {
     let cam = dir.path().join("scene/cams/00000001_cam.txt");
     std::fs::write(&cam, "extrinsic\n1 0 0 0\n0 1 0 0\n\nintrinsic\n100 0 32\n").unwrap();
     let err = run(dir.path(), MVSNET_GRAPH);
-    assert!(err.contains("00000001_cam.txt") && err.contains("11"), "{err}");
+    assert!(
+        err.contains("00000001_cam.txt") && err.contains("11"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -81,13 +101,20 @@ fn non_invertible_pose() {
     std::fs::write(&cam, lines.join("\n")).unwrap();
     let err = run(dir.path(), MVSNET_GRAPH);
     assert!(err.contains("00000000_cam.txt"), "{err}");
-    assert!(err.to_lowercase().contains("invert") || err.contains("singular"), "{err}");
+    assert!(
+        err.to_lowercase().contains("invert") || err.contains("singular"),
+        "{err}"
+    );
 }
 
 #[test]
 fn corrupt_image() {
     let dir = mvsnet_dir();
-    std::fs::write(dir.path().join("scene/images/00000001.png"), b"\x89PNG\r\n\x1a\nnot really").unwrap();
+    std::fs::write(
+        dir.path().join("scene/images/00000001.png"),
+        b"\x89PNG\r\n\x1a\nnot really",
+    )
+    .unwrap();
     let err = run(dir.path(), MVSNET_GRAPH);
     assert!(err.contains("00000001.png"), "{err}");
 }
@@ -96,7 +123,9 @@ fn corrupt_image() {
 fn pair_txt_naming_missing_view() {
     let dir = mvsnet_dir();
     let pair = dir.path().join("scene/pair.txt");
-    let text = std::fs::read_to_string(&pair).unwrap().replacen("2 ", "7 ", 1);
+    let text = std::fs::read_to_string(&pair)
+        .unwrap()
+        .replacen("2 ", "7 ", 1);
     std::fs::write(&pair, text).unwrap();
     let err = run(dir.path(), MVSNET_GRAPH);
     assert!(err.contains("pair.txt") && err.contains('7'), "{err}");
@@ -108,11 +137,18 @@ fn truncated_cameras_bin() {
     let ws = dir.path().join("ws");
     write_colmap(&ws, &small_scene(3));
     // cameras.bin preferred over text: 1 camera announced, 10 bytes given.
-    std::fs::write(ws.join("sparse/cameras.bin"), [1u8, 0, 0, 0, 0, 0, 0, 0, 2, 0]).unwrap();
+    std::fs::write(
+        ws.join("sparse/cameras.bin"),
+        [1u8, 0, 0, 0, 0, 0, 0, 0, 2, 0],
+    )
+    .unwrap();
     std::fs::write(ws.join("sparse/images.bin"), 0u64.to_le_bytes()).unwrap();
     std::fs::write(ws.join("sparse/points3D.bin"), 0u64.to_le_bytes()).unwrap();
     let err = run(dir.path(), COLMAP_GRAPH);
-    assert!(err.contains("cameras.bin") && err.contains("truncated"), "{err}");
+    assert!(
+        err.contains("cameras.bin") && err.contains("truncated"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -125,7 +161,13 @@ fn distorted_colmap_camera() {
     // Camera 2 becomes OPENCV: fx fy cx cy k1 k2 p1 p2.
     let text: Vec<String> = text
         .lines()
-        .map(|l| if l.starts_with("2 PINHOLE") { format!("{} 0.1 0 0 0", l.replace("PINHOLE", "OPENCV")) } else { l.to_string() })
+        .map(|l| {
+            if l.starts_with("2 PINHOLE") {
+                format!("{} 0.1 0 0 0", l.replace("PINHOLE", "OPENCV"))
+            } else {
+                l.to_string()
+            }
+        })
         .collect();
     std::fs::write(&cams, text.join("\n")).unwrap();
     let err = run(dir.path(), COLMAP_GRAPH);
@@ -137,7 +179,9 @@ fn image_size_differs_from_camera() {
     let dir = tempfile::tempdir().unwrap();
     let ws = dir.path().join("ws");
     write_colmap(&ws, &small_scene(3));
-    image::RgbImage::new(40, 30).save(ws.join("images/view_1.png")).unwrap();
+    image::RgbImage::new(40, 30)
+        .save(ws.join("images/view_1.png"))
+        .unwrap();
     let err = run(dir.path(), COLMAP_GRAPH);
     assert!(err.contains("view_1.png") && err.contains("40"), "{err}");
 }
@@ -146,8 +190,15 @@ fn image_size_differs_from_camera() {
 fn output_dir_not_writable() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("file"), "x").unwrap();
-    write_graph(dir.path(), "g.toml", "[nodes.scene]\ntype = \"io.synthetic_scene\"\n");
+    write_graph(
+        dir.path(),
+        "g.toml",
+        "[nodes.scene]\ntype = \"io.synthetic_scene\"\n",
+    );
     let o = mvsflow_in(dir.path(), &["run", "g.toml", "--out", "file/out"]);
     let err = expect_clean_failure(&o);
-    assert!(err.contains("cannot write to the output directory `file/out`"), "{err}");
+    assert!(
+        err.contains("cannot write to the output directory `file/out`"),
+        "{err}"
+    );
 }

@@ -57,16 +57,32 @@ fn nodes_lists_every_type_as_text_and_json() {
     let o = mvsflow(&["nodes"]);
     assert!(o.status.success());
     let text = stdout(&o);
-    for name in ["io.synthetic_scene", "io.mvsnet_scene", "io.colmap_scene", "io.pfm_writer", "io.depth_png", "io.ply_writer", "fusion.backproject"] {
+    for name in [
+        "io.synthetic_scene",
+        "io.mvsnet_scene",
+        "io.colmap_scene",
+        "io.pfm_writer",
+        "io.depth_png",
+        "io.ply_writer",
+        "fusion.backproject",
+    ] {
         assert!(text.contains(name), "{name} missing from `mvsflow nodes`");
     }
     let o = mvsflow(&["nodes", "--json"]);
     let json: serde_json::Value = serde_json::from_slice(&o.stdout).expect("valid JSON");
     let arr = json.as_array().unwrap();
     assert_eq!(arr.len(), 7);
-    let scene = arr.iter().find(|n| n["name"] == "io.synthetic_scene").unwrap();
+    let scene = arr
+        .iter()
+        .find(|n| n["name"] == "io.synthetic_scene")
+        .unwrap();
     assert_eq!(scene["kind"], "source");
-    let width = scene["params"].as_array().unwrap().iter().find(|p| p["name"] == "width").unwrap();
+    let width = scene["params"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == "width")
+        .unwrap();
     assert_eq!(width["default"], 160);
     assert_eq!(width["type"]["kind"], "int");
 
@@ -79,7 +95,10 @@ fn nodes_lists_every_type_as_text_and_json() {
 fn set_overrides_and_unknown_set_is_an_error() {
     let o = mvsflow(&["validate", "graphs/demo.toml", "--set", "veiws=3"]);
     let err = expect_clean_failure(&o);
-    assert!(err.contains("--set veiws=3: the graph has no parameter `veiws`"), "{err}");
+    assert!(
+        err.contains("--set veiws=3: the graph has no parameter `veiws`"),
+        "{err}"
+    );
     assert!(err.contains("did you mean `views`?"), "{err}");
     let o = mvsflow(&["validate", "graphs/demo.toml", "--set", "views=1"]);
     let err = expect_clean_failure(&o);
@@ -92,7 +111,17 @@ fn default_output_dir_is_out_graph_name() {
     let demo = crate::common::project_root().join("graphs/demo.toml");
     let o = mvsflow_in(
         dir.path(),
-        &["run", demo.to_str().unwrap(), "--set", "views=2", "--set", "width=32", "--set", "height=24", "--no-progress"],
+        &[
+            "run",
+            demo.to_str().unwrap(),
+            "--set",
+            "views=2",
+            "--set",
+            "width=32",
+            "--set",
+            "height=24",
+            "--no-progress",
+        ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(dir.path().join("out/demo/points.ply").is_file());
@@ -103,8 +132,20 @@ fn default_output_dir_is_out_graph_name() {
 fn memory_budget_and_resume_flags() {
     let out = tempfile::tempdir().unwrap();
     let args = |extra: &[&str]| {
-        let mut a = vec!["run", "graphs/demo.toml", "--out", out.path().to_str().unwrap()];
-        a.extend(["--set", "views=3", "--set", "width=32", "--set", "height=24"]);
+        let mut a = vec![
+            "run",
+            "graphs/demo.toml",
+            "--out",
+            out.path().to_str().unwrap(),
+        ];
+        a.extend([
+            "--set",
+            "views=3",
+            "--set",
+            "width=32",
+            "--set",
+            "height=24",
+        ]);
         a.extend(extra.iter().copied());
         a.into_iter().map(String::from).collect::<Vec<_>>()
     };
@@ -113,7 +154,14 @@ fn memory_budget_and_resume_flags() {
         let refs: Vec<&str> = a.iter().map(String::as_str).collect();
         mvsflow(&refs)
     };
-    let o = run(&["--memory-budget", "1K", "--max-in-flight", "2", "--threads", "1"]);
+    let o = run(&[
+        "--memory-budget",
+        "1K",
+        "--max-in-flight",
+        "2",
+        "--threads",
+        "1",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let o = run(&["--resume"]);
     assert!(o.status.success(), "{}", stderr(&o));

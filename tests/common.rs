@@ -38,13 +38,24 @@ pub fn stderr(o: &Output) -> String {
 /// A failed run: non-zero exit, no panic, and the message on stderr.
 pub fn expect_clean_failure(o: &Output) -> String {
     let err = stderr(o);
-    assert!(!o.status.success(), "expected failure, got success.\nstdout: {}\nstderr: {err}", stdout(o));
+    assert!(
+        !o.status.success(),
+        "expected failure, got success.\nstdout: {}\nstderr: {err}",
+        stdout(o)
+    );
     assert!(!err.contains("panicked"), "must not panic:\n{err}");
     err
 }
 
 pub fn small_scene(views: usize) -> SyntheticScene {
-    SyntheticScene::new(SceneParams { width: 64, height: 48, views, neighbours: views - 1, seed: 3, ..Default::default() })
+    SyntheticScene::new(SceneParams {
+        width: 64,
+        height: 48,
+        views,
+        neighbours: views - 1,
+        seed: 3,
+        ..Default::default()
+    })
 }
 
 fn matrix_rows(out: &mut String, m: &[f64], cols: usize) {
@@ -56,12 +67,22 @@ fn matrix_rows(out: &mut String, m: &[f64], cols: usize) {
 
 pub fn cam_txt(cam: &Camera, depth_min: f64, depth_max: f64) -> String {
     let mut s = String::from("extrinsic\n");
-    let e: Vec<f64> = (0..4).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| cam.cam_from_world[(r, c)]).collect();
+    let e: Vec<f64> = (0..4)
+        .flat_map(|r| (0..4).map(move |c| (r, c)))
+        .map(|(r, c)| cam.cam_from_world[(r, c)])
+        .collect();
     matrix_rows(&mut s, &e, 4);
     s.push_str("\nintrinsic\n");
-    let k: Vec<f64> = (0..3).flat_map(|r| (0..3).map(move |c| (r, c))).map(|(r, c)| cam.pixel_from_cam[(r, c)]).collect();
+    let k: Vec<f64> = (0..3)
+        .flat_map(|r| (0..3).map(move |c| (r, c)))
+        .map(|(r, c)| cam.pixel_from_cam[(r, c)])
+        .collect();
     matrix_rows(&mut s, &k, 3);
-    let _ = writeln!(s, "\n{depth_min} {} 192 {depth_max}", (depth_max - depth_min) / 191.0);
+    let _ = writeln!(
+        s,
+        "\n{depth_min} {} 192 {depth_max}",
+        (depth_max - depth_min) / 191.0
+    );
     s
 }
 
@@ -73,12 +94,22 @@ pub fn write_mvsnet(dir: &Path, scene: &SyntheticScene) {
     let mut pair = format!("{n}\n");
     for i in 0..n {
         let view = scene.render(i).unwrap();
-        view.image.save(dir.join(format!("images/{i:08}.png"))).unwrap();
+        view.image
+            .save(dir.join(format!("images/{i:08}.png")))
+            .unwrap();
         let (lo, hi) = view.depth_range.unwrap();
-        std::fs::write(dir.join(format!("cams/{i:08}_cam.txt")), cam_txt(&view.camera, lo, hi)).unwrap();
+        std::fs::write(
+            dir.join(format!("cams/{i:08}_cam.txt")),
+            cam_txt(&view.camera, lo, hi),
+        )
+        .unwrap();
         let nb = &scene.neighbours[i];
         let _ = writeln!(pair, "{i}");
-        let entries: Vec<String> = nb.iter().enumerate().map(|(r, j)| format!("{j} {}", 100 - r)).collect();
+        let entries: Vec<String> = nb
+            .iter()
+            .enumerate()
+            .map(|(r, j)| format!("{j} {}", 100 - r))
+            .collect();
         let _ = writeln!(pair, "{} {}", nb.len(), entries.join(" "));
     }
     std::fs::write(dir.join("pair.txt"), pair).unwrap();
@@ -91,7 +122,9 @@ pub fn write_colmap(dir: &Path, scene: &SyntheticScene) {
     let sparse = dir.join("sparse");
     std::fs::create_dir_all(dir.join("images")).unwrap();
     std::fs::create_dir_all(&sparse).unwrap();
-    let views: Vec<_> = (0..scene.cameras.len()).map(|i| scene.render(i).unwrap()).collect();
+    let views: Vec<_> = (0..scene.cameras.len())
+        .map(|i| scene.render(i).unwrap())
+        .collect();
     let mut cameras = String::from("# Camera list\n");
     // Non-contiguous ids, as COLMAP models often have.
     let id = |i: usize| 3 * i + 2;
@@ -103,9 +136,17 @@ pub fn write_colmap(dir: &Path, scene: &SyntheticScene) {
         let _ = writeln!(
             cameras,
             "{} PINHOLE {} {} {} {} {} {}",
-            id(i), v.camera.width, v.camera.height, k[(0, 0)], k[(1, 1)], k[(0, 2)] + 0.5, k[(1, 2)] + 0.5
+            id(i),
+            v.camera.width,
+            v.camera.height,
+            k[(0, 0)],
+            k[(1, 1)],
+            k[(0, 2)] + 0.5,
+            k[(1, 2)] + 0.5
         );
-        v.image.save(dir.join(format!("images/view_{i}.png"))).unwrap();
+        v.image
+            .save(dir.join(format!("images/view_{i}.png")))
+            .unwrap();
         // Sample sparse points from view i's exact depth.
         let depth = v.gt_depth.as_ref().unwrap();
         let wfc = v.camera.world_from_cam().unwrap();
@@ -118,11 +159,21 @@ pub fn write_colmap(dir: &Path, scene: &SyntheticScene) {
                 let p = v.camera.backproject(&wfc, col as f64, row as f64, d);
                 let mut track = Vec::new();
                 for (j, w) in views.iter().enumerate() {
-                    let Some((c, r, z)) = w.camera.project(&p) else { continue };
-                    if c < 0.0 || r < 0.0 || c > (w.camera.width - 1) as f64 || r > (w.camera.height - 1) as f64 {
+                    let Some((c, r, z)) = w.camera.project(&p) else {
+                        continue;
+                    };
+                    if c < 0.0
+                        || r < 0.0
+                        || c > (w.camera.width - 1) as f64
+                        || r > (w.camera.height - 1) as f64
+                    {
                         continue;
                     }
-                    let dz = w.gt_depth.as_ref().unwrap().get(c.round() as u32, r.round() as u32) as f64;
+                    let dz =
+                        w.gt_depth
+                            .as_ref()
+                            .unwrap()
+                            .get(c.round() as u32, r.round() as u32) as f64;
                     if (dz - z).abs() > 0.01 * z {
                         continue; // occluded in view j
                     }
@@ -130,7 +181,14 @@ pub fn write_colmap(dir: &Path, scene: &SyntheticScene) {
                     obs[j].push((c + 0.5, r + 0.5, pid as i64));
                 }
                 let t: Vec<String> = track.iter().map(|(a, b)| format!("{a} {b}")).collect();
-                let _ = writeln!(points, "{pid} {} {} {} 128 128 128 0.5 {}", p.x, p.y, p.z, t.join(" "));
+                let _ = writeln!(
+                    points,
+                    "{pid} {} {} {} 128 128 128 0.5 {}",
+                    p.x,
+                    p.y,
+                    p.z,
+                    t.join(" ")
+                );
                 pid += 1;
             }
         }
@@ -141,8 +199,23 @@ pub fn write_colmap(dir: &Path, scene: &SyntheticScene) {
         let r = Rotation3::from_matrix_unchecked(Matrix3::from_fn(|a, b| m[(a, b)]));
         let q = UnitQuaternion::from_rotation_matrix(&r);
         let t = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
-        let _ = writeln!(images, "{} {} {} {} {} {} {} {} {} view_{i}.png", id(i), q.w, q.i, q.j, q.k, t.x, t.y, t.z, id(i));
-        let o: Vec<String> = obs[i].iter().map(|(x, y, p)| format!("{x} {y} {p}")).collect();
+        let _ = writeln!(
+            images,
+            "{} {} {} {} {} {} {} {} {} view_{i}.png",
+            id(i),
+            q.w,
+            q.i,
+            q.j,
+            q.k,
+            t.x,
+            t.y,
+            t.z,
+            id(i)
+        );
+        let o: Vec<String> = obs[i]
+            .iter()
+            .map(|(x, y, p)| format!("{x} {y} {p}"))
+            .collect();
         let _ = writeln!(images, "{}", o.join(" "));
     }
     std::fs::write(sparse.join("cameras.txt"), cameras).unwrap();

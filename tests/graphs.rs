@@ -1,7 +1,7 @@
 //! Every graph in graphs/ validates and runs end to end on a tiny scene.
 
-use mvsflow_nodes::io::{pfm, ply};
 use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
+use mvsflow_nodes::io::{pfm, ply};
 
 use crate::common::{mvsflow, project_root, stderr, stdout};
 
@@ -39,16 +39,36 @@ fn every_graph_validates() {
 fn demo_runs_end_to_end() {
     let out = tempfile::tempdir().unwrap();
     let o = mvsflow(&[
-        "run", "graphs/demo.toml", "--out", out.path().to_str().unwrap(),
-        "--set", "views=3", "--set", "width=64", "--set", "height=48", "--set", "seed=5",
+        "run",
+        "graphs/demo.toml",
+        "--out",
+        out.path().to_str().unwrap(),
+        "--set",
+        "views=3",
+        "--set",
+        "width=64",
+        "--set",
+        "height=48",
+        "--set",
+        "seed=5",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
     assert!(text.contains("3 views; wrote 7 files"), "{text}");
-    assert!(text.contains("points.ply"), "the run ends by saying what it wrote: {text}");
+    assert!(
+        text.contains("points.ply"),
+        "the run ends by saying what it wrote: {text}"
+    );
 
     // The PFMs are the scene's exact depth, row order and all.
-    let scene = SyntheticScene::new(SceneParams { width: 64, height: 48, views: 3, neighbours: 4, seed: 5, ..Default::default() });
+    let scene = SyntheticScene::new(SceneParams {
+        width: 64,
+        height: 48,
+        views: 3,
+        neighbours: 4,
+        seed: 5,
+        ..Default::default()
+    });
     for i in 0..3 {
         let written = pfm::read_pfm(out.path().join(format!("depth/{i:08}.pfm"))).unwrap();
         let truth = scene.render(i).unwrap();
@@ -58,5 +78,8 @@ fn demo_runs_end_to_end() {
     let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
     // stride 2 over 3 views of 64x48, every pixel has depth.
     assert_eq!(cloud.len(), 3 * 32 * 24);
-    assert!(cloud.colors.iter().any(|c| c != &cloud.colors[0]), "the cloud is coloured");
+    assert!(
+        cloud.colors.iter().any(|c| c != &cloud.colors[0]),
+        "the cloud is coloured"
+    );
 }

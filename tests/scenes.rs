@@ -1,10 +1,10 @@
 //! Scene loaders on synthetic scenes written to disk: what the MVSNet and
 //! COLMAP loaders read must be the cameras and images that were rendered.
 
+use mvsflow_core::SourceNode;
 use mvsflow_core::{NodeFactory, ParamValue, Params};
 use mvsflow_nodes::io::colmap_scene::{self, ColmapScene};
 use mvsflow_nodes::io::mvsnet_scene::{self, MvsnetScene};
-use mvsflow_core::SourceNode;
 
 use crate::common::{small_scene, write_colmap, write_mvsnet};
 
@@ -41,7 +41,11 @@ fn mvsnet_folder_round_trip() {
         for (x, y) in a.pixel_from_cam.iter().zip(b.pixel_from_cam.iter()) {
             assert_close(*x, *y, 1e-9, "K");
         }
-        assert_eq!(vs.reference.image.as_raw(), truth.image.as_raw(), "PNG images are lossless");
+        assert_eq!(
+            vs.reference.image.as_raw(),
+            truth.image.as_raw(),
+            "PNG images are lossless"
+        );
         let nb: Vec<usize> = vs.neighbours.iter().map(|v| v.index).collect();
         assert_eq!(nb, scene.neighbours[i], "neighbours in pair.txt order");
         assert_eq!(vs.scale, 1.0);
@@ -71,7 +75,13 @@ fn colmap_model_round_trip_with_half_pixel_shift() {
         // so it lies inside the exact depth range of the view.
         let (lo, hi) = vs.reference.depth_range.unwrap();
         let (tlo, thi) = truth.depth_range.unwrap();
-        assert!(lo >= tlo * 0.99 && hi <= thi * 1.01 && lo < hi, "range {lo}..{hi} vs {tlo}..{thi}");
-        assert!(!vs.neighbours.is_empty(), "views sharing points are neighbours");
+        assert!(
+            lo >= tlo * 0.99 && hi <= thi * 1.01 && lo < hi,
+            "range {lo}..{hi} vs {tlo}..{thi}"
+        );
+        assert!(
+            !vs.neighbours.is_empty(),
+            "views sharing points are neighbours"
+        );
     }
 }

@@ -81,12 +81,15 @@ pub fn gpu() -> Result<Arc<GpuContext>, String> {
 
 #[cfg(feature = "gpu")]
 fn create_gpu() -> Result<GpuContext, String> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
         power_preference: wgpu::PowerPreference::HighPerformance,
         ..Default::default()
     }))
-    .map_err(|e| format!("no GPU adapter found (wgpu: {e}); install a Vulkan, Metal or DX12 driver"))?;
+    .map_err(|e| {
+        format!("no GPU adapter found (wgpu: {e}); install a Vulkan, Metal or DX12 driver")
+    })?;
     let info = adapter.get_info();
     let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
         label: Some("mvsflow"),
@@ -95,7 +98,11 @@ fn create_gpu() -> Result<GpuContext, String> {
     .map_err(|e| format!("GPU adapter `{}` refused a device: {e}", info.name))?;
     let name = format!("{} ({:?})", info.name, info.backend);
     tracing::info!(adapter = %name, "GPU device created");
-    Ok(GpuContext { name, device, queue })
+    Ok(GpuContext {
+        name,
+        device,
+        queue,
+    })
 }
 
 #[cfg(not(feature = "gpu"))]

@@ -31,7 +31,10 @@ impl SourceMap {
     }
 
     pub fn text(&self, id: FileId) -> &str {
-        self.files.get(id).map(|f| f.source().as_str()).unwrap_or("")
+        self.files
+            .get(id)
+            .map(|f| f.source().as_str())
+            .unwrap_or("")
     }
 
     pub fn path(&self, id: FileId) -> &Path {
@@ -44,7 +47,12 @@ impl SourceMap {
         let offset = offset.min(text.len());
         let before = &text[..offset];
         let line = before.matches('\n').count() + 1;
-        let col = before.rsplit('\n').next().map(|l| l.chars().count()).unwrap_or(0) + 1;
+        let col = before
+            .rsplit('\n')
+            .next()
+            .map(|l| l.chars().count())
+            .unwrap_or(0)
+            + 1;
         (line, col)
     }
 }
@@ -88,7 +96,10 @@ impl Diagnostic {
         }
     }
     pub fn warning(message: impl Into<String>) -> Self {
-        Diagnostic { severity: Severity::Warning, ..Self::error(message) }
+        Diagnostic {
+            severity: Severity::Warning,
+            ..Self::error(message)
+        }
     }
     pub fn at(mut self, file: FileId, span: Range<usize>) -> Self {
         self.location = Some((file, span));
@@ -128,16 +139,30 @@ impl Diagnostics {
         self.items.iter().any(|d| d.severity == Severity::Error)
     }
     pub fn error_count(&self) -> usize {
-        self.items.iter().filter(|d| d.severity == Severity::Error).count()
+        self.items
+            .iter()
+            .filter(|d| d.severity == Severity::Error)
+            .count()
     }
     /// Sort by file, then position, errors before warnings at one place.
     pub fn sort(&mut self) {
         self.items.sort_by(|a, b| {
-            let ka = a.location.as_ref().map(|(f, s)| (*f, s.start)).unwrap_or((usize::MAX, 0));
-            let kb = b.location.as_ref().map(|(f, s)| (*f, s.start)).unwrap_or((usize::MAX, 0));
-            ka.cmp(&kb).then(a.severity.cmp(&b.severity)).then(a.message.cmp(&b.message))
+            let ka = a
+                .location
+                .as_ref()
+                .map(|(f, s)| (*f, s.start))
+                .unwrap_or((usize::MAX, 0));
+            let kb = b
+                .location
+                .as_ref()
+                .map(|(f, s)| (*f, s.start))
+                .unwrap_or((usize::MAX, 0));
+            ka.cmp(&kb)
+                .then(a.severity.cmp(&b.severity))
+                .then(a.message.cmp(&b.message))
         });
-        self.items.dedup_by(|a, b| a.message == b.message && a.location == b.location);
+        self.items
+            .dedup_by(|a, b| a.message == b.message && a.location == b.location);
     }
 
     /// Render every diagnostic as text (`color`: ANSI colours for a terminal).
@@ -158,7 +183,9 @@ fn render_one(d: &Diagnostic, sources: &SourceMap, color: bool, out: &mut Vec<u8
     .with_message(&d.message)
     .with_notes(d.notes.clone());
     if let Some((file, span)) = &d.location {
-        cs = cs.with_labels(vec![Label::primary(*file, span.clone()).with_message(&d.label)]);
+        cs = cs.with_labels(vec![
+            Label::primary(*file, span.clone()).with_message(&d.label),
+        ]);
     }
     let config = term::Config::default();
     let result = if color {

@@ -15,7 +15,9 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::device::{self, DeviceChoice, Placement};
 use crate::graph::{Graph, Rate};
-use crate::node::{BuildCtx, GatherInputs, Inputs, ItemKey, NodeError, NodeImpl, NodeKind, Outputs, RunCtx};
+use crate::node::{
+    BuildCtx, GatherInputs, Inputs, ItemKey, NodeError, NodeImpl, NodeKind, Outputs, RunCtx,
+};
 use crate::output::OutputLog;
 use crate::value::Value;
 
@@ -69,7 +71,11 @@ pub enum ExecError {
         source: NodeError,
     },
     #[error("node `{node}` panicked{}: {message}", item.as_ref().map(|i| format!(" on item {i}")).unwrap_or_default())]
-    Panic { node: String, item: Option<String>, message: String },
+    Panic {
+        node: String,
+        item: Option<String>,
+        message: String,
+    },
     #[error("{0}")]
     Plan(String),
 }
@@ -118,9 +124,18 @@ type Job = Box<dyn FnOnce() + Send>;
 /// Run a validated graph.
 pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailure>> {
     let log = Arc::new(OutputLog::default());
-    let mut report = RunReport { out_dir: opts.out_dir.clone(), ..Default::default() };
+    let mut report = RunReport {
+        out_dir: opts.out_dir.clone(),
+        ..Default::default()
+    };
     let fail = |error: ExecError, report: RunReport, log: &OutputLog| {
-        Box::new(RunFailure { error, report: RunReport { files: log.files(), ..report } })
+        Box::new(RunFailure {
+            error,
+            report: RunReport {
+                files: log.files(),
+                ..report
+            },
+        })
     };
     if let Err(e) = check_out_dir(&opts.out_dir) {
         return Err(fail(e, report, &log));
@@ -136,7 +151,16 @@ pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailur
         };
         match n.factory.build(&n.params, &ctx) {
             Ok(b) => built.push(Arc::new(b)),
-            Err(source) => return Err(fail(ExecError::Build { node: n.id.clone(), source }, report, &log)),
+            Err(source) => {
+                return Err(fail(
+                    ExecError::Build {
+                        node: n.id.clone(),
+                        source,
+                    },
+                    report,
+                    &log,
+                ));
+            }
         }
     }
     let items = match plan_items(graph, &built) {
@@ -162,7 +186,10 @@ pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailur
 }
 
 fn check_out_dir(dir: &Path) -> Result<(), ExecError> {
-    let err = |source| ExecError::OutputDir { path: dir.to_path_buf(), source };
+    let err = |source| ExecError::OutputDir {
+        path: dir.to_path_buf(),
+        source,
+    };
     std::fs::create_dir_all(dir).map_err(err)?;
     let probe = dir.join(".mvsflow-write-probe");
     crate::output::write_atomic(&probe, |w| w.write_all(b"ok")).map_err(err)?;
@@ -263,10 +290,18 @@ impl<'g> Scheduler<'g> {
                 feeds_scene[e.from] = true;
             }
         }
-        let stream_nodes: Vec<usize> =
-            graph.order.iter().copied().filter(|&i| graph.nodes[i].rate == Rate::Stream).collect();
-        let once_nodes: Vec<usize> =
-            graph.order.iter().copied().filter(|&i| graph.nodes[i].rate == Rate::Once).collect();
+        let stream_nodes: Vec<usize> = graph
+            .order
+            .iter()
+            .copied()
+            .filter(|&i| graph.nodes[i].rate == Rate::Stream)
+            .collect();
+        let once_nodes: Vec<usize> = graph
+            .order
+            .iter()
+            .copied()
+            .filter(|&i| graph.nodes[i].rate == Rate::Once)
+            .collect();
         let (tx, rx) = crossbeam_channel::unbounded();
         let bars = progress_bars(graph, opts, items.len());
         Scheduler {
@@ -301,7 +336,9 @@ impl<'g> Scheduler<'g> {
 
     fn run(&mut self) -> Result<(), ExecError> {
         let threads = if self.opts.threads == 0 {
-            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2)
         } else {
             self.opts.threads
         };
@@ -323,7 +360,9 @@ impl<'g> Scheduler<'g> {
                             job();
                         }
                     })
-                    .map_err(|e| ExecError::Plan(format!("cannot start the GPU queue thread: {e}")))?,
+                    .map_err(|e| {
+                        ExecError::Plan(format!("cannot start the GPU queue thread: {e}"))
+                    })?,
             )
         } else {
             None
@@ -355,7 +394,9 @@ impl<'g> Scheduler<'g> {
                 ));
             }
             let Ok(done) = self.rx.recv() else {
-                return Err(ExecError::Plan("worker channel closed unexpectedly (internal error)".into()));
+                return Err(ExecError::Plan(
+                    "worker channel closed unexpectedly (internal error)".into(),
+                ));
             };
             self.in_flight -= 1;
             self.runs[done.node] += 1;
@@ -363,7 +404,10 @@ impl<'g> Scheduler<'g> {
             match done.result {
                 Err(e) => {
                     if failure.is_none() {
-                        tracing::error!("{e}; waiting for {} running task(s) to finish", self.in_flight);
+                        tracing::error!(
+                            "{e}; waiting for {} running task(s) to finish",
+                            self.in_flight
+                        );
                         failure = Some(e);
                     }
                 }
@@ -377,7 +421,9 @@ impl<'g> Scheduler<'g> {
     }
 
     fn finished(&self) -> bool {
-        self.next_item >= self.items.len() && self.active.is_empty() && self.once_nodes.iter().all(|&i| self.once_done[i])
+        self.next_item >= self.items.len()
+            && self.active.is_empty()
+            && self.once_nodes.iter().all(|&i| self.once_done[i])
     }
 
     fn held_bytes(&self) -> u64 {
@@ -386,7 +432,9 @@ impl<'g> Scheduler<'g> {
 
     /// Start new items while the in-flight bound and memory budget allow.
     fn admit(&mut self) {
-        while self.next_item < self.items.len() && self.active.len() < self.opts.max_in_flight.max(1) {
+        while self.next_item < self.items.len()
+            && self.active.len() < self.opts.max_in_flight.max(1)
+        {
             // The memory budget: admit an item only when the largest item
             // seen so far still fits beside those in flight. While an item
             // is loading its size is unknown, so wait for it.
@@ -419,7 +467,14 @@ impl<'g> Scheduler<'g> {
                 .count();
             self.active.insert(
                 idx,
-                ItemState { values: HashMap::new(), bytes: 0, needed, started: vec![false; n], remaining, loading },
+                ItemState {
+                    values: HashMap::new(),
+                    bytes: 0,
+                    needed,
+                    started: vec![false; n],
+                    remaining,
+                    loading,
+                },
             );
             self.max_in_flight_seen = self.max_in_flight_seen.max(self.active.len());
         }
@@ -488,7 +543,9 @@ impl<'g> Scheduler<'g> {
             if is_gather && !all_items_done {
                 continue;
             }
-            let Some(inputs) = self.collect_inputs(i, None) else { continue };
+            let Some(inputs) = self.collect_inputs(i, None) else {
+                continue;
+            };
             self.once_started[i] = true;
             let task = if is_gather {
                 let mut items = self.gathered.remove(&i).unwrap_or_default();
@@ -536,24 +593,47 @@ impl<'g> Scheduler<'g> {
         let tx = self.tx.clone();
         let job = move || {
             let start = Instant::now();
-            let ctx = RunCtx { node_id: &id, item: key.as_ref(), placement: &placement, out_dir: &out_dir, outputs: &log };
+            let ctx = RunCtx {
+                node_id: &id,
+                item: key.as_ref(),
+                placement: &placement,
+                out_dir: &out_dir,
+                outputs: &log,
+            };
             let outcome = catch_unwind(AssertUnwindSafe(|| match (node.as_ref(), &input) {
                 (NodeImpl::Source(s), _) => match key.as_ref() {
                     Some(k) => s.load(&ctx, k),
-                    None => Err(NodeError::msg("a source node was scheduled without an item (internal error)")),
+                    None => Err(NodeError::msg(
+                        "a source node was scheduled without an item (internal error)",
+                    )),
                 },
                 (NodeImpl::Map(m), TaskInput::Item(inputs)) => m.run(&ctx, inputs),
                 (NodeImpl::Gather(g), TaskInput::Gather(inputs)) => g.run(&ctx, inputs),
-                _ => Err(NodeError::msg("node scheduled with the wrong kind of input (internal error)")),
+                _ => Err(NodeError::msg(
+                    "node scheduled with the wrong kind of input (internal error)",
+                )),
             }));
             let item_name = key.as_ref().map(|k| k.name.clone());
             let result = match outcome {
                 Ok(Ok(out)) => Ok(out),
-                Ok(Err(source)) => Err(ExecError::Node { node: id.clone(), item: item_name, source }),
-                Err(panic) => Err(ExecError::Panic { node: id.clone(), item: item_name, message: panic_message(&panic) }),
+                Ok(Err(source)) => Err(ExecError::Node {
+                    node: id.clone(),
+                    item: item_name,
+                    source,
+                }),
+                Err(panic) => Err(ExecError::Panic {
+                    node: id.clone(),
+                    item: item_name,
+                    message: panic_message(&panic),
+                }),
             };
             // The receiver lives until every task has reported.
-            let _ = tx.send(Done { node: i, item, result, elapsed: start.elapsed() });
+            let _ = tx.send(Done {
+                node: i,
+                item,
+                result,
+                elapsed: start.elapsed(),
+            });
         };
         match (&self.placements[i], &self.gpu_tx) {
             (Placement::Gpu(_), Some(gtx)) => {
@@ -574,7 +654,9 @@ impl<'g> Scheduler<'g> {
         match item {
             Some(idx) => {
                 let item_name = self.items[idx].name.clone();
-                let Some(state) = self.active.get_mut(&idx) else { return };
+                let Some(state) = self.active.get_mut(&idx) else {
+                    return;
+                };
                 for (port, v) in outputs.values {
                     if declared.iter().any(|p| p.name == port) {
                         state.bytes += v.bytes() as u64;
@@ -604,7 +686,9 @@ impl<'g> Scheduler<'g> {
     /// Every per-item node is done for item `idx`: hand its values to the
     /// gather nodes and free the rest.
     fn retire(&mut self, idx: usize) {
-        let Some(state) = self.active.remove(&idx) else { return };
+        let Some(state) = self.active.remove(&idx) else {
+            return;
+        };
         for &g in &self.once_nodes {
             if self.graph.nodes[g].descriptor.kind != NodeKind::Gather {
                 continue;
@@ -615,7 +699,10 @@ impl<'g> Scheduler<'g> {
                     inputs.insert(port.clone(), v.clone());
                 }
             }
-            self.gathered.entry(g).or_default().push((self.items[idx].clone(), inputs));
+            self.gathered
+                .entry(g)
+                .or_default()
+                .push((self.items[idx].clone(), inputs));
         }
     }
 }
@@ -636,11 +723,17 @@ fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
 }
 
 fn progress_bars(graph: &Graph, opts: &ExecOptions, items: usize) -> Vec<Option<ProgressBar>> {
-    let target = if opts.progress { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() };
+    let target = if opts.progress {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    };
     let multi = MultiProgress::with_draw_target(target);
-    let style = ProgressStyle::with_template("{prefix:>24.bold} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}")
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> ");
+    let style = ProgressStyle::with_template(
+        "{prefix:>24.bold} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
+    )
+    .unwrap_or_else(|_| ProgressStyle::default_bar())
+    .progress_chars("=> ");
     graph
         .nodes
         .iter()

@@ -53,7 +53,12 @@ fn ser_port_type<S: serde::Serializer>(t: &PortType, s: S) -> Result<S::Ok, S::E
 
 impl PortSpec {
     pub fn new(name: &str, ty: PortType, doc: &str) -> Self {
-        PortSpec { name: name.into(), ty, doc: doc.into(), optional: false }
+        PortSpec {
+            name: name.into(),
+            ty,
+            doc: doc.into(),
+            optional: false,
+        }
     }
     pub fn optional(mut self) -> Self {
         self.optional = true;
@@ -75,7 +80,13 @@ pub struct ParamSpec {
 
 impl ParamSpec {
     fn new(name: &str, ty: ParamType, default: Option<ParamValue>, doc: &str) -> Self {
-        ParamSpec { name: name.into(), ty, default, range: None, doc: doc.into() }
+        ParamSpec {
+            name: name.into(),
+            ty,
+            default,
+            range: None,
+            doc: doc.into(),
+        }
     }
     pub fn bool(name: &str, default: bool, doc: &str) -> Self {
         Self::new(name, ParamType::Bool, Some(ParamValue::Bool(default)), doc)
@@ -87,22 +98,47 @@ impl ParamSpec {
         Self::new(name, ParamType::Int, None, doc)
     }
     pub fn float(name: &str, default: f64, doc: &str) -> Self {
-        Self::new(name, ParamType::Float, Some(ParamValue::Float(default)), doc)
+        Self::new(
+            name,
+            ParamType::Float,
+            Some(ParamValue::Float(default)),
+            doc,
+        )
     }
     pub fn string(name: &str, default: &str, doc: &str) -> Self {
-        Self::new(name, ParamType::Str, Some(ParamValue::Str(default.into())), doc)
+        Self::new(
+            name,
+            ParamType::Str,
+            Some(ParamValue::Str(default.into())),
+            doc,
+        )
     }
     pub fn choice(name: &str, choices: &[&str], default: &str, doc: &str) -> Self {
         let choices = choices.iter().map(|c| c.to_string()).collect();
-        Self::new(name, ParamType::Enum { choices }, Some(ParamValue::Str(default.into())), doc)
+        Self::new(
+            name,
+            ParamType::Enum { choices },
+            Some(ParamValue::Str(default.into())),
+            doc,
+        )
     }
     pub fn str_list(name: &str, choices: Option<&[&str]>, default: &[&str], doc: &str) -> Self {
         let choices = choices.map(|c| c.iter().map(|s| s.to_string()).collect());
         let default = default.iter().map(|s| s.to_string()).collect();
-        Self::new(name, ParamType::StrList { choices }, Some(ParamValue::StrList(default)), doc)
+        Self::new(
+            name,
+            ParamType::StrList { choices },
+            Some(ParamValue::StrList(default)),
+            doc,
+        )
     }
     pub fn float_list(name: &str, default: &[f64], doc: &str) -> Self {
-        Self::new(name, ParamType::FloatList, Some(ParamValue::FloatList(default.to_vec())), doc)
+        Self::new(
+            name,
+            ParamType::FloatList,
+            Some(ParamValue::FloatList(default.to_vec())),
+            doc,
+        )
     }
     /// A required path to an existing file or directory (relative to the graph file).
     pub fn input_path(name: &str, kind: PathKind, doc: &str) -> Self {
@@ -110,13 +146,20 @@ impl ParamSpec {
     }
     /// An optional input path; empty string = not given.
     pub fn optional_input_path(name: &str, kind: PathKind, doc: &str) -> Self {
-        Self::new(name, ParamType::Path { path: kind }, Some(ParamValue::Path(PathBuf::new())), doc)
+        Self::new(
+            name,
+            ParamType::Path { path: kind },
+            Some(ParamValue::Path(PathBuf::new())),
+            doc,
+        )
     }
     /// An output path relative to the run's output directory.
     pub fn output_path(name: &str, default: &str, doc: &str) -> Self {
         Self::new(
             name,
-            ParamType::Path { path: PathKind::Output },
+            ParamType::Path {
+                path: PathKind::Output,
+            },
             Some(ParamValue::Path(default.into())),
             doc,
         )
@@ -200,7 +243,10 @@ pub struct ItemKey {
 
 impl ItemKey {
     pub fn new(index: usize, name: impl Into<String>) -> Self {
-        ItemKey { index, name: name.into() }
+        ItemKey {
+            index,
+            name: name.into(),
+        }
     }
 }
 
@@ -217,7 +263,11 @@ pub enum NodeError {
     #[error("{0}")]
     Msg(String),
     #[error("{}{}: {message}", path.display(), line.map(|l| format!(":{l}")).unwrap_or_default())]
-    File { path: PathBuf, line: Option<usize>, message: String },
+    File {
+        path: PathBuf,
+        line: Option<usize>,
+        message: String,
+    },
     #[error("{}: {source}", path.display())]
     Io {
         path: PathBuf,
@@ -231,13 +281,24 @@ impl NodeError {
         NodeError::Msg(m.into())
     }
     pub fn file(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
-        NodeError::File { path: path.into(), line: None, message: message.into() }
+        NodeError::File {
+            path: path.into(),
+            line: None,
+            message: message.into(),
+        }
     }
     pub fn at_line(path: impl Into<PathBuf>, line: usize, message: impl Into<String>) -> Self {
-        NodeError::File { path: path.into(), line: Some(line), message: message.into() }
+        NodeError::File {
+            path: path.into(),
+            line: Some(line),
+            message: message.into(),
+        }
     }
     pub fn io(path: impl Into<PathBuf>, source: io::Error) -> Self {
-        NodeError::Io { path: path.into(), source }
+        NodeError::Io {
+            path: path.into(),
+            source,
+        }
     }
 }
 
@@ -271,7 +332,10 @@ impl Inputs {
             .get(port)
             .ok_or_else(|| NodeError::msg(format!("input `{port}` is not connected")))?;
         v.downcast_ref::<T>().ok_or_else(|| {
-            NodeError::msg(format!("input `{port}` holds a {}, not the expected type", v.port_type()))
+            NodeError::msg(format!(
+                "input `{port}` holds a {}, not the expected type",
+                v.port_type()
+            ))
         })
     }
     pub fn get_arc<T: PortValue>(&self, port: &str) -> Result<Arc<T>, NodeError> {
@@ -280,7 +344,10 @@ impl Inputs {
             .get(port)
             .ok_or_else(|| NodeError::msg(format!("input `{port}` is not connected")))?;
         v.downcast_arc::<T>().ok_or_else(|| {
-            NodeError::msg(format!("input `{port}` holds a {}, not the expected type", v.port_type()))
+            NodeError::msg(format!(
+                "input `{port}` holds a {}, not the expected type",
+                v.port_type()
+            ))
         })
     }
     pub fn bytes(&self) -> usize {

@@ -19,10 +19,14 @@ pub fn write_atomic(
         _ => Path::new("."),
     };
     fs::create_dir_all(dir)?;
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "output path has no file name"))?;
-    let tmp = dir.join(format!(".{}.tmp-{}", file_name.to_string_lossy(), std::process::id()));
+    let file_name = path.file_name().ok_or_else(|| {
+        io::Error::new(io::ErrorKind::InvalidInput, "output path has no file name")
+    })?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        file_name.to_string_lossy(),
+        std::process::id()
+    ));
     let result = (|| {
         let file = fs::File::create(&tmp)?;
         let mut w = BufWriter::new(file);
@@ -70,21 +74,41 @@ pub fn summarize(root: &Path, files: &[PathBuf]) -> String {
         let e = groups.entry(dir).or_default();
         e.0 += 1;
         e.1 += size;
-        e.2.push(rel.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+        e.2.push(
+            rel.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+        );
     }
     let mut out = String::new();
     for (dir, (count, bytes, names)) in groups {
-        let label = if dir.as_os_str().is_empty() { String::new() } else { format!("{}/", dir.display()) };
+        let label = if dir.as_os_str().is_empty() {
+            String::new()
+        } else {
+            format!("{}/", dir.display())
+        };
         if count == 1 {
-            out.push_str(&format!("  {label}{}  ({})\n", names[0], human_bytes(bytes)));
+            out.push_str(&format!(
+                "  {label}{}  ({})\n",
+                names[0],
+                human_bytes(bytes)
+            ));
         } else {
             let mut exts: Vec<String> = names
                 .iter()
-                .filter_map(|n| Path::new(n).extension().map(|e| format!(".{}", e.to_string_lossy())))
+                .filter_map(|n| {
+                    Path::new(n)
+                        .extension()
+                        .map(|e| format!(".{}", e.to_string_lossy()))
+                })
                 .collect();
             exts.sort();
             exts.dedup();
-            out.push_str(&format!("  {label}  {count} files ({}), {}\n", exts.join(" "), human_bytes(bytes)));
+            out.push_str(&format!(
+                "  {label}  {count} files ({}), {}\n",
+                exts.join(" "),
+                human_bytes(bytes)
+            ));
         }
     }
     out
@@ -98,7 +122,11 @@ pub fn human_bytes(b: u64) -> String {
         x /= 1000.0;
         u += 1;
     }
-    if u == 0 { format!("{b} B") } else { format!("{x:.1} {}", UNITS[u]) }
+    if u == 0 {
+        format!("{b} B")
+    } else {
+        format!("{x:.1} {}", UNITS[u])
+    }
 }
 
 #[cfg(test)]
@@ -115,8 +143,15 @@ mod tests {
             Err(io::Error::other("disk full"))
         });
         assert!(err.is_err());
-        assert_eq!(fs::read(&target).unwrap(), b"old", "old content must survive");
-        let names: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(
+            fs::read(&target).unwrap(),
+            b"old",
+            "old content must survive"
+        );
+        let names: Vec<_> = fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
         assert_eq!(names.len(), 1, "temporary file left behind: {names:?}");
     }
 

@@ -31,10 +31,16 @@ pub enum ParamType {
     Float,
     Str,
     /// One of a fixed set of strings.
-    Enum { choices: Vec<String> },
-    Path { path: PathKind },
+    Enum {
+        choices: Vec<String>,
+    },
+    Path {
+        path: PathKind,
+    },
     /// A list of strings, each optionally from a fixed set.
-    StrList { choices: Option<Vec<String>> },
+    StrList {
+        choices: Option<Vec<String>>,
+    },
     FloatList,
 }
 
@@ -46,9 +52,15 @@ impl fmt::Display for ParamType {
             ParamType::Float => f.write_str("float"),
             ParamType::Str => f.write_str("string"),
             ParamType::Enum { choices } => write!(f, "one of {}", quoted_list(choices)),
-            ParamType::Path { path: PathKind::InputFile } => f.write_str("path to a file"),
-            ParamType::Path { path: PathKind::InputDir } => f.write_str("path to a directory"),
-            ParamType::Path { path: PathKind::Output } => f.write_str("output path"),
+            ParamType::Path {
+                path: PathKind::InputFile,
+            } => f.write_str("path to a file"),
+            ParamType::Path {
+                path: PathKind::InputDir,
+            } => f.write_str("path to a directory"),
+            ParamType::Path {
+                path: PathKind::Output,
+            } => f.write_str("output path"),
             ParamType::StrList { choices: None } => f.write_str("list of strings"),
             ParamType::StrList { choices: Some(c) } => {
                 write!(f, "list of {}", quoted_list(c))
@@ -59,7 +71,11 @@ impl fmt::Display for ParamType {
 }
 
 pub(crate) fn quoted_list(items: &[String]) -> String {
-    items.iter().map(|c| format!("\"{c}\"")).collect::<Vec<_>>().join(", ")
+    items
+        .iter()
+        .map(|c| format!("\"{c}\""))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// A parameter value after validation (paths already resolved).
@@ -119,7 +135,9 @@ impl Params {
     }
 
     fn wrong(name: &str, want: &str) -> NodeError {
-        NodeError::msg(format!("parameter `{name}` is not a {want} (node implementation error)"))
+        NodeError::msg(format!(
+            "parameter `{name}` is not a {want} (node implementation error)"
+        ))
     }
 
     pub fn bool(&self, name: &str) -> Result<bool, NodeError> {
@@ -140,7 +158,8 @@ impl Params {
     /// negative value here means the descriptor lacks a range).
     pub fn usize(&self, name: &str) -> Result<usize, NodeError> {
         let i = self.int(name)?;
-        usize::try_from(i).map_err(|_| NodeError::msg(format!("parameter `{name}` must be >= 0, got {i}")))
+        usize::try_from(i)
+            .map_err(|_| NodeError::msg(format!("parameter `{name}` must be >= 0, got {i}")))
     }
 
     pub fn float(&self, name: &str) -> Result<f64, NodeError> {
@@ -168,7 +187,11 @@ impl Params {
     /// An optional path: `None` when the parameter was left at an empty default.
     pub fn opt_path(&self, name: &str) -> Result<Option<&Path>, NodeError> {
         let p = self.path(name)?;
-        Ok(if p.as_os_str().is_empty() { None } else { Some(p) })
+        Ok(if p.as_os_str().is_empty() {
+            None
+        } else {
+            Some(p)
+        })
     }
 
     pub fn str_list(&self, name: &str) -> Result<&[String], NodeError> {

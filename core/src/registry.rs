@@ -28,7 +28,13 @@ impl Registry {
         if self.nodes.contains_key(&name) {
             tracing::warn!(node_type = %name, "node type registered twice; the later one wins");
         }
-        self.nodes.insert(name, RegisteredNode { descriptor, factory });
+        self.nodes.insert(
+            name,
+            RegisteredNode {
+                descriptor,
+                factory,
+            },
+        );
     }
 
     pub fn get(&self, name: &str) -> Option<&RegisteredNode> {
@@ -67,7 +73,14 @@ impl Registry {
                 out.push_str(&format!("{title}: "));
                 let items: Vec<String> = ports
                     .iter()
-                    .map(|p| format!("`{}`: {}{}", p.name, p.ty, if p.optional { " (optional)" } else { "" }))
+                    .map(|p| {
+                        format!(
+                            "`{}`: {}{}",
+                            p.name,
+                            p.ty,
+                            if p.optional { " (optional)" } else { "" }
+                        )
+                    })
                     .collect();
                 out.push_str(&items.join(", "));
                 out.push_str("\n\n");
@@ -75,14 +88,21 @@ impl Registry {
             ports("Inputs", &d.inputs, &mut out);
             ports("Outputs", &d.outputs, &mut out);
             if !d.params.is_empty() {
-                out.push_str("| parameter | type | default | range | description |\n|---|---|---|---|---|\n");
+                out.push_str(
+                    "| parameter | type | default | range | description |\n|---|---|---|---|---|\n",
+                );
                 for p in &d.params {
                     out.push_str(&format!(
                         "| `{}` | {} | {} | {} | {} |\n",
                         p.name,
                         p.ty,
-                        p.default.as_ref().map(|v| format!("`{v}`")).unwrap_or_else(|| "required".into()),
-                        p.range.map(|(lo, hi)| format!("{lo} – {hi}")).unwrap_or_default(),
+                        p.default
+                            .as_ref()
+                            .map(|v| format!("`{v}`"))
+                            .unwrap_or_else(|| "required".into()),
+                        p.range
+                            .map(|(lo, hi)| format!("{lo} – {hi}"))
+                            .unwrap_or_default(),
                         p.doc
                     ));
                 }
@@ -95,11 +115,20 @@ impl Registry {
 
 /// One node type as text: header, ports, then an aligned parameter table.
 pub fn render_node_text(d: &NodeDescriptor) -> String {
-    let mut out = format!("{}  [{}{}]\n  {}\n", d.name, d.kind, if d.gpu { ", gpu" } else { "" }, d.doc);
+    let mut out = format!(
+        "{}  [{}{}]\n  {}\n",
+        d.name,
+        d.kind,
+        if d.gpu { ", gpu" } else { "" },
+        d.doc
+    );
     for (title, ports) in [("in ", &d.inputs), ("out", &d.outputs)] {
         for p in ports.iter() {
             let opt = if p.optional { " (optional)" } else { "" };
-            out.push_str(&format!("  {title} {:<14} {:<12} {}{opt}\n", p.name, p.ty.0, p.doc));
+            out.push_str(&format!(
+                "  {title} {:<14} {:<12} {}{opt}\n",
+                p.name, p.ty.0, p.doc
+            ));
         }
     }
     if !d.params.is_empty() {
@@ -119,10 +148,21 @@ pub fn render_node_text(d: &NodeDescriptor) -> String {
                 ]
             })
             .collect();
-        let w: Vec<usize> = (0..3).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
+        let w: Vec<usize> = (0..3)
+            .map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0))
+            .collect();
         out.push_str("  parameters:\n");
         for r in rows {
-            out.push_str(&format!("    {:<w0$}  {:<w1$}  {:<w2$}  {}\n", r[0], r[1], r[2], r[3], w0 = w[0], w1 = w[1], w2 = w[2]));
+            out.push_str(&format!(
+                "    {:<w0$}  {:<w1$}  {:<w2$}  {}\n",
+                r[0],
+                r[1],
+                r[2],
+                r[3],
+                w0 = w[0],
+                w1 = w[1],
+                w2 = w[2]
+            ));
         }
     }
     out

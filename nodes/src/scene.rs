@@ -38,7 +38,8 @@ impl Camera {
     }
 
     pub fn point_in_cam(&self, point_in_world: &Vector3<f64>) -> Vector3<f64> {
-        let p = self.cam_from_world * Vector4::new(point_in_world.x, point_in_world.y, point_in_world.z, 1.0);
+        let p = self.cam_from_world
+            * Vector4::new(point_in_world.x, point_in_world.y, point_in_world.z, 1.0);
         Vector3::new(p.x, p.y, p.z)
     }
 
@@ -54,7 +55,13 @@ impl Camera {
 
     /// The world point seen at pixel (col, row) with planar depth `depth`.
     /// `world_from_cam` is passed in so callers invert the pose once.
-    pub fn backproject(&self, world_from_cam: &Matrix4<f64>, col: f64, row: f64, depth: f64) -> Vector3<f64> {
+    pub fn backproject(
+        &self,
+        world_from_cam: &Matrix4<f64>,
+        col: f64,
+        row: f64,
+        depth: f64,
+    ) -> Vector3<f64> {
         let k = &self.pixel_from_cam;
         let x = (col - k[(0, 2)]) / k[(0, 0)] * depth;
         let y = (row - k[(1, 2)]) / k[(1, 1)] * depth;
@@ -114,7 +121,11 @@ pub struct DepthMap {
 
 impl DepthMap {
     pub fn new(width: u32, height: u32) -> Self {
-        DepthMap { width, height, data: vec![0.0; width as usize * height as usize] }
+        DepthMap {
+            width,
+            height,
+            data: vec![0.0; width as usize * height as usize],
+        }
     }
     pub fn get(&self, col: u32, row: u32) -> f32 {
         self.data[row as usize * self.width as usize + col as usize]
@@ -125,7 +136,11 @@ impl DepthMap {
     }
     /// (min, max) over valid (finite, > 0) pixels.
     pub fn valid_range(&self) -> Option<(f32, f32)> {
-        let mut it = self.data.iter().copied().filter(|d| d.is_finite() && *d > 0.0);
+        let mut it = self
+            .data
+            .iter()
+            .copied()
+            .filter(|d| d.is_finite() && *d > 0.0);
         let first = it.next()?;
         Some(it.fold((first, first), |(lo, hi), d| (lo.min(d), hi.max(d))))
     }
@@ -176,7 +191,12 @@ mod tests {
         let mut pose = Matrix4::identity();
         pose[(0, 3)] = 0.3;
         pose[(2, 3)] = 2.0;
-        let cam = Camera { pixel_from_cam: k, cam_from_world: pose, width: 640, height: 480 };
+        let cam = Camera {
+            pixel_from_cam: k,
+            cam_from_world: pose,
+            width: 640,
+            height: 480,
+        };
         let p = Vector3::new(0.1, -0.2, 1.5);
         let (c, r, d) = cam.project(&p).unwrap();
         let back = cam.backproject(&cam.world_from_cam().unwrap(), c, r, d);

@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use super::load::{suggest, Alias, FlatNode, Flattened, Ref, RESERVED_NODE_KEYS};
+use super::load::{Alias, FlatNode, Flattened, RESERVED_NODE_KEYS, Ref, suggest};
 use super::tv::{Loc, Tv, TvKind};
 use super::{Edge, Graph, GraphNode, Rate};
 use crate::device::{self, DeviceChoice};
@@ -30,11 +30,16 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
     let mut flat = flat;
     let flat_nodes = std::mem::take(&mut flat.nodes);
     for fnode in flat_nodes {
-        let Some((type_name, type_loc)) = fnode.type_name.clone() else { continue };
+        let Some((type_name, type_loc)) = fnode.type_name.clone() else {
+            continue;
+        };
         let Some(reg) = registry.get(&type_name) else {
-            let d = Diagnostic::error(format!("node `{}`: unknown node type `{type_name}`", fnode.id))
-                .at_opt(type_loc.pair())
-                .label("not in the registry");
+            let d = Diagnostic::error(format!(
+                "node `{}`: unknown node type `{type_name}`",
+                fnode.id
+            ))
+            .at_opt(type_loc.pair())
+            .label("not in the registry");
             let d = did_you_mean(d, &type_name, &type_names);
             diags.push(d.note("`mvsflow nodes` lists every node type"));
             continue;
@@ -68,7 +73,12 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
         for (port, port_loc, source) in inputs {
             let to_node = &nodes[to];
             let Some(spec) = to_node.descriptor.input_spec(&port) else {
-                let names: Vec<&str> = to_node.descriptor.inputs.iter().map(|p| p.name.as_str()).collect();
+                let names: Vec<&str> = to_node
+                    .descriptor
+                    .inputs
+                    .iter()
+                    .map(|p| p.name.as_str())
+                    .collect();
                 let d = Diagnostic::error(format!(
                     "node `{}`: `{}` has no input port `{port}`",
                     to_node.id, to_node.type_name
@@ -83,7 +93,9 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
                 continue;
             };
             let what = format!("node `{}`, input `{port}`", to_node.id);
-            let Some((from, from_port, declared)) = resolve(&source, &flat, &index, &nodes, &what, diags) else {
+            let Some((from, from_port, declared)) =
+                resolve(&source, &flat, &index, &nodes, &what, diags)
+            else {
                 connected.push(port.clone());
                 continue;
             };
@@ -114,7 +126,13 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
                 );
                 continue;
             }
-            edges.push(Edge { from, from_port, to, to_port: port, loc: source.loc.clone() });
+            edges.push(Edge {
+                from,
+                from_port,
+                to,
+                to_port: port,
+                loc: source.loc.clone(),
+            });
         }
         let node = &nodes[to];
         for spec in &node.descriptor.inputs {
@@ -125,7 +143,10 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
                         node.id, spec.name, spec.ty
                     ))
                     .at_opt(node.loc.pair())
-                    .help(format!("add `inputs = {{ {} = \"node.port\" }}`", spec.name)),
+                    .help(format!(
+                        "add `inputs = {{ {} = \"node.port\" }}`",
+                        spec.name
+                    )),
                 );
             }
         }
@@ -142,7 +163,13 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
     if diags.has_errors() {
         return None;
     }
-    Some(Graph { name: flat.name, description: flat.description, nodes, edges, order })
+    Some(Graph {
+        name: flat.name,
+        description: flat.description,
+        nodes,
+        edges,
+        order,
+    })
 }
 
 /// Follow `source` through subgraph aliases to a plain node's output port.
@@ -177,7 +204,11 @@ fn resolve(
             }
             return Some((i, r.port, declared));
         }
-        if let Some(Alias { target, declared_type }) = flat.aliases.get(&(flat_id.clone(), r.port.clone())) {
+        if let Some(Alias {
+            target,
+            declared_type,
+        }) = flat.aliases.get(&(flat_id.clone(), r.port.clone()))
+        {
             if let Some(d) = declared_type {
                 declared.push(d.clone());
             }
@@ -186,9 +217,12 @@ fn resolve(
         }
         if let Some(outputs) = flat.subgraphs.get(&flat_id) {
             let names: Vec<&str> = outputs.iter().map(String::as_str).collect();
-            let d = Diagnostic::error(format!("{what}: subgraph node `{flat_id}` has no output `{}`", r.port))
-                .at_opt(r.loc.pair())
-                .note(format!("its [graph.outputs]: {}", names.join(", ")));
+            let d = Diagnostic::error(format!(
+                "{what}: subgraph node `{flat_id}` has no output `{}`",
+                r.port
+            ))
+            .at_opt(r.loc.pair())
+            .note(format!("its [graph.outputs]: {}", names.join(", ")));
             diags.push(did_you_mean(d, &r.port, &names));
             return None;
         }
@@ -200,15 +234,23 @@ fn resolve(
         if flat.nodes_with_errors(&flat_id) {
             return None;
         }
-        let ids: Vec<&str> =
-            flat.scope_ids.get(&r.scope).map(|v| v.iter().map(String::as_str).collect()).unwrap_or_default();
+        let ids: Vec<&str> = flat
+            .scope_ids
+            .get(&r.scope)
+            .map(|v| v.iter().map(String::as_str).collect())
+            .unwrap_or_default();
         let d = Diagnostic::error(format!("{what}: unknown source node `{}`", r.node))
             .at_opt(r.loc.pair())
             .label("no node with this id");
         diags.push(did_you_mean(d, &r.node, &ids));
         return None;
     }
-    diags.push(Diagnostic::error(format!("{what}: subgraph inputs and outputs refer to each other in a loop")).at_opt(r.loc.pair()));
+    diags.push(
+        Diagnostic::error(format!(
+            "{what}: subgraph inputs and outputs refer to each other in a loop"
+        ))
+        .at_opt(r.loc.pair()),
+    );
     None
 }
 
@@ -216,18 +258,28 @@ impl Flattened {
     /// Whether `flat_id` names a node that exists but failed its own checks
     /// (so a reference to it should not add an "unknown node" error).
     fn nodes_with_errors(&self, flat_id: &str) -> bool {
-        self.scope_ids.iter().any(|(scope, ids)| ids.iter().any(|id| format!("{scope}{id}") == flat_id))
+        self.scope_ids
+            .iter()
+            .any(|(scope, ids)| ids.iter().any(|id| format!("{scope}{id}") == flat_id))
     }
 }
 
-fn check_params(node: &FlatNode, specs: &[ParamSpec], type_name: &str, diags: &mut Diagnostics) -> Params {
+fn check_params(
+    node: &FlatNode,
+    specs: &[ParamSpec],
+    type_name: &str,
+    diags: &mut Diagnostics,
+) -> Params {
     let mut params = Params::new();
     for e in &node.params {
         let Some(spec) = specs.iter().find(|s| s.name == e.key) else {
             let mut names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
             names.extend(RESERVED_NODE_KEYS.iter());
-            let d = Diagnostic::error(format!("node `{}`: unknown parameter `{}` for `{type_name}`", node.id, e.key))
-                .at_opt(e.key_loc.pair());
+            let d = Diagnostic::error(format!(
+                "node `{}`: unknown parameter `{}` for `{type_name}`",
+                node.id, e.key
+            ))
+            .at_opt(e.key_loc.pair());
             let params_list: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
             let d = did_you_mean(d, &e.key, &names);
             diags.push(d.note(if params_list.is_empty() {
@@ -237,7 +289,10 @@ fn check_params(node: &FlatNode, specs: &[ParamSpec], type_name: &str, diags: &m
             }));
             continue;
         };
-        if e.value.as_str().is_some_and(|s| s.starts_with("${") && s.ends_with('}')) {
+        if e.value
+            .as_str()
+            .is_some_and(|s| s.starts_with("${") && s.ends_with('}'))
+        {
             // An unknown `${param}`: already reported where it was substituted.
             continue;
         }
@@ -264,7 +319,13 @@ fn check_params(node: &FlatNode, specs: &[ParamSpec], type_name: &str, diags: &m
     params
 }
 
-fn convert(v: &Tv, spec: &ParamSpec, node: &str, graph_dir: &Path, diags: &mut Diagnostics) -> Option<ParamValue> {
+fn convert(
+    v: &Tv,
+    spec: &ParamSpec,
+    node: &str,
+    graph_dir: &Path,
+    diags: &mut Diagnostics,
+) -> Option<ParamValue> {
     let name = &spec.name;
     let mismatch = |diags: &mut Diagnostics| {
         diags.push(
@@ -294,9 +355,15 @@ fn convert(v: &Tv, spec: &ParamSpec, node: &str, graph_dir: &Path, diags: &mut D
     };
     match (&spec.ty, &v.kind) {
         (ParamType::Bool, TvKind::Bool(b)) => Some(ParamValue::Bool(*b)),
-        (ParamType::Int, TvKind::Int(i)) => in_range(*i as f64, diags).then_some(ParamValue::Int(*i)),
-        (ParamType::Float, TvKind::Float(x)) => in_range(*x, diags).then_some(ParamValue::Float(*x)),
-        (ParamType::Float, TvKind::Int(i)) => in_range(*i as f64, diags).then_some(ParamValue::Float(*i as f64)),
+        (ParamType::Int, TvKind::Int(i)) => {
+            in_range(*i as f64, diags).then_some(ParamValue::Int(*i))
+        }
+        (ParamType::Float, TvKind::Float(x)) => {
+            in_range(*x, diags).then_some(ParamValue::Float(*x))
+        }
+        (ParamType::Float, TvKind::Int(i)) => {
+            in_range(*i as f64, diags).then_some(ParamValue::Float(*i as f64))
+        }
         (ParamType::Str, TvKind::Str(s)) => Some(ParamValue::Str(s.clone())),
         (ParamType::Enum { choices }, TvKind::Str(s)) => {
             if choices.contains(s) {
@@ -323,12 +390,23 @@ fn convert(v: &Tv, spec: &ParamSpec, node: &str, graph_dir: &Path, diags: &mut D
                 PathKind::Output => true,
             };
             if !ok {
-                let what = if *kind == PathKind::InputDir { "directory" } else { "file" };
-                let found = if p.exists() { format!("is not a {what}") } else { "does not exist".into() };
+                let what = if *kind == PathKind::InputDir {
+                    "directory"
+                } else {
+                    "file"
+                };
+                let found = if p.exists() {
+                    format!("is not a {what}")
+                } else {
+                    "does not exist".into()
+                };
                 diags.push(
-                    Diagnostic::error(format!("node `{node}`: parameter `{name}`: {what} `{}` {found}", p.display()))
-                        .at_opt(v.loc.pair())
-                        .label("paths resolve relative to the graph file"),
+                    Diagnostic::error(format!(
+                        "node `{node}`: parameter `{name}`: {what} `{}` {found}",
+                        p.display()
+                    ))
+                    .at_opt(v.loc.pair())
+                    .label("paths resolve relative to the graph file"),
                 );
                 return None;
             }
@@ -362,7 +440,10 @@ fn convert(v: &Tv, spec: &ParamSpec, node: &str, graph_dir: &Path, diags: &mut D
                 out.push(s.to_string());
             }
             if out.is_empty() {
-                diags.push(Diagnostic::error(format!("node `{node}`: `{name}` must not be empty")).at_opt(v.loc.pair()));
+                diags.push(
+                    Diagnostic::error(format!("node `{node}`: `{name}` must not be empty"))
+                        .at_opt(v.loc.pair()),
+                );
                 return None;
             }
             Some(ParamValue::StrList(out))
@@ -391,7 +472,9 @@ fn article(t: &ParamType) -> String {
 }
 
 fn check_device(node: &FlatNode, has_gpu: bool, diags: &mut Diagnostics) -> DeviceChoice {
-    let Some((name, loc)) = &node.device else { return DeviceChoice::Auto };
+    let Some((name, loc)) = &node.device else {
+        return DeviceChoice::Auto;
+    };
     let Some(choice) = DeviceChoice::parse(name) else {
         let d = Diagnostic::error(format!(
             "node `{}`: device must be \"auto\", \"cpu\" or \"gpu\", found \"{name}\"",
@@ -404,44 +487,63 @@ fn check_device(node: &FlatNode, has_gpu: bool, diags: &mut Diagnostics) -> Devi
     if choice == DeviceChoice::Gpu {
         if !has_gpu {
             diags.push(
-                Diagnostic::error(format!("node `{}`: this node type has no GPU implementation", node.id))
-                    .at_opt(loc.pair())
-                    .help("remove `device` or use \"auto\" (runs on CPU)"),
+                Diagnostic::error(format!(
+                    "node `{}`: this node type has no GPU implementation",
+                    node.id
+                ))
+                .at_opt(loc.pair())
+                .help("remove `device` or use \"auto\" (runs on CPU)"),
             );
         } else if let Err(why) = device::gpu() {
             diags.push(
-                Diagnostic::error(format!("node `{}` asks for device \"gpu\", but no GPU is available: {why}", node.id))
-                    .at_opt(loc.pair())
-                    .help("use device = \"auto\" to fall back to the CPU"),
+                Diagnostic::error(format!(
+                    "node `{}` asks for device \"gpu\", but no GPU is available: {why}",
+                    node.id
+                ))
+                .at_opt(loc.pair())
+                .help("use device = \"auto\" to fall back to the CPU"),
             );
         }
     }
     choice
 }
 
-fn check_weights(node: &FlatNode, takes: bool, diags: &mut Diagnostics) -> Option<super::WeightsRef> {
+fn check_weights(
+    node: &FlatNode,
+    takes: bool,
+    diags: &mut Diagnostics,
+) -> Option<super::WeightsRef> {
     let (text, loc) = node.weights.as_ref()?;
     if !takes {
         diags.push(
-            Diagnostic::error(format!("node `{}`: this node type has no learnable parameters", node.id))
-                .at_opt(loc.pair())
-                .help("remove `weights`"),
+            Diagnostic::error(format!(
+                "node `{}`: this node type has no learnable parameters",
+                node.id
+            ))
+            .at_opt(loc.pair())
+            .help("remove `weights`"),
         );
         return None;
     }
     let (resource, prefix) = text.split_once(':').unwrap_or((text.as_str(), ""));
     match node.weights_scope.get(resource) {
-        Some(w) => Some(super::WeightsRef { prefix: prefix.to_string(), ..w.clone() }),
+        Some(w) => Some(super::WeightsRef {
+            prefix: prefix.to_string(),
+            ..w.clone()
+        }),
         None => {
             let mut names: Vec<&str> = node.weights_scope.keys().map(String::as_str).collect();
             names.sort();
-            let d = Diagnostic::error(format!("node `{}`: unknown weights resource `{resource}`", node.id))
-                .at_opt(loc.pair())
-                .note(if names.is_empty() {
-                    "declare it with `[weights.NAME] path = \"checkpoint.pth\"`".to_string()
-                } else {
-                    format!("declared resources: {}", names.join(", "))
-                });
+            let d = Diagnostic::error(format!(
+                "node `{}`: unknown weights resource `{resource}`",
+                node.id
+            ))
+            .at_opt(loc.pair())
+            .note(if names.is_empty() {
+                "declare it with `[weights.NAME] path = \"checkpoint.pth\"`".to_string()
+            } else {
+                format!("declared resources: {}", names.join(", "))
+            });
             diags.push(did_you_mean(d, resource, &names));
             None
         }
@@ -462,11 +564,17 @@ fn topo_order(nodes: &[GraphNode], edges: &[Edge]) -> Result<Vec<usize>, Vec<usi
     }
 }
 
-fn find_cycle(g: &petgraph::graph::DiGraph<usize, ()>, start: petgraph::graph::NodeIndex) -> Vec<usize> {
+fn find_cycle(
+    g: &petgraph::graph::DiGraph<usize, ()>,
+    start: petgraph::graph::NodeIndex,
+) -> Vec<usize> {
     // The strongly connected component of `start` holds a cycle through it;
     // walk a shortest path back to `start` by BFS inside it.
     let sccs = petgraph::algo::tarjan_scc(g);
-    let comp = sccs.into_iter().find(|c| c.contains(&start)).unwrap_or_default();
+    let comp = sccs
+        .into_iter()
+        .find(|c| c.contains(&start))
+        .unwrap_or_default();
     let mut prev = HashMap::new();
     let mut queue = std::collections::VecDeque::from([start]);
     while let Some(n) = queue.pop_front() {
@@ -493,7 +601,10 @@ fn find_cycle(g: &petgraph::graph::DiGraph<usize, ()>, start: petgraph::graph::N
 }
 
 fn report_cycle(cycle: &[usize], nodes: &[GraphNode], edges: &[Edge], diags: &mut Diagnostics) {
-    let names: Vec<String> = cycle.iter().map(|&i| format!("`{}`", nodes[i].id)).collect();
+    let names: Vec<String> = cycle
+        .iter()
+        .map(|&i| format!("`{}`", nodes[i].id))
+        .collect();
     let first = cycle[0];
     let mut d = Diagnostic::error(format!("the graph has a cycle: {}", names.join(" -> ")))
         .at_opt(nodes[first].loc.pair())
@@ -518,15 +629,22 @@ fn assign_rates(nodes: &mut [GraphNode], edges: &[Edge], order: &[usize], diags:
     for &i in order {
         let incoming: Vec<&Edge> = edges.iter().filter(|e| e.to == i).collect();
         let any_stream = incoming.iter().any(|e| nodes[e.from].rate == Rate::Stream);
-        let post = incoming.iter().any(|e| after_gather[e.from] || nodes[e.from].descriptor.kind == NodeKind::Gather);
+        let post = incoming
+            .iter()
+            .any(|e| after_gather[e.from] || nodes[e.from].descriptor.kind == NodeKind::Gather);
         let rate = match nodes[i].descriptor.kind {
             NodeKind::Source => Rate::Stream,
             NodeKind::Gather => {
                 if !any_stream && !incoming.is_empty() {
                     diags.push(
-                        Diagnostic::error(format!("gather node `{}` has no per-view input", nodes[i].id))
-                            .at_opt(nodes[i].loc.pair())
-                            .note("a gather node collects a per-view value from every view of the scene"),
+                        Diagnostic::error(format!(
+                            "gather node `{}` has no per-view input",
+                            nodes[i].id
+                        ))
+                        .at_opt(nodes[i].loc.pair())
+                        .note(
+                            "a gather node collects a per-view value from every view of the scene",
+                        ),
                     );
                 }
                 Rate::Once
@@ -535,7 +653,9 @@ fn assign_rates(nodes: &mut [GraphNode], edges: &[Edge], order: &[usize], diags:
             NodeKind::Map => Rate::Once,
         };
         if rate == Rate::Stream && post {
-            let e = incoming.iter().find(|e| after_gather[e.from] || nodes[e.from].descriptor.kind == NodeKind::Gather);
+            let e = incoming.iter().find(|e| {
+                after_gather[e.from] || nodes[e.from].descriptor.kind == NodeKind::Gather
+            });
             if let Some(e) = e {
                 diags.push(
                     Diagnostic::error(format!(

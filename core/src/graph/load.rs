@@ -136,7 +136,8 @@ impl<'a> Loader<'a> {
     /// Read `path` as the top-level graph with `--set` overrides.
     pub fn load_top(mut self, path: &Path, sets: &[(String, String)]) -> Option<Flattened> {
         let raw = self.parse_file(path, None)?;
-        self.stack.push(path.canonicalize().unwrap_or_else(|_| path.to_path_buf()));
+        self.stack
+            .push(path.canonicalize().unwrap_or_else(|_| path.to_path_buf()));
         self.out.name = raw.name.clone();
         self.out.description = raw.description.clone();
         let mut overrides = Vec::new();
@@ -144,19 +145,23 @@ impl<'a> Loader<'a> {
             let kind = tv::parse_cli_value(v);
             if tv::entry(&raw.params, k).is_none() {
                 let names: Vec<&str> = raw.params.iter().map(|e| e.key.as_str()).collect();
-                let d = Diagnostic::error(format!("--set {k}={v}: the graph has no parameter `{k}`"))
-                    .note(if names.is_empty() {
-                        "this graph declares no [params]".to_string()
-                    } else {
-                        format!("its parameters: {}", names.join(", "))
-                    });
+                let d =
+                    Diagnostic::error(format!("--set {k}={v}: the graph has no parameter `{k}`"))
+                        .note(if names.is_empty() {
+                            "this graph declares no [params]".to_string()
+                        } else {
+                            format!("its parameters: {}", names.join(", "))
+                        });
                 self.diags.push(did_you_mean(d, k, &names));
                 continue;
             }
             overrides.push(Entry {
                 key: k.clone(),
                 key_loc: Loc::new(raw.file, None),
-                value: Tv { kind, loc: Loc::new(usize::MAX, None) },
+                value: Tv {
+                    kind,
+                    loc: Loc::new(usize::MAX, None),
+                },
             });
         }
         for input in &raw.inputs {
@@ -179,8 +184,12 @@ impl<'a> Loader<'a> {
         let text = match std::fs::read_to_string(path) {
             Ok(t) => t,
             Err(e) => {
-                let d = Diagnostic::error(format!("cannot read graph file `{}`: {e}", path.display()));
-                self.diags.push(d.at_opt(from.and_then(Loc::pair)).label("graph file used here"));
+                let d =
+                    Diagnostic::error(format!("cannot read graph file `{}`: {e}", path.display()));
+                self.diags.push(
+                    d.at_opt(from.and_then(Loc::pair))
+                        .label("graph file used here"),
+                );
                 return None;
             }
         };
@@ -198,7 +207,10 @@ impl<'a> Loader<'a> {
             }
         };
         let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
-        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let mut raw = RawGraph {
             file,
             dir,
@@ -211,7 +223,9 @@ impl<'a> Loader<'a> {
             nodes: vec![],
         };
         let root = tv::from_item(doc.as_item(), file);
-        let Some(TvKind::Table(top)) = root.map(|t| t.kind) else { return Some(raw) };
+        let Some(TvKind::Table(top)) = root.map(|t| t.kind) else {
+            return Some(raw);
+        };
         for e in &top {
             let table = match &e.value.kind {
                 TvKind::Table(t) => t,
@@ -239,7 +253,10 @@ impl<'a> Loader<'a> {
                     };
                     let d = Diagnostic::error(msg)
                         .at_opt(e.key_loc.pair())
-                        .note(format!("a graph file has the sections {}", TOP_LEVEL_KEYS.join(", ")));
+                        .note(format!(
+                            "a graph file has the sections {}",
+                            TOP_LEVEL_KEYS.join(", ")
+                        ));
                     self.diags.push(did_you_mean(d, other, &TOP_LEVEL_KEYS));
                 }
             }
@@ -263,26 +280,41 @@ impl<'a> Loader<'a> {
                     for i in inputs {
                         let ty = match &i.value.kind {
                             TvKind::Str(s) => Some(s.clone()),
-                            TvKind::Table(t) => tv::entry(t, "type").and_then(|t| t.value.as_str().map(String::from)),
+                            TvKind::Table(t) => tv::entry(t, "type")
+                                .and_then(|t| t.value.as_str().map(String::from)),
                             _ => None,
                         };
                         match ty {
-                            Some(ty) => raw.inputs.push(GraphInput { name: i.key.clone(), loc: i.key_loc.clone(), ty }),
+                            Some(ty) => raw.inputs.push(GraphInput {
+                                name: i.key.clone(),
+                                loc: i.key_loc.clone(),
+                                ty,
+                            }),
                             None => self.diags.push(
-                                Diagnostic::error(format!("graph input `{}` needs a port type", i.key))
-                                    .at_opt(i.value.loc.pair())
-                                    .help(format!("write `{} = \"ViewSet\"` or `{} = {{ type = \"ViewSet\" }}`", i.key, i.key)),
+                                Diagnostic::error(format!(
+                                    "graph input `{}` needs a port type",
+                                    i.key
+                                ))
+                                .at_opt(i.value.loc.pair())
+                                .help(format!(
+                                    "write `{} = \"ViewSet\"` or `{} = {{ type = \"ViewSet\" }}`",
+                                    i.key, i.key
+                                )),
                             ),
                         }
                     }
                 }
                 ("outputs", TvKind::Table(outputs)) => raw.outputs = outputs.clone(),
                 (k, _) if GRAPH_KEYS.contains(&k) => self.diags.push(
-                    Diagnostic::error(format!("`graph.{k}` has the wrong type: found {}", e.value.kind_name()))
-                        .at_opt(e.value.loc.pair()),
+                    Diagnostic::error(format!(
+                        "`graph.{k}` has the wrong type: found {}",
+                        e.value.kind_name()
+                    ))
+                    .at_opt(e.value.loc.pair()),
                 ),
                 (k, _) => {
-                    let d = Diagnostic::error(format!("unknown key `{k}` in [graph]")).at_opt(e.key_loc.pair());
+                    let d = Diagnostic::error(format!("unknown key `{k}` in [graph]"))
+                        .at_opt(e.key_loc.pair());
                     self.diags.push(did_you_mean(d, k, &GRAPH_KEYS));
                 }
             }
@@ -305,9 +337,17 @@ impl<'a> Loader<'a> {
 
         for out in &raw.outputs {
             let value = self.subst(&out.value, &params);
-            if let Some(target) = self.parse_ref(&value, prefix, &format!("graph output `{}`", out.key)) {
+            if let Some(target) =
+                self.parse_ref(&value, prefix, &format!("graph output `{}`", out.key))
+            {
                 let key = (prefix.trim_end_matches('/').to_string(), out.key.clone());
-                self.out.aliases.insert(key, Alias { target, declared_type: None });
+                self.out.aliases.insert(
+                    key,
+                    Alias {
+                        target,
+                        declared_type: None,
+                    },
+                );
             }
         }
 
@@ -315,8 +355,11 @@ impl<'a> Loader<'a> {
             let id = &node.key;
             let Some(table) = node.value.as_table() else {
                 self.diags.push(
-                    Diagnostic::error(format!("node `{id}` must be a table, found {}", node.value.kind_name()))
-                        .at_opt(node.key_loc.pair()),
+                    Diagnostic::error(format!(
+                        "node `{id}` must be a table, found {}",
+                        node.value.kind_name()
+                    ))
+                    .at_opt(node.key_loc.pair()),
                 );
                 continue;
             };
@@ -330,7 +373,11 @@ impl<'a> Loader<'a> {
             }
             let table: Vec<Entry> = table
                 .iter()
-                .map(|e| Entry { key: e.key.clone(), key_loc: e.key_loc.clone(), value: self.subst(&e.value, &params) })
+                .map(|e| Entry {
+                    key: e.key.clone(),
+                    key_loc: e.key_loc.clone(),
+                    value: self.subst(&e.value, &params),
+                })
                 .collect();
             let flat_id = format!("{prefix}{id}");
             let type_name = match tv::entry(&table, "type") {
@@ -351,7 +398,9 @@ impl<'a> Loader<'a> {
                     self.diags.push(
                         Diagnostic::error(format!("node `{flat_id}` has no `type`"))
                             .at_opt(node.key_loc.pair())
-                            .help("add `type = \"<group>.<node>\"`; `mvsflow nodes` lists the types"),
+                            .help(
+                                "add `type = \"<group>.<node>\"`; `mvsflow nodes` lists the types",
+                            ),
                     );
                     None
                 }
@@ -399,7 +448,11 @@ impl<'a> Loader<'a> {
                 self.instantiate_subgraph(raw, &flat_id, &table, file, inputs, &weights);
                 continue;
             }
-            let params = table.iter().filter(|e| !RESERVED_NODE_KEYS.contains(&e.key.as_str())).cloned().collect();
+            let params = table
+                .iter()
+                .filter(|e| !RESERVED_NODE_KEYS.contains(&e.key.as_str()))
+                .cloned()
+                .collect();
             self.out.nodes.push(FlatNode {
                 id: flat_id,
                 id_loc: node.key_loc.clone(),
@@ -426,8 +479,10 @@ impl<'a> Loader<'a> {
         let id_loc = tv::entry(table, "type").map(|e| e.value.loc.clone());
         let Some((file, file_loc)) = file else {
             self.diags.push(
-                Diagnostic::error(format!("node `{flat_id}` of type \"graph\" needs `file = \"other.toml\"`"))
-                    .at_opt(id_loc.and_then(|l| l.pair())),
+                Diagnostic::error(format!(
+                    "node `{flat_id}` of type \"graph\" needs `file = \"other.toml\"`"
+                ))
+                .at_opt(id_loc.and_then(|l| l.pair())),
             );
             return;
         };
@@ -446,11 +501,15 @@ impl<'a> Loader<'a> {
             self.diags.push(
                 Diagnostic::error(format!("subgraph `{file}` includes itself"))
                     .at_opt(file_loc.pair())
-                    .note("a graph file may not instantiate itself, directly or through other files"),
+                    .note(
+                        "a graph file may not instantiate itself, directly or through other files",
+                    ),
             );
             return;
         }
-        let Some(child) = self.parse_file(&path, Some(&file_loc)) else { return };
+        let Some(child) = self.parse_file(&path, Some(&file_loc)) else {
+            return;
+        };
         self.stack.push(canonical);
 
         let overrides: Vec<Entry> = table
@@ -467,17 +526,22 @@ impl<'a> Loader<'a> {
                 Some(decl) => {
                     bound.insert(port.clone());
                     let key = (format!("{child_prefix}input"), port.clone());
-                    let alias = Alias { target: source, declared_type: Some((decl.ty.clone(), port_loc)) };
+                    let alias = Alias {
+                        target: source,
+                        declared_type: Some((decl.ty.clone(), port_loc)),
+                    };
                     self.out.aliases.insert(key, alias);
                 }
                 None => {
-                    let d = Diagnostic::error(format!("node `{flat_id}`: subgraph `{file}` has no input `{port}`"))
-                        .at_opt(port_loc.pair())
-                        .note(if declared.is_empty() {
-                            "it declares no [graph.inputs]".to_string()
-                        } else {
-                            format!("its inputs: {}", declared.join(", "))
-                        });
+                    let d = Diagnostic::error(format!(
+                        "node `{flat_id}`: subgraph `{file}` has no input `{port}`"
+                    ))
+                    .at_opt(port_loc.pair())
+                    .note(if declared.is_empty() {
+                        "it declares no [graph.inputs]".to_string()
+                    } else {
+                        format!("its inputs: {}", declared.join(", "))
+                    });
                     self.diags.push(did_you_mean(d, &port, &declared));
                 }
             }
@@ -490,11 +554,17 @@ impl<'a> Loader<'a> {
                         decl.name, decl.ty
                     ))
                     .at_opt(id_loc.as_ref().and_then(Loc::pair))
-                    .help(format!("add `inputs = {{ {} = \"node.port\" }}`", decl.name)),
+                    .help(format!(
+                        "add `inputs = {{ {} = \"node.port\" }}`",
+                        decl.name
+                    )),
                 );
             }
         }
-        self.out.subgraphs.insert(flat_id.to_string(), child.outputs.iter().map(|o| o.key.clone()).collect());
+        self.out.subgraphs.insert(
+            flat_id.to_string(),
+            child.outputs.iter().map(|o| o.key.clone()).collect(),
+        );
         self.instantiate(&child, &child_prefix, &overrides, weights);
         self.stack.pop();
     }
@@ -502,17 +572,24 @@ impl<'a> Loader<'a> {
     /// The graph's parameter values: declared defaults, replaced by overrides
     /// of a compatible type.
     fn param_values(&mut self, raw: &RawGraph, overrides: &[Entry]) -> HashMap<String, Tv> {
-        let mut values: HashMap<String, Tv> = raw.params.iter().map(|e| (e.key.clone(), e.value.clone())).collect();
+        let mut values: HashMap<String, Tv> = raw
+            .params
+            .iter()
+            .map(|e| (e.key.clone(), e.value.clone()))
+            .collect();
         let names: Vec<&str> = raw.params.iter().map(|e| e.key.as_str()).collect();
         for o in overrides {
             let Some(default) = values.get(&o.key) else {
-                let d = Diagnostic::error(format!("unknown parameter `{}` for subgraph `{}`", o.key, raw.name))
-                    .at_opt(o.key_loc.pair())
-                    .note(if names.is_empty() {
-                        "the subgraph declares no [params]".to_string()
-                    } else {
-                        format!("its parameters: {}", names.join(", "))
-                    });
+                let d = Diagnostic::error(format!(
+                    "unknown parameter `{}` for subgraph `{}`",
+                    o.key, raw.name
+                ))
+                .at_opt(o.key_loc.pair())
+                .note(if names.is_empty() {
+                    "the subgraph declares no [params]".to_string()
+                } else {
+                    format!("its parameters: {}", names.join(", "))
+                });
                 self.diags.push(did_you_mean(d, &o.key, &names));
                 continue;
             };
@@ -526,7 +603,11 @@ impl<'a> Loader<'a> {
             };
             match kind {
                 Some(kind) => {
-                    let loc = if o.value.loc.file == usize::MAX { default.loc.clone() } else { o.value.loc.clone() };
+                    let loc = if o.value.loc.file == usize::MAX {
+                        default.loc.clone()
+                    } else {
+                        o.value.loc.clone()
+                    };
                     values.insert(o.key.clone(), Tv { kind, loc });
                 }
                 None => {
@@ -541,7 +622,11 @@ impl<'a> Loader<'a> {
                             default.kind_name(),
                             o.value.kind_name()
                         ))
-                        .at_opt(if o.value.loc.file == usize::MAX { default.loc.pair() } else { o.value.loc.pair() })
+                        .at_opt(if o.value.loc.file == usize::MAX {
+                            default.loc.pair()
+                        } else {
+                            o.value.loc.pair()
+                        })
                         .label("type taken from here"),
                     );
                 }
@@ -566,21 +651,38 @@ impl<'a> Loader<'a> {
                 continue;
             };
             let path_tv = tv::entry(table, "path").map(|e| self.subst(&e.value, params));
-            match path_tv.as_ref().and_then(|p| p.as_str().map(|s| (s.to_string(), p.loc.clone()))) {
+            match path_tv
+                .as_ref()
+                .and_then(|p| p.as_str().map(|s| (s.to_string(), p.loc.clone())))
+            {
                 Some((p, loc)) => {
                     let path = raw.dir.join(&p);
                     if !path.is_file() && !parent.contains_key(&w.key) {
                         self.diags.push(
-                            Diagnostic::error(format!("weights `{}`: file `{}` not found", w.key, path.display()))
-                                .at_opt(loc.pair())
-                                .label("resolved relative to this graph file"),
+                            Diagnostic::error(format!(
+                                "weights `{}`: file `{}` not found",
+                                w.key,
+                                path.display()
+                            ))
+                            .at_opt(loc.pair())
+                            .label("resolved relative to this graph file"),
                         );
                     }
-                    scope.insert(w.key.clone(), WeightsRef { resource: w.key.clone(), path, prefix: String::new() });
+                    scope.insert(
+                        w.key.clone(),
+                        WeightsRef {
+                            resource: w.key.clone(),
+                            path,
+                            prefix: String::new(),
+                        },
+                    );
                 }
                 None => self.diags.push(
-                    Diagnostic::error(format!("`weights.{}` needs `path = \"checkpoint.pth\"`", w.key))
-                        .at_opt(w.key_loc.pair()),
+                    Diagnostic::error(format!(
+                        "`weights.{}` needs `path = \"checkpoint.pth\"`",
+                        w.key
+                    ))
+                    .at_opt(w.key_loc.pair()),
                 ),
             }
             for e in table.iter().filter(|e| e.key != "path") {
@@ -608,7 +710,10 @@ impl<'a> Loader<'a> {
                     && !name.contains('}')
                 {
                     return match params.get(name) {
-                        Some(p) => Tv { kind: p.kind.clone(), loc: value.loc.clone() },
+                        Some(p) => Tv {
+                            kind: p.kind.clone(),
+                            loc: value.loc.clone(),
+                        },
                         None => {
                             self.unknown_param(name, &value.loc, params);
                             value.clone()
@@ -644,7 +749,10 @@ impl<'a> Loader<'a> {
                     }
                 }
                 out.push_str(rest);
-                Tv { kind: TvKind::Str(out), loc: value.loc.clone() }
+                Tv {
+                    kind: TvKind::Str(out),
+                    loc: value.loc.clone(),
+                }
             }
             TvKind::Array(items) => Tv {
                 kind: TvKind::Array(items.iter().map(|i| self.subst(i, params)).collect()),
@@ -654,7 +762,11 @@ impl<'a> Loader<'a> {
                 kind: TvKind::Table(
                     entries
                         .iter()
-                        .map(|e| Entry { key: e.key.clone(), key_loc: e.key_loc.clone(), value: self.subst(&e.value, params) })
+                        .map(|e| Entry {
+                            key: e.key.clone(),
+                            key_loc: e.key_loc.clone(),
+                            value: self.subst(&e.value, params),
+                        })
                         .collect(),
                 ),
                 loc: value.loc.clone(),
@@ -679,18 +791,23 @@ impl<'a> Loader<'a> {
     fn parse_ref(&mut self, value: &Tv, scope: &str, what: &str) -> Option<Ref> {
         let Some(s) = value.as_str() else {
             self.diags.push(
-                Diagnostic::error(format!("{what}: expected a string \"node.port\", found {}", value.kind_name()))
-                    .at_opt(value.loc.pair()),
+                Diagnostic::error(format!(
+                    "{what}: expected a string \"node.port\", found {}",
+                    value.kind_name()
+                ))
+                .at_opt(value.loc.pair()),
             );
             return None;
         };
         match s.split_once('.') {
-            Some((node, port)) if !node.is_empty() && !port.is_empty() && !port.contains('.') => Some(Ref {
-                scope: scope.to_string(),
-                node: node.to_string(),
-                port: port.to_string(),
-                loc: value.loc.clone(),
-            }),
+            Some((node, port)) if !node.is_empty() && !port.is_empty() && !port.contains('.') => {
+                Some(Ref {
+                    scope: scope.to_string(),
+                    node: node.to_string(),
+                    port: port.to_string(),
+                    loc: value.loc.clone(),
+                })
+            }
             _ => {
                 self.diags.push(
                     Diagnostic::error(format!("{what}: expected \"node.port\", found \"{s}\""))

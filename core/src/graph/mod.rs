@@ -78,6 +78,14 @@ pub fn load(path: &Path, sets: &[(String, String)], registry: &Registry) -> Load
     let flat = load::Loader::new(&mut sources, &mut diagnostics).load_top(&abs, sets);
     let graph = flat.and_then(|f| check::check(f, registry, &mut diagnostics));
     diagnostics.sort();
-    let graph = if diagnostics.has_errors() { None } else { graph };
-    Loaded { sources, diagnostics, graph }
+    let graph = if diagnostics.has_errors() {
+        None
+    } else {
+        graph
+    };
+    Loaded {
+        sources,
+        diagnostics,
+        graph,
+    }
 }

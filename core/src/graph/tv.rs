@@ -17,7 +17,10 @@ pub struct Loc {
 
 impl Loc {
     pub fn new(file: FileId, span: Option<Range<usize>>) -> Self {
-        Loc { file, span: span.unwrap_or(0..0) }
+        Loc {
+            file,
+            span: span.unwrap_or(0..0),
+        }
     }
     pub fn pair(&self) -> Option<(FileId, Range<usize>)> {
         Some((self.file, self.span.clone()))
@@ -101,11 +104,17 @@ pub fn from_item(item: &Item, file: FileId) -> Option<Tv> {
     match item {
         Item::None => None,
         Item::Value(v) => Some(from_value(v, file)),
-        Item::Table(t) => Some(Tv { kind: TvKind::Table(entries(t, file)), loc: Loc::new(file, t.span()) }),
+        Item::Table(t) => Some(Tv {
+            kind: TvKind::Table(entries(t, file)),
+            loc: Loc::new(file, t.span()),
+        }),
         Item::ArrayOfTables(a) => Some(Tv {
             kind: TvKind::Array(
                 a.iter()
-                    .map(|t| Tv { kind: TvKind::Table(entries(t, file)), loc: Loc::new(file, t.span()) })
+                    .map(|t| Tv {
+                        kind: TvKind::Table(entries(t, file)),
+                        loc: Loc::new(file, t.span()),
+                    })
                     .collect(),
             ),
             loc: Loc::new(file, a.span()),
@@ -116,10 +125,18 @@ pub fn from_item(item: &Item, file: FileId) -> Option<Tv> {
 fn entries(t: &dyn TableLike, file: FileId) -> Vec<Entry> {
     let mut out = Vec::new();
     for (k, _) in t.iter() {
-        let Some((key, item)) = t.get_key_value(k) else { continue };
-        let Some(value) = from_item(item, file) else { continue };
+        let Some((key, item)) = t.get_key_value(k) else {
+            continue;
+        };
+        let Some(value) = from_item(item, file) else {
+            continue;
+        };
         let key_loc = Loc::new(file, key.span());
-        out.push(Entry { key: k.to_string(), key_loc, value });
+        out.push(Entry {
+            key: k.to_string(),
+            key_loc,
+            value,
+        });
     }
     out
 }

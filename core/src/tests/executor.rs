@@ -5,10 +5,18 @@ use super::kit::{recorded, registry, write_files};
 use crate::executor::{self, ExecError, ExecOptions};
 use crate::graph;
 
-fn run_graph(main: &str, opts: impl FnOnce(&mut ExecOptions)) -> (tempfile::TempDir, Result<executor::RunReport, Box<executor::RunFailure>>) {
+fn run_graph(
+    main: &str,
+    opts: impl FnOnce(&mut ExecOptions),
+) -> (
+    tempfile::TempDir,
+    Result<executor::RunReport, Box<executor::RunFailure>>,
+) {
     let dir = write_files(&[("main.toml", main)]);
     let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
-    let g = loaded.graph.unwrap_or_else(|| panic!("{}", loaded.diagnostics.render(&loaded.sources, false)));
+    let g = loaded
+        .graph
+        .unwrap_or_else(|| panic!("{}", loaded.diagnostics.render(&loaded.sources, false)));
     let mut o = ExecOptions::new(dir.path().join("out"));
     o.progress = false;
     o.threads = 2;
@@ -56,14 +64,24 @@ fn per_item_order_and_gather_after_all() {
     assert_eq!(report.items, 5);
     let ev = recorded("order");
     for i in 0..5 {
-        let pos = |e: String| ev.iter().position(|x| *x == e).unwrap_or_else(|| panic!("missing {e}: {ev:?}"));
+        let pos = |e: String| {
+            ev.iter()
+                .position(|x| *x == e)
+                .unwrap_or_else(|| panic!("missing {e}: {ev:?}"))
+        };
         assert!(pos(format!("load {i}")) < pos(format!("start a {i}")));
         assert!(pos(format!("end a {i}")) < pos(format!("start b {i}")));
-        assert!(pos(format!("end b {i}")) < pos("gather 0".to_string()), "gather waits for every item");
+        assert!(
+            pos(format!("end b {i}")) < pos("gather 0".to_string()),
+            "gather waits for every item"
+        );
     }
     // Gather sees items in order; sum of (i + 1 + 10) for i in 0..5 = 65.
     let gathered: Vec<&String> = ev.iter().filter(|e| e.starts_with("gather")).collect();
-    assert_eq!(gathered, ["gather 0", "gather 1", "gather 2", "gather 3", "gather 4"]);
+    assert_eq!(
+        gathered,
+        ["gather 0", "gather 1", "gather 2", "gather 3", "gather 4"]
+    );
     let total = std::fs::read_to_string(dir.path().join("out/total/scene.txt")).unwrap();
     assert_eq!(total.trim(), "65");
     assert_eq!(report.files.len(), 6, "five per-item files and the total");
@@ -73,7 +91,9 @@ fn per_item_order_and_gather_after_all() {
 fn independent_items_run_concurrently() {
     // Each call of `a` waits until two calls have arrived: this only
     // finishes when two items are processed at the same time.
-    let (_dir, r) = run_graph(&chain("meet", 2, "meet = 2\ndevice = \"cpu\""), |o| o.max_in_flight = 2);
+    let (_dir, r) = run_graph(&chain("meet", 2, "meet = 2\ndevice = \"cpu\""), |o| {
+        o.max_in_flight = 2
+    });
     r.expect("two items must be in node `a` at the same time");
 }
 
@@ -81,13 +101,27 @@ fn independent_items_run_concurrently() {
 fn back_pressure_bounds_items_in_flight() {
     let (_dir, r) = run_graph(&chain("bound", 12, "sleep_ms = 5"), |o| o.max_in_flight = 3);
     let report = r.expect("run");
-    assert!(report.max_items_in_flight <= 3, "{}", report.max_items_in_flight);
-    assert!(report.max_items_in_flight >= 2, "the bound should be used: {}", report.max_items_in_flight);
+    assert!(
+        report.max_items_in_flight <= 3,
+        "{}",
+        report.max_items_in_flight
+    );
+    assert!(
+        report.max_items_in_flight >= 2,
+        "the bound should be used: {}",
+        report.max_items_in_flight
+    );
     // Loading of item k+3 waits until an earlier item finished.
     let ev = recorded("bound");
     let load6 = ev.iter().position(|e| e == "load 6").unwrap();
-    let done = ev[..load6].iter().filter(|e| e.starts_with("end b")).count();
-    assert!(done >= 6 - 3 + 1, "item 6 loaded before enough items retired: {ev:?}");
+    let done = ev[..load6]
+        .iter()
+        .filter(|e| e.starts_with("end b"))
+        .count();
+    assert!(
+        done >= 6 - 3 + 1,
+        "item 6 loaded before enough items retired: {ev:?}"
+    );
 }
 
 #[test]
@@ -111,20 +145,30 @@ fn failure_names_node_and_item_and_keeps_outputs() {
         }
         other => panic!("unexpected error {other}"),
     }
-    assert_eq!(failure.error.to_string(), "node `a` failed on item 0003: refusing item 3");
+    assert_eq!(
+        failure.error.to_string(),
+        "node `a` failed on item 0003: refusing item 3"
+    );
     // Items before the failure were written and are kept.
     for i in 0..3 {
         assert!(dir.path().join(format!("out/values/{i:04}.txt")).exists());
     }
     assert_eq!(failure.report.files.len(), 3);
-    assert!(!dir.path().join("out/total").exists(), "the gather never ran");
+    assert!(
+        !dir.path().join("out/total").exists(),
+        "the gather never ran"
+    );
 }
 
 #[test]
 fn panic_becomes_an_error() {
     let (_dir, r) = run_graph(&chain("panic", 3, "panic_on = 1"), |_| {});
     let failure = r.expect_err("must fail");
-    assert!(matches!(failure.error, ExecError::Panic { .. }), "{}", failure.error);
+    assert!(
+        matches!(failure.error, ExecError::Panic { .. }),
+        "{}",
+        failure.error
+    );
     assert!(failure.error.to_string().contains("test panic on item 1"));
 }
 
@@ -154,21 +198,40 @@ inputs = { x = "a.y" }
     o.resume = true;
     let report = executor::run(&g, &o).unwrap();
     assert_eq!(report.items_skipped, 1);
-    assert_eq!(std::fs::read_to_string(dir.path().join("out/values/0001.txt")).unwrap(), "kept");
-    assert!(!recorded("resume").contains(&"load 1".to_string()), "a skipped item is not even loaded");
-    assert_eq!(recorded("resume").iter().filter(|e| e.starts_with("load")).count(), 3);
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join("out/values/0001.txt")).unwrap(),
+        "kept"
+    );
+    assert!(
+        !recorded("resume").contains(&"load 1".to_string()),
+        "a skipped item is not even loaded"
+    );
+    assert_eq!(
+        recorded("resume")
+            .iter()
+            .filter(|e| e.starts_with("load"))
+            .count(),
+        3
+    );
 }
 
 #[test]
 fn unwritable_output_dir_is_an_error() {
-    let dir = write_files(&[("main.toml", &chain("outdir", 1, "")), ("blocker", "a file")]);
+    let dir = write_files(&[
+        ("main.toml", &chain("outdir", 1, "")),
+        ("blocker", "a file"),
+    ]);
     let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
     let g = loaded.graph.unwrap();
     // A regular file where a directory must be: fails even for root.
     let mut o = ExecOptions::new(dir.path().join("blocker/out"));
     o.progress = false;
     let failure = executor::run(&g, &o).expect_err("must fail");
-    assert!(matches!(failure.error, ExecError::OutputDir { .. }), "{}", failure.error);
+    assert!(
+        matches!(failure.error, ExecError::OutputDir { .. }),
+        "{}",
+        failure.error
+    );
     assert!(failure.error.to_string().contains("blocker/out"));
 }
 

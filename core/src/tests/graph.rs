@@ -8,7 +8,10 @@ use crate::graph::{self, Rate};
 /// temp dir replaced by `<dir>` so snapshots are stable.
 fn diagnose_with(files: &[(&str, &str)], sets: &[(&str, &str)]) -> String {
     let dir = write_files(files);
-    let sets: Vec<(String, String)> = sets.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+    let sets: Vec<(String, String)> = sets
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
     let loaded = graph::load(&dir.path().join("main.toml"), &sets, &registry());
     let text = loaded.diagnostics.render(&loaded.sources, false);
     let root = dir.path().display().to_string();
@@ -40,13 +43,24 @@ inputs = { x = "inc.y" }
 fn valid_graph_loads_with_rates_and_params() {
     let dir = write_files(&[("main.toml", OK)]);
     let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
-    assert!(!loaded.diagnostics.has_errors(), "{}", loaded.diagnostics.render(&loaded.sources, false));
+    assert!(
+        !loaded.diagnostics.has_errors(),
+        "{}",
+        loaded.diagnostics.render(&loaded.sources, false)
+    );
     let g = loaded.graph.unwrap();
     assert_eq!(g.name, "ok");
     let inc = g.nodes.iter().find(|n| n.id == "inc").unwrap();
-    assert_eq!(inc.params.float("add").unwrap(), 2.0, "${{step}} keeps its float type");
+    assert_eq!(
+        inc.params.float("add").unwrap(),
+        2.0,
+        "${{step}} keeps its float type"
+    );
     assert_eq!(inc.rate, Rate::Stream);
-    assert_eq!(g.nodes.iter().find(|n| n.id == "sum").unwrap().rate, Rate::Once);
+    assert_eq!(
+        g.nodes.iter().find(|n| n.id == "sum").unwrap().rate,
+        Rate::Once
+    );
     // Defaults are filled in.
     assert_eq!(inc.params.str("mode").unwrap(), "fast");
 }
@@ -58,17 +72,26 @@ fn set_overrides_params() {
     let loaded = graph::load(&dir.path().join("main.toml"), &sets, &registry());
     let g = loaded.graph.expect("valid");
     let inc = g.nodes.iter().find(|n| n.id == "inc").unwrap();
-    assert_eq!(inc.params.float("add").unwrap(), 5.0, "an integer --set widens to the float default");
+    assert_eq!(
+        inc.params.float("add").unwrap(),
+        5.0,
+        "an integer --set widens to the float default"
+    );
 }
 
 #[test]
 fn set_unknown_and_wrong_type() {
-    insta::assert_snapshot!(diagnose_with(&[("main.toml", OK)], &[("stpe", "3"), ("step", "fast")]));
+    insta::assert_snapshot!(diagnose_with(
+        &[("main.toml", OK)],
+        &[("stpe", "3"), ("step", "fast")]
+    ));
 }
 
 #[test]
 fn toml_syntax_error() {
-    insta::assert_snapshot!(diagnose("[graph]\nname = \"x\"\n[nodes.a]\ntype = \"test.source\nitems = 3\n"));
+    insta::assert_snapshot!(diagnose(
+        "[graph]\nname = \"x\"\n[nodes.a]\ntype = \"test.source\nitems = 3\n"
+    ));
 }
 
 #[test]
@@ -88,7 +111,9 @@ fn missing_required_parameter() {
 
 #[test]
 fn wrong_type_parameter() {
-    insta::assert_snapshot!(diagnose("[nodes.a]\ntype = \"test.source\"\nitems = \"three\"\n"));
+    insta::assert_snapshot!(diagnose(
+        "[nodes.a]\ntype = \"test.source\"\nitems = \"three\"\n"
+    ));
 }
 
 #[test]
@@ -123,7 +148,10 @@ fn port_type_mismatch() {
     let main = "[nodes.t]\ntype = \"test.text\"\nfile = \"data.txt\"\n[nodes.b]\ntype = \"test.map\"\ninputs = { x = \"t.text\" }\n";
     std::fs::write(dir.path().join("main.toml"), main).unwrap();
     let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
-    let text = loaded.diagnostics.render(&loaded.sources, false).replace(&dir.path().display().to_string(), "<dir>");
+    let text = loaded
+        .diagnostics
+        .render(&loaded.sources, false)
+        .replace(&dir.path().display().to_string(), "<dir>");
     insta::assert_snapshot!(text);
 }
 
@@ -136,12 +164,16 @@ fn cycle_prints_whole_path() {
 
 #[test]
 fn unconnected_required_input() {
-    insta::assert_snapshot!(diagnose("[nodes.src]\ntype = \"test.source\"\n[nodes.b]\ntype = \"test.map\"\n"));
+    insta::assert_snapshot!(diagnose(
+        "[nodes.src]\ntype = \"test.source\"\n[nodes.b]\ntype = \"test.map\"\n"
+    ));
 }
 
 #[test]
 fn missing_input_file() {
-    insta::assert_snapshot!(diagnose("[nodes.t]\ntype = \"test.text\"\nfile = \"nothere.txt\"\n"));
+    insta::assert_snapshot!(diagnose(
+        "[nodes.t]\ntype = \"test.text\"\nfile = \"nothere.txt\"\n"
+    ));
 }
 
 #[test]
@@ -223,7 +255,11 @@ inputs = { x = "hi.y" }
 "#;
     let dir = write_files(&[("main.toml", main), ("sub.toml", SUB)]);
     let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
-    assert!(!loaded.diagnostics.has_errors(), "{}", loaded.diagnostics.render(&loaded.sources, false));
+    assert!(
+        !loaded.diagnostics.has_errors(),
+        "{}",
+        loaded.diagnostics.render(&loaded.sources, false)
+    );
     let g = loaded.graph.unwrap();
     let ids: Vec<&str> = g.nodes.iter().map(|n| n.id.as_str()).collect();
     assert_eq!(ids, ["src", "lo/inc", "hi/inc", "sum"]);
@@ -231,14 +267,21 @@ inputs = { x = "hi.y" }
     assert_eq!(hi.params.float("add").unwrap(), 10.0);
     assert_eq!(g.nodes[1].params.float("add").unwrap(), 1.0);
     let e = g.edges.iter().find(|e| e.to == 2).unwrap();
-    assert_eq!((e.from, e.from_port.as_str()), (1, "y"), "hi's input is lo's output");
+    assert_eq!(
+        (e.from, e.from_port.as_str()),
+        (1, "y"),
+        "hi's input is lo's output"
+    );
 }
 
 #[test]
 fn subgraph_errors_point_into_the_subgraph_file() {
     let bad_sub = SUB.replace("test.map", "test.mop");
     let main = "[nodes.src]\ntype = \"test.source\"\n[nodes.lo]\ntype = \"graph\"\nfile = \"sub.toml\"\ninputs = { x = \"src.n\", z = \"src.n\" }\nstpe = 2.0\n";
-    insta::assert_snapshot!(diagnose_with(&[("main.toml", main), ("sub.toml", &bad_sub)], &[]));
+    insta::assert_snapshot!(diagnose_with(
+        &[("main.toml", main), ("sub.toml", &bad_sub)],
+        &[]
+    ));
 }
 
 #[test]

@@ -33,10 +33,20 @@ fn events() -> &'static Mutex<HashMap<String, Vec<String>>> {
     E.get_or_init(Default::default)
 }
 pub fn record(tag: &str, event: String) {
-    events().lock().unwrap().entry(tag.into()).or_default().push(event);
+    events()
+        .lock()
+        .unwrap()
+        .entry(tag.into())
+        .or_default()
+        .push(event);
 }
 pub fn recorded(tag: &str) -> Vec<String> {
-    events().lock().unwrap().get(tag).cloned().unwrap_or_default()
+    events()
+        .lock()
+        .unwrap()
+        .get(tag)
+        .cloned()
+        .unwrap_or_default()
 }
 
 /// Wait until `n` callers with this tag have arrived; false on timeout.
@@ -62,7 +72,13 @@ impl SourceNode for Source {
     }
     fn load(&self, _ctx: &RunCtx, item: &ItemKey) -> Result<Outputs, NodeError> {
         record(&self.tag, format!("load {}", item.index));
-        Ok(Outputs::new().with("n", Num { x: item.index as f64, payload: vec![0; self.bytes] }))
+        Ok(Outputs::new().with(
+            "n",
+            Num {
+                x: item.index as f64,
+                payload: vec![0; self.bytes],
+            },
+        ))
     }
 }
 
@@ -76,8 +92,14 @@ impl NodeFactory for SourceF {
             .output(PortSpec::new("n", NUM, "the item index"))
     }
     fn build(&self, p: &Params, _: &BuildCtx) -> Result<NodeImpl, NodeError> {
-        let items = (0..p.usize("items")?).map(|i| ItemKey::new(i, format!("{i:04}"))).collect();
-        Ok(NodeImpl::Source(Box::new(Source { items, bytes: p.usize("bytes")?, tag: p.str("tag")?.into() })))
+        let items = (0..p.usize("items")?)
+            .map(|i| ItemKey::new(i, format!("{i:04}")))
+            .collect();
+        Ok(NodeImpl::Source(Box::new(Source {
+            items,
+            bytes: p.usize("bytes")?,
+            tag: p.str("tag")?.into(),
+        })))
     }
 }
 
@@ -95,7 +117,9 @@ impl MapNode for Map {
         let item = ctx.item.map(|i| i.index as i64).unwrap_or(-1);
         record(&self.tag, format!("start {} {item}", ctx.node_id));
         if self.meet > 0 && !rendezvous(&self.tag, self.meet, Duration::from_secs(10)) {
-            return Err(NodeError::msg("rendezvous timed out: items did not run concurrently"));
+            return Err(NodeError::msg(
+                "rendezvous timed out: items did not run concurrently",
+            ));
         }
         std::thread::sleep(Duration::from_millis(self.sleep_ms));
         if item == self.fail_on {
@@ -105,7 +129,13 @@ impl MapNode for Map {
             panic!("test panic on item {item}");
         }
         record(&self.tag, format!("end {} {item}", ctx.node_id));
-        Ok(Outputs::new().with("y", Num { x: x.x + self.add, payload: x.payload.clone() }))
+        Ok(Outputs::new().with(
+            "y",
+            Num {
+                x: x.x + self.add,
+                payload: x.payload.clone(),
+            },
+        ))
     }
 }
 struct MapF;
@@ -120,8 +150,18 @@ impl NodeFactory for MapF {
             .param(ParamSpec::int("fail_on", -1, "fail on this item"))
             .param(ParamSpec::int("panic_on", -1, "panic on this item"))
             .param(ParamSpec::int("meet", 0, "rendezvous of this many calls"))
-            .param(ParamSpec::choice("mode", &["fast", "slow"], "fast", "a choice"))
-            .param(ParamSpec::str_list("aggregation", Some(&["mean", "max", "std"]), &["mean"], "a list"))
+            .param(ParamSpec::choice(
+                "mode",
+                &["fast", "slow"],
+                "fast",
+                "a choice",
+            ))
+            .param(ParamSpec::str_list(
+                "aggregation",
+                Some(&["mean", "max", "std"]),
+                &["mean"],
+                "a list",
+            ))
             .param(ParamSpec::string("tag", "", "event log key"))
             .with_gpu()
             .with_weights()
@@ -148,7 +188,13 @@ impl GatherNode for Gather {
             record(&self.tag, format!("gather {}", key.index));
             sum += i.get::<Num>("x")?.x;
         }
-        Ok(Outputs::new().with("sum", Num { x: sum, payload: vec![] }))
+        Ok(Outputs::new().with(
+            "sum",
+            Num {
+                x: sum,
+                payload: vec![],
+            },
+        ))
     }
 }
 struct GatherF;
@@ -160,7 +206,9 @@ impl NodeFactory for GatherF {
             .param(ParamSpec::string("tag", "", "event log key"))
     }
     fn build(&self, p: &Params, _: &BuildCtx) -> Result<NodeImpl, NodeError> {
-        Ok(NodeImpl::Gather(Box::new(Gather { tag: p.str("tag")?.into() })))
+        Ok(NodeImpl::Gather(Box::new(Gather {
+            tag: p.str("tag")?.into(),
+        })))
     }
 }
 
@@ -169,7 +217,10 @@ struct Write {
 }
 impl Write {
     fn rel(&self, ctx: &RunCtx) -> std::path::PathBuf {
-        let name = ctx.item.map(|i| i.name.clone()).unwrap_or_else(|| "scene".into());
+        let name = ctx
+            .item
+            .map(|i| i.name.clone())
+            .unwrap_or_else(|| "scene".into());
         self.dir.join(format!("{name}.txt"))
     }
 }
@@ -191,7 +242,9 @@ impl NodeFactory for WriteF {
             .param(ParamSpec::output_path("dir", "values", "output folder"))
     }
     fn build(&self, p: &Params, _: &BuildCtx) -> Result<NodeImpl, NodeError> {
-        Ok(NodeImpl::Map(Box::new(Write { dir: p.path("dir")?.to_path_buf() })))
+        Ok(NodeImpl::Map(Box::new(Write {
+            dir: p.path("dir")?.to_path_buf(),
+        })))
     }
 }
 
@@ -200,7 +253,11 @@ impl NodeFactory for TextF {
     fn descriptor(&self) -> NodeDescriptor {
         NodeDescriptor::new("test.text", NodeKind::Map, "reads a text file")
             .output(PortSpec::new("text", TEXT, "the text"))
-            .param(ParamSpec::input_path("file", PathKind::InputFile, "a file to read"))
+            .param(ParamSpec::input_path(
+                "file",
+                PathKind::InputFile,
+                "a file to read",
+            ))
     }
     fn build(&self, p: &Params, _: &BuildCtx) -> Result<NodeImpl, NodeError> {
         let path = p.path("file")?.to_path_buf();
