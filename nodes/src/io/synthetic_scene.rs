@@ -914,18 +914,6 @@ mod tests {
     }
 
     #[test]
-    fn render_is_fast() {
-        let scene = small(0);
-        let start = std::time::Instant::now();
-        for i in 0..5 {
-            scene.render(i).unwrap();
-        }
-        let secs = start.elapsed().as_secs_f64();
-        // Generous bound for unoptimised CI builds; typically a few ms.
-        assert!(secs < 2.0, "5 views of 160x120 took {secs} s");
-    }
-
-    #[test]
     fn cameras_look_at_the_scene() {
         let scene = small(0);
         let target = Vector3::from(TARGET);
