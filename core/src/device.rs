@@ -55,10 +55,14 @@ impl fmt::Debug for Placement {
     }
 }
 
-/// The process's GPU: a wgpu adapter, device and queue.
+/// The process's GPU: a wgpu instance, adapter, device and queue.
 pub struct GpuContext {
     /// Adapter name and graphics API, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan)`.
     pub name: String,
+    #[cfg(feature = "gpu")]
+    pub instance: wgpu::Instance,
+    #[cfg(feature = "gpu")]
+    pub adapter: wgpu::Adapter,
     #[cfg(feature = "gpu")]
     pub device: wgpu::Device,
     #[cfg(feature = "gpu")]
@@ -67,6 +71,18 @@ pub struct GpuContext {
 
 static GPU: OnceLock<Result<Arc<GpuContext>, String>> = OnceLock::new();
 
+/// Creates the GPU context. A node crate whose tensor library must own the
+/// device (burn needs device features its compiler chooses) installs its own
+/// creator before the first `gpu()` call; the handles it returns are then
+/// shared by every GPU node, so one device and one wgpu exist.
+pub type GpuCreator = fn() -> Result<GpuContext, String>;
+static CREATOR: OnceLock<GpuCreator> = OnceLock::new();
+
+/// Install the GPU creator; `false` if one was installed already (the first wins).
+pub fn set_gpu_creator(creator: GpuCreator) -> bool {
+    CREATOR.set(creator).is_ok()
+}
+
 /// The shared GPU, created on the first call; `Err` says why there is none.
 /// `MVSFLOW_NO_GPU=1` hides any adapter (to test the CPU fallback).
 pub fn gpu() -> Result<Arc<GpuContext>, String> {
@@ -74,7 +90,8 @@ pub fn gpu() -> Result<Arc<GpuContext>, String> {
         if std::env::var_os("MVSFLOW_NO_GPU").is_some_and(|v| v != "0") {
             return Err("GPU disabled by MVSFLOW_NO_GPU".into());
         }
-        create_gpu().map(Arc::new)
+        let create = CREATOR.get().copied().unwrap_or(create_gpu);
+        create().map(Arc::new)
     })
     .clone()
 }
@@ -98,11 +115,7 @@ fn create_gpu() -> Result<GpuContext, String> {
     .map_err(|e| format!("GPU adapter `{}` refused a device: {e}", info.name))?;
     let name = format!("{} ({:?})", info.name, info.backend);
     tracing::info!(adapter = %name, "GPU device created");
-    Ok(GpuContext {
-        name,
-        device,
-        queue,
-    })
+    Ok(GpuContext { name, instance, adapter, device, queue })
 }
 
 #[cfg(not(feature = "gpu"))]

@@ -263,6 +263,7 @@ struct Scheduler<'g> {
     runs: Vec<usize>,
     time: Vec<Duration>,
     items_skipped: usize,
+    retired: usize,
     max_in_flight_seen: usize,
     /// Largest memory held by one item so far (for the budget).
     max_item_bytes: u64,
@@ -325,6 +326,7 @@ impl<'g> Scheduler<'g> {
             runs: vec![0; n],
             time: vec![Duration::ZERO; n],
             items_skipped: 0,
+            retired: 0,
             max_in_flight_seen: 0,
             max_item_bytes: 0,
             bars,
@@ -689,6 +691,14 @@ impl<'g> Scheduler<'g> {
         let Some(state) = self.active.remove(&idx) else {
             return;
         };
+        self.retired += 1;
+        tracing::info!(
+            "view {} done ({}/{}, {} in flight)",
+            self.items[idx],
+            self.retired + self.items_skipped,
+            self.items.len(),
+            self.active.len()
+        );
         for &g in &self.once_nodes {
             if self.graph.nodes[g].descriptor.kind != NodeKind::Gather {
                 continue;

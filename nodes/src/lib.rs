@@ -7,6 +7,7 @@ use mvsflow_core::Registry;
 
 pub mod fusion;
 pub mod io;
+pub mod net;
 pub mod scene;
 
 /// Add every built-in node type to `registry`.

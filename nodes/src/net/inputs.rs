@@ -1,0 +1,80 @@
+//! Network inputs from a view set (cer-mvs-reference.md "Input
+//! preparation"): images as BGR in [-1, 1], optionally resized by the
+//! multi-resolution `rescale`; poses with translations times the scene
+//! scale; intrinsics scaled by `rescale` and divided by 4 for the 1/4
+//! resolution feature maps.
+
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+use burn::tensor::{Device, Tensor, TensorData};
+use nalgebra::{Matrix3, Matrix4};
+
+use crate::scene::ViewSet;
+
+/// The network works at 1/4 of the input resolution.
+pub const FEATURE_STRIDE: f64 = 4.0;
+
+/// What the encoders and the volume consume, for one reference view and
+/// its neighbours (view 0 = reference).
+#[derive(Clone, Debug)]
+pub struct NetInput {
+    /// (V, 3, H, W), BGR, `x * 2/255 - 1`.
+    pub images: Tensor<4>,
+    /// World-to-camera poses with translation multiplied by `scale`, in the
+    /// f32 precision the reference computes them in.
+    pub poses: Vec<Matrix4<f32>>,
+    /// Intrinsics of the 1/4-resolution feature maps.
+    pub intrinsics_quarter: Vec<Matrix3<f32>>,
+    /// Scene scale `s`: the predicted disparity is multiplied by it.
+    pub scale: f64,
+    /// Input size after rescaling (H, W).
+    pub size: (usize, usize),
+}
+
+/// Build the network input of `views` on `device`, resized by `rescale`.
+pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
+    let all: Vec<_> = std::iter::once(&views.reference).chain(views.neighbours.iter()).collect();
+    let (w, h) = (views.reference.image.width() as usize, views.reference.image.height() as usize);
+    let mut data = Vec::with_capacity(all.len() * 3 * h * w);
+    for v in &all {
+        let raw = v.image.as_raw();
+        // OpenCV order: the reference read images as BGR.
+        for c in [2usize, 1, 0] {
+            data.extend(raw.iter().skip(c).step_by(3).map(|&x| x as f32));
+        }
+    }
+    let mut images = Tensor::<4>::from_data(TensorData::new(data, [all.len(), 3, h, w]), device);
+    let (mut oh, mut ow) = (h, w);
+    if (rescale - 1.0).abs() > f64::EPSILON {
+        oh = (h as f64 * rescale).round() as usize;
+        ow = (w as f64 * rescale).round() as usize;
+        let opts = InterpolateOptions::new(InterpolateMode::Bilinear).with_align_corners(true).with_output_size([oh, ow]);
+        images = interpolate(images, opts);
+    }
+    let images = images * (2.0 / 255.0) - 1.0;
+    let scale32 = views.scale;
+    let poses = all
+        .iter()
+        .map(|v| {
+            let mut p: Matrix4<f32> = v.camera.cam_from_world.cast::<f32>();
+            for r in 0..3 {
+                // torch multiplies the f32 pose by the f64 scale and stores f32.
+                p[(r, 3)] = (p[(r, 3)] as f64 * scale32) as f32;
+            }
+            p
+        })
+        .collect();
+    let intrinsics_quarter = all
+        .iter()
+        .map(|v| {
+            let mut k: Matrix3<f32> = v.camera.pixel_from_cam.cast::<f32>();
+            for r in 0..2 {
+                for c in 0..3 {
+                    k[(r, c)] = (k[(r, c)] as f64 * rescale) as f32 / FEATURE_STRIDE as f32;
+                }
+            }
+            k
+        })
+        .collect();
+    NetInput { images, poses, intrinsics_quarter, scale: views.scale, size: (oh, ow) }
+}

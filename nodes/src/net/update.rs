@@ -1,0 +1,117 @@
+//! The update operator (cer-mvs-reference.md "Update operator"): the
+//! correlation encoder and ConvGRU shared by both cascade stages, and one
+//! disparity head per stage. Field paths mirror the checkpoint keys
+//! (`update_block.gru.convz.weight`, `update_block.delta0.2.bias`, ...;
+//! `Vec` indices are renumbered contiguously by the loader, so the
+//! `nn.Sequential` slots 0 and 2 are elements 0 and 1 here).
+
+use burn::module::Module;
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::tensor::activation::{relu, sigmoid, tanh};
+use burn::tensor::module::unfold4d;
+use burn::tensor::ops::UnfoldOptions;
+use burn::tensor::{Device, Tensor};
+
+/// Channels of the GRU state and of the context input.
+pub const HIDDEN: usize = 64;
+/// Lookup channels per aggregation: 3 pyramid levels x 11 samples.
+pub const LOOKUP_CHANNELS: usize = 33;
+/// 7x7 disparity neighbourhood.
+pub const DISP_FEATURES: usize = 49;
+/// Scale of the disparity increment predicted by a head.
+pub const DELTA_SCALE: f64 = 0.01;
+/// Scale of the disparity-neighbourhood features.
+pub const DISP_FEATURE_SCALE: f64 = 100.0;
+
+fn conv(device: &Device, c_in: usize, c_out: usize, k: usize) -> Conv2d {
+    let p = k / 2;
+    Conv2dConfig::new([c_in, c_out], [k, k]).with_padding(PaddingConfig2d::Explicit(p, p, p, p)).init(device)
+}
+
+#[derive(Module, Debug)]
+pub struct ConvGru {
+    pub convz: Conv2d,
+    pub convr: Conv2d,
+    pub convq: Conv2d,
+}
+
+impl ConvGru {
+    pub fn new(device: &Device, input: usize) -> Self {
+        let c = HIDDEN + input;
+        ConvGru { convz: conv(device, c, HIDDEN, 3), convr: conv(device, c, HIDDEN, 3), convq: conv(device, c, HIDDEN, 3) }
+    }
+
+    /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w).
+    pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
+        let z = sigmoid(self.convz.forward(hx.clone()));
+        let r = sigmoid(self.convr.forward(hx));
+        let q = tanh(self.convq.forward(Tensor::cat(vec![r * h.clone(), x], 1)));
+        // (1 - z) * h + z * q
+        h.clone() + z * (q - h)
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct UpdateBlock {
+    /// 1x1 conv (33 x aggregations -> 64), ReLU, 3x3 conv 64 -> 64, ReLU.
+    pub corr_encoder: Vec<Conv2d>,
+    pub gru: ConvGru,
+    /// Stage-1 head: 3x3 conv 64 -> 256, ReLU, 3x3 conv 256 -> 1.
+    pub delta0: Vec<Conv2d>,
+    /// Stage-2 head, same shape, own weights.
+    pub delta1: Vec<Conv2d>,
+}
+
+impl UpdateBlock {
+    /// `aggregations`: how many neighbour aggregations the lookup stacks
+    /// (1 for the published checkpoints' mean).
+    pub fn new(device: &Device, aggregations: usize) -> Self {
+        let head = || vec![conv(device, HIDDEN, 256, 3), conv(device, 256, 1, 3)];
+        UpdateBlock {
+            corr_encoder: vec![conv(device, LOOKUP_CHANNELS * aggregations, 64, 1), conv(device, 64, 64, 3)],
+            gru: ConvGru::new(device, HIDDEN + DISP_FEATURES + 64),
+            delta0: head(),
+            delta1: head(),
+        }
+    }
+
+    /// One update: GRU state `net` (B,64,h,w), context `inp` (B,64,h,w),
+    /// aggregated lookup `corr` (B,33·A,h,w), current disparity `disp`
+    /// (B,1,h,w), cascade `stage` (0 or 1). Returns the new state and the
+    /// disparity increment.
+    pub fn forward(
+        &self,
+        net: Tensor<4>,
+        inp: Tensor<4>,
+        corr: Tensor<4>,
+        disp: Tensor<4>,
+        stage: usize,
+    ) -> (Tensor<4>, Tensor<4>) {
+        let mut c = corr;
+        for conv in &self.corr_encoder {
+            c = relu(conv.forward(c));
+        }
+        let d = disparity_features(disp);
+        let x = Tensor::cat(vec![inp, d, c], 1);
+        let net = self.gru.forward(net, x);
+        let head = if stage == 0 { &self.delta0 } else { &self.delta1 };
+        let mut y = net.clone();
+        for (i, conv) in head.iter().enumerate() {
+            y = conv.forward(y);
+            if i + 1 < head.len() {
+                y = relu(y);
+            }
+        }
+        (net, y * DELTA_SCALE)
+    }
+}
+
+/// The 7x7 zero-padded neighbourhood of the disparity minus its centre,
+/// times 100: (B,1,h,w) -> (B,49,h,w).
+pub fn disparity_features(disp: Tensor<4>) -> Tensor<4> {
+    let [b, _, h, w] = disp.dims();
+    let patches = unfold4d(disp.clone(), [7, 7], UnfoldOptions::new([1, 1], [3, 3], [1, 1]));
+    (patches.reshape([b, DISP_FEATURES, h, w]) - disp) * DISP_FEATURE_SCALE
+}
