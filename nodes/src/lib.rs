@@ -1,5 +1,6 @@
 //! mvsflow-nodes: every built-in node, grouped by concern (`io`: scene
-//! loaders and writers; `fusion`: depth maps to point clouds).
+//! loaders and writers; `net`: the CER-MVS network; `fusion`: depth maps to
+//! point clouds).
 
 use std::sync::Arc;
 
@@ -12,12 +13,18 @@ pub mod scene;
 
 /// Add every built-in node type to `registry`.
 pub fn register_builtin(registry: &mut Registry) {
+    net::device::install();
     registry.register(Arc::new(io::synthetic_scene::Factory));
     registry.register(Arc::new(io::mvsnet_scene::Factory));
     registry.register(Arc::new(io::colmap_scene::Factory));
     registry.register(Arc::new(io::pfm_writer::Factory));
     registry.register(Arc::new(io::depth_png::Factory));
     registry.register(Arc::new(io::ply_writer::Factory));
+    registry.register(Arc::new(net::feature_encoder::Factory));
+    registry.register(Arc::new(net::context_encoder::Factory));
+    registry.register(Arc::new(net::cascade::Factory));
+    registry.register(Arc::new(net::epipolar_volume::Factory));
+    registry.register(Arc::new(net::gru_iterator::Factory));
     registry.register(Arc::new(fusion::backproject::Factory));
 }
 

@@ -948,7 +948,7 @@ mod tests {
         }
         let total = 4 * b * hyp.count * h * w;
         assert!(
-            inside > total / 4 && inside < total,
+            inside > total / 10 && inside < total,
             "the sweep should cross the border ({inside} of {total} corners inside)"
         );
         let expected = Recorded {

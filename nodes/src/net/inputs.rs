@@ -18,7 +18,7 @@ pub const FEATURE_STRIDE: f64 = 4.0;
 /// its neighbours (view 0 = reference).
 #[derive(Clone, Debug)]
 pub struct NetInput {
-    /// (V, 3, H, W), BGR, `x * 2/255 - 1`.
+    /// (V, 3, H, W), BGR, `2 * (x / 255) - 1`.
     pub images: Tensor<4>,
     /// World-to-camera poses with translation multiplied by `scale`, in the
     /// f32 precision the reference computes them in.
@@ -51,7 +51,7 @@ pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
         let opts = InterpolateOptions::new(InterpolateMode::Bilinear).with_align_corners(true).with_output_size([oh, ow]);
         images = interpolate(images, opts);
     }
-    let images = images * (2.0 / 255.0) - 1.0;
+    let images = crate::net::encoder::normalize_images(images);
     let scale32 = views.scale;
     let poses = all
         .iter()

@@ -3,12 +3,19 @@
 //! hypotheses, and the GRU update operator, on burn tensors so the same code
 //! runs on the CPU (flex), on wgpu and under autodiff.
 
+pub mod cascade;
+pub mod context_encoder;
 pub mod correlation;
+pub mod device;
 pub mod encoder;
+pub mod epipolar_volume;
+pub mod feature_encoder;
 pub mod forward;
 pub mod inputs;
+pub mod gru_iterator;
 pub mod model;
 pub mod update;
+pub mod values;
 pub mod weights;
 
 #[cfg(test)]

@@ -1,0 +1,125 @@
+//! The values the network nodes pass along edges, with their port types.
+//! Tensors stay on the device that produced them.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use mvsflow_core::{PortType, PortValue};
+
+use crate::net::correlation::{Aggregation, CorrelationPyramid, Hypotheses};
+use crate::net::inputs::NetInput;
+
+pub const FEATURES: PortType = PortType("Features");
+pub const CONTEXT: PortType = PortType("Context");
+pub const HYPOTHESES: PortType = PortType("Hypotheses");
+pub const COST_VOLUME: PortType = PortType("CostVolume");
+pub const GRU_STATE: PortType = PortType("GruState");
+
+fn tensor_bytes<const D: usize>(t: &Tensor<D>) -> usize {
+    t.dims().iter().product::<usize>() * 4
+}
+
+/// Feature maps of every view with the cameras the volume needs.
+#[derive(Clone, Debug)]
+pub struct Features {
+    /// (1, V, 64, h, w), view 0 the reference.
+    pub maps: Tensor<5>,
+    /// (1, V, 4, 4) world-to-camera, translations times the scene scale.
+    pub cam_from_world: Tensor<4>,
+    /// (1, V, 3, 3) intrinsics of the 1/4-resolution maps.
+    pub pixel_from_cam: Tensor<4>,
+    /// Scene scale `s`.
+    pub scale: f64,
+}
+
+impl Features {
+    pub fn new(maps: Tensor<5>, input: &NetInput, device: &Device) -> Self {
+        let v = input.poses.len();
+        let poses: Vec<f32> = input.poses.iter().flat_map(|p| p.transpose().iter().copied().collect::<Vec<_>>()).collect();
+        let ks: Vec<f32> =
+            input.intrinsics_quarter.iter().flat_map(|k| k.transpose().iter().copied().collect::<Vec<_>>()).collect();
+        Features {
+            maps,
+            cam_from_world: Tensor::from_data(TensorData::new(poses, [1, v, 4, 4]), device),
+            pixel_from_cam: Tensor::from_data(TensorData::new(ks, [1, v, 3, 3]), device),
+            scale: input.scale,
+        }
+    }
+}
+
+impl PortValue for Features {
+    fn port_type(&self) -> PortType {
+        FEATURES
+    }
+    fn bytes(&self) -> usize {
+        tensor_bytes(&self.maps)
+    }
+}
+
+/// Context of the reference view: initial GRU state and context input.
+#[derive(Clone, Debug)]
+pub struct Context {
+    /// tanh of the first 64 channels (B, 64, h, w).
+    pub net: Tensor<4>,
+    /// relu of the last 64 channels (B, 64, h, w).
+    pub inp: Tensor<4>,
+}
+
+impl PortValue for Context {
+    fn port_type(&self) -> PortType {
+        CONTEXT
+    }
+    fn bytes(&self) -> usize {
+        2 * tensor_bytes(&self.net)
+    }
+}
+
+/// The hypotheses of one cascade stage.
+#[derive(Clone, Debug)]
+pub struct StagePlan {
+    pub hypotheses: Hypotheses,
+}
+
+impl PortValue for StagePlan {
+    fn port_type(&self) -> PortType {
+        HYPOTHESES
+    }
+    fn bytes(&self) -> usize {
+        tensor_bytes(&self.hypotheses.origin)
+    }
+}
+
+/// The correlation pyramid of one stage and how its lookups aggregate.
+#[derive(Clone, Debug)]
+pub struct CostVolume {
+    pub pyramid: CorrelationPyramid,
+    pub aggregations: Vec<Aggregation>,
+    /// Scene scale `s` of the features it was built from.
+    pub scale: f64,
+}
+
+impl PortValue for CostVolume {
+    fn port_type(&self) -> PortType {
+        COST_VOLUME
+    }
+    fn bytes(&self) -> usize {
+        self.pyramid.levels.iter().map(tensor_bytes).sum()
+    }
+}
+
+/// The GRU's state after a stage: hidden state, disparity (scaled units)
+/// and every iteration's prediction so far (training supervises them all).
+#[derive(Clone, Debug)]
+pub struct GruState {
+    pub net: Tensor<4>,
+    pub disparity: Tensor<4>,
+    pub predictions: Vec<Tensor<4>>,
+    pub scale: f64,
+}
+
+impl PortValue for GruState {
+    fn port_type(&self) -> PortType {
+        GRU_STATE
+    }
+    fn bytes(&self) -> usize {
+        tensor_bytes(&self.net) + tensor_bytes(&self.disparity) * (1 + self.predictions.len())
+    }
+}
