@@ -24,11 +24,17 @@ fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     out
 }
 
+/// A graph declaring `[graph.inputs]` is a subgraph: it is validated as
+/// part of the graphs that include it.
+fn is_subgraph(path: &std::path::Path) -> bool {
+    std::fs::read_to_string(path).unwrap().contains("[graph.inputs]")
+}
+
 #[test]
 fn every_graph_validates() {
     let files = graph_files();
     assert!(!files.is_empty());
-    for f in files {
+    for f in files.into_iter().filter(|f| !is_subgraph(f)) {
         let o = mvsflow(&["validate", f.to_str().unwrap()]);
         assert!(o.status.success(), "{}:\n{}", f.display(), stderr(&o));
         assert_eq!(stdout(&o).trim(), "ok");
@@ -54,7 +60,7 @@ fn demo_runs_end_to_end() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
-    assert!(text.contains("3 views; wrote 7 files"), "{text}");
+    assert!(text.contains("3 views; wrote 10 files"), "{text}");
     assert!(
         text.contains("points.ply"),
         "the run ends by saying what it wrote: {text}"

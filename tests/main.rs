@@ -5,5 +5,6 @@ mod bad_input;
 mod cli;
 mod common;
 mod graphs;
+mod network;
 mod readme;
 mod scenes;

@@ -59,6 +59,9 @@ impl fmt::Debug for Placement {
 pub struct GpuContext {
     /// Adapter name and graphics API, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan)`.
     pub name: String,
+    /// A software rasteriser (Mesa lavapipe, WARP): correct but far slower
+    /// than the CPU backend, so `device = "auto"` does not choose it.
+    pub software: bool,
     #[cfg(feature = "gpu")]
     pub instance: wgpu::Instance,
     #[cfg(feature = "gpu")]
@@ -115,7 +118,8 @@ fn create_gpu() -> Result<GpuContext, String> {
     .map_err(|e| format!("GPU adapter `{}` refused a device: {e}", info.name))?;
     let name = format!("{} ({:?})", info.name, info.backend);
     tracing::info!(adapter = %name, "GPU device created");
-    Ok(GpuContext { name, instance, adapter, device, queue })
+    let software = info.device_type == wgpu::DeviceType::Cpu;
+    Ok(GpuContext { name, software, instance, adapter, device, queue })
 }
 
 #[cfg(not(feature = "gpu"))]

@@ -204,8 +204,19 @@ fn place(graph: &Graph) -> Vec<Placement> {
         .iter()
         .map(|n| match n.device {
             DeviceChoice::Cpu => Placement::Cpu,
-            DeviceChoice::Gpu | DeviceChoice::Auto if n.descriptor.gpu => match device::gpu() {
+            DeviceChoice::Gpu if n.descriptor.gpu => match device::gpu() {
                 Ok(g) => Placement::Gpu(g),
+                Err(why) => {
+                    tracing::warn!(node = %n.id, "no GPU ({why}); running on the CPU");
+                    Placement::Cpu
+                }
+            },
+            DeviceChoice::Auto if n.descriptor.gpu => match device::gpu() {
+                Ok(g) if !g.software => Placement::Gpu(g),
+                Ok(g) => {
+                    tracing::info!(node = %n.id, "only a software GPU ({}); running on the CPU (device = \"gpu\" forces it)", g.name);
+                    Placement::Cpu
+                }
                 Err(why) => {
                     tracing::info!(node = %n.id, "no GPU ({why}); running on the CPU");
                     Placement::Cpu

@@ -655,6 +655,11 @@ impl<'a> Loader<'a> {
                 .as_ref()
                 .and_then(|p| p.as_str().map(|s| (s.to_string(), p.loc.clone())))
             {
+                Some((p, _)) if p.is_empty() => {
+                    // No checkpoint: nodes start from random initialisation
+                    // (smoke runs and tests before a model exists).
+                    scope.insert(w.key.clone(), WeightsRef { resource: w.key.clone(), path: PathBuf::new(), prefix: String::new() });
+                }
                 Some((p, loc)) => {
                     let path = raw.dir.join(&p);
                     if !path.is_file() && !parent.contains_key(&w.key) {

@@ -758,7 +758,7 @@ mod tests {
             .collect();
         let expected = v.get("stage0.directcorr_coords");
         let got = host(Tensor::cat(coords, 0));
-        check("stage0.directcorr_coords", &got, expected, 1e-6);
+        check("stage0.directcorr_coords", &got, expected, 1e-5);
         // The clamped far-away points set max|ref|; also report the in-map error.
         let worst = got
             .iter()

@@ -22,6 +22,7 @@ fn create_gpu() -> Result<mvsflow_core::GpuContext, String> {
     let _ = BURN_GPU.set(device);
     Ok(mvsflow_core::GpuContext {
         name: format!("{} ({:?})", info.name, info.backend),
+        software: info.device_type == burn::tensor::wgpu::wgpu::DeviceType::Cpu,
         instance: setup.instance,
         adapter: setup.adapter,
         device: setup.device,

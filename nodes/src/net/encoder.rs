@@ -71,8 +71,16 @@ pub struct ResidualBlock {
 
 impl ResidualBlock {
     pub fn new(device: &Device, c_in: usize, c_out: usize, stride: usize) -> Self {
-        let downsample = if stride == 1 { vec![] } else { vec![conv(device, c_in, c_out, 1, stride)] };
-        ResidualBlock { conv1: conv(device, c_in, c_out, 3, stride), conv2: conv(device, c_out, c_out, 3, 1), downsample }
+        let downsample = if stride == 1 {
+            vec![]
+        } else {
+            vec![conv(device, c_in, c_out, 1, stride)]
+        };
+        ResidualBlock {
+            conv1: conv(device, c_in, c_out, 3, stride),
+            conv2: conv(device, c_out, c_out, 3, 1),
+            downsample,
+        }
     }
 
     /// (B,C_in,H,W) -> (B,C_out,H/stride,W/stride).
@@ -106,8 +114,14 @@ impl BasicEncoder {
     pub fn new(device: &Device, output_dim: usize) -> Self {
         BasicEncoder {
             conv1: conv(device, 3, 32, 7, 2),
-            layer1: vec![ResidualBlock::new(device, 32, 32, 1), ResidualBlock::new(device, 32, 32, 1)],
-            layer2: vec![ResidualBlock::new(device, 32, 64, 2), ResidualBlock::new(device, 64, 64, 1)],
+            layer1: vec![
+                ResidualBlock::new(device, 32, 32, 1),
+                ResidualBlock::new(device, 32, 32, 1),
+            ],
+            layer2: vec![
+                ResidualBlock::new(device, 32, 64, 2),
+                ResidualBlock::new(device, 64, 64, 1),
+            ],
             conv2: conv(device, 64, output_dim, 1, 1),
         }
     }
@@ -180,21 +194,40 @@ mod tests {
         let y = block.forward(Tensor::zeros([2, 32, 9, 11], &device), Norm::Instance);
         assert_eq!(y.dims(), [2, 64, 5, 6]);
         let enc = BasicEncoder::new(&device, 64);
-        assert_eq!(enc.forward(Tensor::zeros([1, 3, 16, 24], &device), Norm::None).dims(), [1, 64, 4, 6]);
+        assert_eq!(
+            enc.forward(Tensor::zeros([1, 3, 16, 24], &device), Norm::None)
+                .dims(),
+            [1, 64, 4, 6]
+        );
     }
 
     #[test]
     fn instance_norm_matches_definition() {
         let device = Device::flex();
-        let x = Tensor::<4>::from_data(TensorData::new((0..2 * 3 * 4 * 5).map(|i| ((i * 37) % 11) as f32).collect::<Vec<_>>(), [2, 3, 4, 5]), &device);
+        let x = Tensor::<4>::from_data(
+            TensorData::new(
+                (0..2 * 3 * 4 * 5)
+                    .map(|i| ((i * 37) % 11) as f32)
+                    .collect::<Vec<_>>(),
+                [2, 3, 4, 5],
+            ),
+            &device,
+        );
         let got = to_vec(Norm::Instance.forward(x.clone()));
         let data = to_vec(x);
         for (plane, chunk) in data.chunks(20).enumerate() {
             let mean = chunk.iter().map(|&v| v as f64).sum::<f64>() / 20.0;
-            let var = chunk.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / 20.0;
+            let var = chunk
+                .iter()
+                .map(|&v| (v as f64 - mean).powi(2))
+                .sum::<f64>()
+                / 20.0;
             for (i, &v) in chunk.iter().enumerate() {
                 let want = (v as f64 - mean) / (var + 1e-5).sqrt();
-                assert!((got[plane * 20 + i] as f64 - want).abs() < 1e-5, "plane {plane} elem {i}");
+                assert!(
+                    (got[plane * 20 + i] as f64 - want).abs() < 1e-5,
+                    "plane {plane} elem {i}"
+                );
             }
         }
     }
@@ -202,7 +235,13 @@ mod tests {
     #[test]
     fn split_context_applies_tanh_and_relu() {
         let device = Device::flex();
-        let out = Tensor::<4>::from_data(TensorData::new((0..128).map(|i| i as f32 - 100.0).collect::<Vec<_>>(), [1, 128, 1, 1]), &device);
+        let out = Tensor::<4>::from_data(
+            TensorData::new(
+                (0..128).map(|i| i as f32 - 100.0).collect::<Vec<_>>(),
+                [1, 128, 1, 1],
+            ),
+            &device,
+        );
         let (net, inp) = split_context(out);
         let (net, inp) = (to_vec(net), to_vec(inp));
         assert_eq!((net.len(), inp.len()), (64, 64));
@@ -213,18 +252,39 @@ mod tests {
 
     /// `fnet.out` for all 5 views and `cnet.out` on the reference view.
     fn encoder_parity(device: &Device, all_views: bool) {
-        let Some(v) = Vectors::load("test_scale1") else { return };
+        let Some(v) = Vectors::load("test_scale1") else {
+            return;
+        };
         let (fnet, cnet) = encoders(device);
         let x = images(&v, device);
         let expected = v.get("fnet.out");
         if all_views {
-            check("fnet.out", &to_vec(fnet.forward(x.clone(), Norm::Instance)), expected, 1e-5);
+            check(
+                "fnet.out",
+                &to_vec(fnet.forward(x.clone(), Norm::Instance)),
+                expected,
+                1e-5,
+            );
         } else {
             let per_view = expected.data.len() / expected.shape[1];
-            let reference_view = Recorded { shape: vec![1, 64, 24, 32], data: expected.data[..per_view].to_vec(), data_f64: None };
-            check("fnet.out[view 0]", &to_vec(fnet.forward(x.clone().narrow(0, 0, 1), Norm::Instance)), &reference_view, 1e-5);
+            let reference_view = Recorded {
+                shape: vec![1, 64, 24, 32],
+                data: expected.data[..per_view].to_vec(),
+                data_f64: None,
+            };
+            check(
+                "fnet.out[view 0]",
+                &to_vec(fnet.forward(x.clone().narrow(0, 0, 1), Norm::Instance)),
+                &reference_view,
+                1e-5,
+            );
         }
-        check("cnet.out", &to_vec(cnet.forward(x.narrow(0, 0, 1), Norm::None)), v.get("cnet.out"), 1e-5);
+        check(
+            "cnet.out",
+            &to_vec(cnet.forward(x.narrow(0, 0, 1), Norm::None)),
+            v.get("cnet.out"),
+            1e-5,
+        );
     }
 
     #[test]
@@ -239,11 +299,16 @@ mod tests {
         if crate::net::parity::parity_dir().is_none() {
             return;
         }
-        let device = match Device::wgpu_options().device_kind(DeviceKind::DefaultDevice).init() {
+        let device = match Device::wgpu_options()
+            .device_kind(DeviceKind::DefaultDevice)
+            .init()
+        {
             Ok(d) => d,
             // Another test of this binary already started the runtime (an adapter
             // was found then): reuse it.
-            Err(burn::tensor::wgpu::WgpuInitError::Registration { .. }) => Device::wgpu(DeviceKind::DefaultDevice),
+            Err(burn::tensor::wgpu::WgpuInitError::Registration { .. }) => {
+                Device::wgpu(DeviceKind::DefaultDevice)
+            }
             Err(e) => {
                 eprintln!("SKIPPED wgpu: {e}");
                 return;

@@ -29,10 +29,10 @@ pub fn parse_norm(s: &str) -> Result<Norm, NodeError> {
 
 /// An encoder from the node's `weights`, or randomly initialised (logged).
 pub fn encoder(ctx: &BuildCtx, device: &Device, output_dim: usize) -> Result<Arc<BasicEncoder>, NodeError> {
-    match ctx.weights {
+    match ctx.weights.filter(|w| !w.path.as_os_str().is_empty()) {
         Some(w) => shared_weights(&w.path, &w.prefix, device, |d| BasicEncoder::new(d, output_dim)),
         None => {
-            tracing::warn!(node = ctx.node_id, "no `weights`: the encoder is randomly initialised");
+            tracing::warn!(node = ctx.node_id, "no checkpoint: the encoder is randomly initialised");
             Ok(Arc::new(BasicEncoder::new(device, output_dim)))
         }
     }

@@ -38,10 +38,10 @@ impl NodeFactory for Factory {
     fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
         let device = burn_device(ctx.placement);
         let aggregations = params.usize("aggregations")?;
-        let update = match ctx.weights {
+        let update = match ctx.weights.filter(|w| !w.path.as_os_str().is_empty()) {
             Some(w) => shared_weights(&w.path, &w.prefix, &device, |d| UpdateBlock::new(d, aggregations))?,
             None => {
-                tracing::warn!(node = ctx.node_id, "no `weights`: the update block is randomly initialised");
+                tracing::warn!(node = ctx.node_id, "no checkpoint: the update block is randomly initialised");
                 Arc::new(UpdateBlock::new(&device, aggregations))
             }
         };

@@ -18,8 +18,8 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 use burn::module::Module;
 use burn::store::{
-    ApplyError, ApplyResult, ModuleSnapshot, ModuleStore, PytorchStore, SafetensorsStore, burn_pack,
-    map_indices_contiguous,
+    ApplyError, ApplyResult, ModuleSnapshot, ModuleStore, PytorchStore, SafetensorsStore,
+    burn_pack, map_indices_contiguous,
 };
 use burn::tensor::{Bytes, DType, Device};
 use mvsflow_core::NodeError;
@@ -44,7 +44,10 @@ impl CheckpointFormat {
         match path.extension().and_then(|e| e.to_str()) {
             Some("pth" | "pt") => Ok(CheckpointFormat::Pytorch),
             Some("safetensors") => Ok(CheckpointFormat::Safetensors),
-            _ => Err(NodeError::file(path, "unknown checkpoint format; expected a `.pth`/`.pt` or `.safetensors` file")),
+            _ => Err(NodeError::file(
+                path,
+                "unknown checkpoint format; expected a `.pth`/`.pt` or `.safetensors` file",
+            )),
         }
     }
 }
@@ -53,7 +56,11 @@ impl CheckpointFormat {
 /// without the DataParallel `module.`, like the keys.
 fn normalize_prefix(prefix: &str) -> &str {
     let p = prefix.trim_end_matches('.');
-    if p == "module" { "" } else { p.strip_prefix("module.").unwrap_or(p) }
+    if p == "module" {
+        ""
+    } else {
+        p.strip_prefix("module.").unwrap_or(p)
+    }
 }
 
 /// The remapping rules, applied in order to every key: strip `module.`,
@@ -63,7 +70,10 @@ fn remapping(prefix: &str) -> Vec<(String, String)> {
     let mut rules = vec![(r"^module\.".to_string(), String::new())];
     if !prefix.is_empty() {
         rules.push(("^".to_string(), OUTSIDE.to_string()));
-        rules.push((format!("^{}{}\\.", regex_escape(OUTSIDE), regex_escape(prefix)), String::new()));
+        rules.push((
+            format!("^{}{}\\.", regex_escape(OUTSIDE), regex_escape(prefix)),
+            String::new(),
+        ));
     }
     rules
 }
@@ -91,14 +101,20 @@ impl Store {
         let rules = remapping(prefix);
         Ok(match CheckpointFormat::of(path)? {
             CheckpointFormat::Pytorch => {
-                let mut s = PytorchStore::from_file(path).map_indices_contiguous(contiguous).allow_partial(true).validate(false);
+                let mut s = PytorchStore::from_file(path)
+                    .map_indices_contiguous(contiguous)
+                    .allow_partial(true)
+                    .validate(false);
                 for (from, to) in rules {
                     s = s.with_key_remapping(from, to);
                 }
                 Store::Pytorch(s)
             }
             CheckpointFormat::Safetensors => {
-                let mut s = SafetensorsStore::from_file(path).map_indices_contiguous(contiguous).allow_partial(true).validate(false);
+                let mut s = SafetensorsStore::from_file(path)
+                    .map_indices_contiguous(contiguous)
+                    .allow_partial(true)
+                    .validate(false);
                 for (from, to) in rules {
                     s = s.with_key_remapping(from, to);
                 }
@@ -107,7 +123,11 @@ impl Store {
         })
     }
 
-    fn apply<M: ModuleSnapshot>(&mut self, path: &Path, module: &mut M) -> Result<ApplyResult, NodeError> {
+    fn apply<M: ModuleSnapshot>(
+        &mut self,
+        path: &Path,
+        module: &mut M,
+    ) -> Result<ApplyResult, NodeError> {
         let read_err = |e: String| NodeError::file(path, format!("cannot read checkpoint: {e}"));
         match self {
             Store::Pytorch(s) => module.load_from(s).map_err(|e| read_err(e.to_string())),
@@ -131,7 +151,15 @@ fn original_names(path: &Path, prefix: &str) -> Result<HashMap<String, String>, 
     let raw = Store::open(path, prefix, false)?.keys(path)?;
     let dummies = raw
         .into_iter()
-        .map(|name| burn_pack::Tensor::new(name, DType::F32, [0usize], None, Bytes::from_elems(Vec::<f32>::new())))
+        .map(|name| {
+            burn_pack::Tensor::new(
+                name,
+                DType::F32,
+                [0usize],
+                None,
+                Bytes::from_elems(Vec::<f32>::new()),
+            )
+        })
         .collect();
     let (_, renamed) = map_indices_contiguous(dummies);
     Ok(renamed.into_iter().collect())
@@ -143,54 +171,109 @@ fn original_names(path: &Path, prefix: &str) -> Result<HashMap<String, String>, 
 /// Returns how many tensors were applied. Every missing key, unexpected key
 /// under the prefix and shape mismatch is reported in one error; on error
 /// `module` may have been partly overwritten.
-pub fn load_checkpoint_prefix<M: Module>(path: &Path, prefix: &str, module: &mut M) -> Result<usize, NodeError> {
+pub fn load_checkpoint_prefix<M: Module>(
+    path: &Path,
+    prefix: &str,
+    module: &mut M,
+) -> Result<usize, NodeError> {
     let prefix = normalize_prefix(prefix);
-    let valid_segment = |seg: &str| !seg.is_empty() && seg.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+    let valid_segment =
+        |seg: &str| !seg.is_empty() && seg.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
     if !prefix.is_empty() && !prefix.split('.').all(valid_segment) {
-        return Err(NodeError::file(path, format!("invalid key prefix `{prefix}`; expected dot-separated names like `module.fnet`")));
+        return Err(NodeError::file(
+            path,
+            format!(
+                "invalid key prefix `{prefix}`; expected dot-separated names like `module.fnet`"
+            ),
+        ));
     }
     let result = Store::open(path, prefix, true)?.apply(path, module)?;
-    let unexpected: Vec<&String> = result.unused.iter().filter(|k| !k.starts_with(OUTSIDE)).collect();
+    let unexpected: Vec<&String> = result
+        .unused
+        .iter()
+        .filter(|k| !k.starts_with(OUTSIDE))
+        .collect();
     if result.missing.is_empty() && result.errors.is_empty() && unexpected.is_empty() {
         return Ok(result.applied.len());
     }
 
     let originals = original_names(path, prefix)?;
-    let full = |key: &str| if prefix.is_empty() { key.to_string() } else { format!("{prefix}.{key}") };
-    let file_key = |key: &str| originals.get(key).map(String::as_str).unwrap_or(key).to_string();
+    let full = |key: &str| {
+        if prefix.is_empty() {
+            key.to_string()
+        } else {
+            format!("{prefix}.{key}")
+        }
+    };
+    let file_key = |key: &str| {
+        originals
+            .get(key)
+            .map(String::as_str)
+            .unwrap_or(key)
+            .to_string()
+    };
     let named = |key: &str| {
         let in_file = file_key(key);
-        if in_file == key { format!("key `{}`", full(key)) } else { format!("key `{}` (checkpoint `{}`)", full(key), full(&in_file)) }
+        if in_file == key {
+            format!("key `{}`", full(key))
+        } else {
+            format!("key `{}` (checkpoint `{}`)", full(key), full(&in_file))
+        }
     };
-    let mut problems: Vec<String> = result.missing.iter().map(|(key, _)| format!("missing key `{}`", full(key))).collect();
+    let mut problems: Vec<String> = result
+        .missing
+        .iter()
+        .map(|(key, _)| format!("missing key `{}`", full(key)))
+        .collect();
     for e in &result.errors {
         problems.push(match e {
-            ApplyError::ShapeMismatch { path: key, expected, found } => format!(
+            ApplyError::ShapeMismatch {
+                path: key,
+                expected,
+                found,
+            } => format!(
                 "{}: checkpoint shape {:?}, model expects {:?}",
                 named(key),
                 found.as_slice(),
                 expected.as_slice()
             ),
-            ApplyError::DTypeMismatch { path: key, expected, found } => {
-                format!("{}: checkpoint dtype {found:?}, model expects {expected:?}", named(key))
+            ApplyError::DTypeMismatch {
+                path: key,
+                expected,
+                found,
+            } => {
+                format!(
+                    "{}: checkpoint dtype {found:?}, model expects {expected:?}",
+                    named(key)
+                )
             }
-            ApplyError::AdapterError { path: key, message } | ApplyError::LoadError { path: key, message } => {
+            ApplyError::AdapterError { path: key, message }
+            | ApplyError::LoadError { path: key, message } => {
                 format!("{}: {message}", named(key))
             }
         });
     }
-    let mut unexpected: Vec<String> = unexpected.iter().map(|k| format!("unexpected key `{}`", full(&file_key(k)))).collect();
+    let mut unexpected: Vec<String> = unexpected
+        .iter()
+        .map(|k| format!("unexpected key `{}`", full(&file_key(k))))
+        .collect();
     unexpected.sort();
     problems.extend(unexpected);
 
-    let scope = if prefix.is_empty() { String::new() } else { format!(" under `{prefix}.`") };
+    let scope = if prefix.is_empty() {
+        String::new()
+    } else {
+        format!(" under `{prefix}.`")
+    };
     let mut message = format!(
         "checkpoint does not fit the model{scope} ({} problem{}; keys without the leading `module.`):",
         problems.len(),
         if problems.len() == 1 { "" } else { "s" }
     );
     if result.applied.is_empty() && result.errors.is_empty() && !prefix.is_empty() {
-        message.push_str(&format!("\n  no key of the checkpoint starts with `{prefix}.`"));
+        message.push_str(&format!(
+            "\n  no key of the checkpoint starts with `{prefix}.`"
+        ));
     }
     for p in &problems {
         message.push_str("\n  ");
@@ -205,7 +288,11 @@ pub fn load_checkpoint<M: Module>(path: &Path, module: &mut M) -> Result<usize, 
 }
 
 /// The whole network from a published checkpoint.
-pub fn load_cer_mvs(path: &Path, device: &Device, aggregations: usize) -> Result<CerMvs, NodeError> {
+pub fn load_cer_mvs(
+    path: &Path,
+    device: &Device,
+    aggregations: usize,
+) -> Result<CerMvs, NodeError> {
     let mut model = CerMvs::new(device, aggregations);
     load_checkpoint(path, &mut model)?;
     Ok(model)
@@ -226,14 +313,29 @@ fn shared_store() -> &'static Mutex<HashMap<SharedKey, Arc<dyn Any + Send + Sync
 /// one type but different parameter shapes (e.g. other `aggregations`) are
 /// kept apart. The device is keyed by its `Debug` form, so an autodiff
 /// device and its plain inner device hold separate copies.
-pub fn shared_weights<M>(path: &Path, prefix: &str, device: &Device, build: impl FnOnce(&Device) -> M) -> Result<Arc<M>, NodeError>
+pub fn shared_weights<M>(
+    path: &Path,
+    prefix: &str,
+    device: &Device,
+    build: impl FnOnce(&Device) -> M,
+) -> Result<Arc<M>, NodeError>
 where
     M: Module + Send + Sync + 'static,
 {
     let canonical = std::fs::canonicalize(path).map_err(|e| NodeError::io(path, e))?;
     let mut module = build(device);
-    let structure: String = module.collect(None, None, false).iter().map(|t| format!("{}{:?};", t.name, t.shape.as_slice())).collect();
-    let key: SharedKey = (canonical.clone(), normalize_prefix(prefix).to_string(), format!("{device:?}"), TypeId::of::<M>(), structure);
+    let structure: String = module
+        .collect(None, None, false)
+        .iter()
+        .map(|t| format!("{}{:?};", t.name, t.shape.as_slice()))
+        .collect();
+    let key: SharedKey = (
+        canonical.clone(),
+        normalize_prefix(prefix).to_string(),
+        format!("{device:?}"),
+        TypeId::of::<M>(),
+        structure,
+    );
     // Held while loading, so concurrent first users load once.
     let mut store = shared_store().lock().unwrap_or_else(|p| p.into_inner());
     if let Some(hit) = store.get(&key)
@@ -269,7 +371,10 @@ mod tests {
     impl ModuleVisitor for Values {
         fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
             let t = p.val();
-            self.0.push((t.dims().to_vec(), t.into_data().try_to_vec::<f32>().expect("f32 parameter")));
+            self.0.push((
+                t.dims().to_vec(),
+                t.into_data().try_to_vec::<f32>().expect("f32 parameter"),
+            ));
         }
     }
     fn values<M: Module>(m: &M) -> Vec<(Vec<usize>, Vec<f32>)> {
@@ -284,15 +389,25 @@ mod tests {
         let device = Device::flex();
         let mut from_pth = CerMvs::new(&device, 1);
         let mut from_st = CerMvs::new(&device, 1);
-        assert_eq!(load_checkpoint(&dir.join("weights.pth"), &mut from_pth).expect("pth loads"), 62);
-        assert_eq!(load_checkpoint(&dir.join("weights.safetensors"), &mut from_st).expect("safetensors loads"), 62);
+        assert_eq!(
+            load_checkpoint(&dir.join("weights.pth"), &mut from_pth).expect("pth loads"),
+            62
+        );
+        assert_eq!(
+            load_checkpoint(&dir.join("weights.safetensors"), &mut from_st)
+                .expect("safetensors loads"),
+            62
+        );
         let (a, b) = (values(&from_pth), values(&from_st));
         assert_eq!(a.len(), 62);
         assert!(a == b, "the .pth and .safetensors loads differ");
         // The first parameter is fnet.conv1.weight; its sum as torch computes it.
         let sum: f64 = a[0].1.iter().map(|&v| v as f64).sum();
         assert_eq!(a[0].0, vec![32, 3, 7, 7]);
-        assert!((sum - -2.007065).abs() < 1e-4, "fnet.conv1.weight sum {sum}");
+        assert!(
+            (sum - -2.007065).abs() < 1e-4,
+            "fnet.conv1.weight sum {sum}"
+        );
         // The loaded values replaced the random init.
         assert!(values(&CerMvs::new(&device, 1))[0].1 != a[0].1);
     }
@@ -307,11 +422,15 @@ mod tests {
         for prefix in ["module.fnet", "fnet"] {
             let mut fnet = BasicEncoder::new(&device, FEATURE_DIM);
             let applied = load_checkpoint_prefix(&path, prefix, &mut fnet).expect("fnet loads");
-            assert_eq!(applied, 11);
+            assert_eq!(applied, 22);
             assert!(values(&fnet) == values(&whole.fnet));
         }
         let mut block = crate::net::update::UpdateBlock::new(&device, 1);
-        assert_eq!(load_checkpoint_prefix(&path, "module.update_block", &mut block).expect("update block loads"), 14);
+        assert_eq!(
+            load_checkpoint_prefix(&path, "module.update_block", &mut block)
+                .expect("update block loads"),
+            18
+        );
     }
 
     #[test]
@@ -319,9 +438,17 @@ mod tests {
         let Some(dir) = parity_dir() else { return };
         let path = dir.join("weights.pth");
         let mut model = CerMvs::new(&Device::flex(), 2);
-        let err = load_checkpoint(&path, &mut model).expect_err("corr encoder input differs").to_string();
+        let err = load_checkpoint(&path, &mut model)
+            .expect_err("corr encoder input differs")
+            .to_string();
         eprintln!("{err}");
-        assert!(err.contains(&format!("{}: checkpoint does not fit the model (1 problem", path.display())), "{err}");
+        assert!(
+            err.contains(&format!(
+                "{}: checkpoint does not fit the model (1 problem",
+                path.display()
+            )),
+            "{err}"
+        );
         assert!(
             err.contains("key `update_block.corr_encoder.0.weight`: checkpoint shape [64, 33, 1, 1], model expects [64, 66, 1, 1]"),
             "{err}"
@@ -334,13 +461,20 @@ mod tests {
         // cnet's keys loaded into a 64-channel encoder: the output conv differs.
         let path = dir.join("weights.safetensors");
         let mut cnet_as_fnet = BasicEncoder::new(&Device::flex(), FEATURE_DIM);
-        let err = load_checkpoint_prefix(&path, "module.cnet", &mut cnet_as_fnet).expect_err("128 vs 64").to_string();
+        let err = load_checkpoint_prefix(&path, "module.cnet", &mut cnet_as_fnet)
+            .expect_err("128 vs 64")
+            .to_string();
         assert!(err.contains("key `cnet.conv2.weight`: checkpoint shape [128, 64, 1, 1], model expects [64, 64, 1, 1]"), "{err}");
-        assert!(err.contains("key `cnet.conv2.bias`: checkpoint shape [128], model expects [64]"), "{err}");
+        assert!(
+            err.contains("key `cnet.conv2.bias`: checkpoint shape [128], model expects [64]"),
+            "{err}"
+        );
         // delta0.2 in the file is element 1 of `delta0`.
         let mut block = crate::net::update::UpdateBlock::new(&Device::flex(), 1);
         block.delta0.swap(0, 1);
-        let err = load_checkpoint_prefix(&path, "module.update_block", &mut block).expect_err("swapped convs").to_string();
+        let err = load_checkpoint_prefix(&path, "module.update_block", &mut block)
+            .expect_err("swapped convs")
+            .to_string();
         assert!(
             err.contains("key `update_block.delta0.1.weight` (checkpoint `update_block.delta0.2.weight`): checkpoint shape [1, 256, 3, 3], model expects [256, 64, 3, 3]"),
             "{err}"
@@ -353,11 +487,15 @@ mod tests {
         let bytes = std::fs::read(dir.join("weights.safetensors")).expect("weights readable");
         let st = safetensors::SafeTensors::deserialize(&bytes).expect("valid safetensors");
         let extra = vec![0u8; 16];
-        let mut views: Vec<(String, safetensors::tensor::TensorView)> =
-            st.tensors().into_iter().filter(|(name, _)| name != drop).collect();
+        let mut views: Vec<(String, safetensors::tensor::TensorView)> = st
+            .tensors()
+            .into_iter()
+            .filter(|(name, _)| name != drop)
+            .collect();
         views.push((
             "module.fnet.extra.weight".into(),
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![4], &extra).expect("4 f32"),
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![4], &extra)
+                .expect("4 f32"),
         ));
         safetensors::serialize_to_file(views, None, out).expect("write filtered copy");
     }
@@ -369,26 +507,51 @@ mod tests {
         let path = tmp.path().join("filtered.safetensors");
         filtered_copy(&dir, "module.fnet.conv1.weight", &path);
         let mut model = CerMvs::new(&Device::flex(), 1);
-        let err = load_checkpoint(&path, &mut model).expect_err("one key missing, one extra").to_string();
+        let err = load_checkpoint(&path, &mut model)
+            .expect_err("one key missing, one extra")
+            .to_string();
         eprintln!("{err}");
-        assert!(err.contains("(2 problems; keys without the leading `module.`)"), "{err}");
-        assert!(err.contains("\n  missing key `fnet.conv1.weight`\n  unexpected key `fnet.extra.weight`"), "{err}");
+        assert!(
+            err.contains("(2 problems; keys without the leading `module.`)"),
+            "{err}"
+        );
+        assert!(
+            err.contains(
+                "\n  missing key `fnet.conv1.weight`\n  unexpected key `fnet.extra.weight`"
+            ),
+            "{err}"
+        );
         // Loading only cnet from the same file is fine: fnet's problems are outside the prefix.
         let mut cnet = BasicEncoder::new(&Device::flex(), crate::net::encoder::CONTEXT_DIM);
-        assert_eq!(load_checkpoint_prefix(&path, "module.cnet", &mut cnet).expect("cnet loads"), 11);
+        assert_eq!(
+            load_checkpoint_prefix(&path, "module.cnet", &mut cnet).expect("cnet loads"),
+            22
+        );
         // A prefix that names nothing.
         let mut none = BasicEncoder::new(&Device::flex(), FEATURE_DIM);
-        let err = load_checkpoint_prefix(&path, "module.fnett", &mut none).expect_err("nothing there").to_string();
-        assert!(err.contains("no key of the checkpoint starts with `fnett.`"), "{err}");
+        let err = load_checkpoint_prefix(&path, "module.fnett", &mut none)
+            .expect_err("nothing there")
+            .to_string();
+        assert!(
+            err.contains("no key of the checkpoint starts with `fnett.`"),
+            "{err}"
+        );
     }
 
     #[test]
     fn unknown_extension_and_missing_file() {
         let mut m = BasicEncoder::new(&Device::flex(), FEATURE_DIM);
-        let err = load_checkpoint(Path::new("weights.bin"), &mut m).expect_err("extension").to_string();
+        let err = load_checkpoint(Path::new("weights.bin"), &mut m)
+            .expect_err("extension")
+            .to_string();
         assert!(err.contains("unknown checkpoint format"), "{err}");
-        let err = load_checkpoint(Path::new("/nonexistent/weights.pth"), &mut m).expect_err("no file").to_string();
-        assert!(err.starts_with("/nonexistent/weights.pth: cannot read checkpoint"), "{err}");
+        let err = load_checkpoint(Path::new("/nonexistent/weights.pth"), &mut m)
+            .expect_err("no file")
+            .to_string();
+        assert!(
+            err.starts_with("/nonexistent/weights.pth: cannot read checkpoint"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -400,12 +563,18 @@ mod tests {
         let a = shared_weights(&path, "module.fnet", &device, build).expect("loads");
         let b = shared_weights(&path, "fnet", &device, build).expect("loads");
         assert!(Arc::ptr_eq(&a, &b));
-        let c = shared_weights(&path, "module.cnet", &device, |d| BasicEncoder::new(d, crate::net::encoder::CONTEXT_DIM)).expect("loads");
+        let c = shared_weights(&path, "module.cnet", &device, |d| {
+            BasicEncoder::new(d, crate::net::encoder::CONTEXT_DIM)
+        })
+        .expect("loads");
         assert_eq!(c.conv2.weight.val().dims(), [128, 64, 1, 1]);
-        let autodiff = shared_weights(&path, "module.fnet", &device.clone().autodiff(), build).expect("loads");
+        let autodiff =
+            shared_weights(&path, "module.fnet", &device.clone().autodiff(), build).expect("loads");
         assert!(!Arc::ptr_eq(&a, &autodiff));
         // Same type, other shapes: a separate entry, which fails to load.
-        let err = shared_weights(&path, "", &device, |d| CerMvs::new(d, 2)).expect_err("66 vs 33").to_string();
+        let err = shared_weights(&path, "", &device, |d| CerMvs::new(d, 2))
+            .expect_err("66 vs 33")
+            .to_string();
         assert!(err.contains("corr_encoder.0.weight"), "{err}");
         assert!(shared_weights(&path, "", &device, |d| CerMvs::new(d, 1)).is_ok());
     }
