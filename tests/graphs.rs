@@ -1,6 +1,5 @@
 //! Every graph in graphs/ validates and runs end to end on a tiny scene.
 
-use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
 use mvsflow_nodes::io::{pfm, ply};
 
 use crate::common::{mvsflow, project_root, stderr, stdout};
@@ -27,7 +26,9 @@ fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
 /// A graph declaring `[graph.inputs]` is a subgraph: it is validated as
 /// part of the graphs that include it.
 fn is_subgraph(path: &std::path::Path) -> bool {
-    std::fs::read_to_string(path).unwrap().contains("[graph.inputs]")
+    std::fs::read_to_string(path)
+        .unwrap()
+        .contains("[graph.inputs]")
 }
 
 #[test]
@@ -66,20 +67,17 @@ fn demo_runs_end_to_end() {
         "the run ends by saying what it wrote: {text}"
     );
 
-    // The PFMs are the scene's exact depth, row order and all.
-    let scene = SyntheticScene::new(SceneParams {
-        width: 64,
-        height: 48,
-        views: 3,
-        neighbours: 4,
-        seed: 5,
-        ..Default::default()
-    });
+    // The network's depth maps at 1/4 resolution, previews of both depths.
     for i in 0..3 {
         let written = pfm::read_pfm(out.path().join(format!("depth/{i:08}.pfm"))).unwrap();
-        let truth = scene.render(i).unwrap();
-        assert_eq!(&written, truth.gt_depth.as_deref().unwrap());
+        assert_eq!((written.width, written.height), (16, 12));
+        assert!(written.data.iter().all(|d| d.is_finite() && *d >= 0.0));
         assert!(out.path().join(format!("depth_png/{i:08}.png")).is_file());
+        assert!(
+            out.path()
+                .join(format!("gt_depth_png/{i:08}.png"))
+                .is_file()
+        );
     }
     let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
     // stride 2 over 3 views of 64x48, every pixel has depth.

@@ -119,7 +119,14 @@ fn create_gpu() -> Result<GpuContext, String> {
     let name = format!("{} ({:?})", info.name, info.backend);
     tracing::info!(adapter = %name, "GPU device created");
     let software = info.device_type == wgpu::DeviceType::Cpu;
-    Ok(GpuContext { name, software, instance, adapter, device, queue })
+    Ok(GpuContext {
+        name,
+        software,
+        instance,
+        adapter,
+        device,
+        queue,
+    })
 }
 
 #[cfg(not(feature = "gpu"))]

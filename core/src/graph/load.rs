@@ -658,7 +658,14 @@ impl<'a> Loader<'a> {
                 Some((p, _)) if p.is_empty() => {
                     // No checkpoint: nodes start from random initialisation
                     // (smoke runs and tests before a model exists).
-                    scope.insert(w.key.clone(), WeightsRef { resource: w.key.clone(), path: PathBuf::new(), prefix: String::new() });
+                    scope.insert(
+                        w.key.clone(),
+                        WeightsRef {
+                            resource: w.key.clone(),
+                            path: PathBuf::new(),
+                            prefix: String::new(),
+                        },
+                    );
                 }
                 Some((p, loc)) => {
                     let path = raw.dir.join(&p);

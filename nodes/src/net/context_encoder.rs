@@ -6,8 +6,8 @@ use std::sync::Arc;
 
 use burn::tensor::Device;
 use mvsflow_core::{
-    BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs, ParamSpec,
-    Params, PortSpec, RunCtx,
+    BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
+    ParamSpec, Params, PortSpec, RunCtx,
 };
 
 use crate::net::device::burn_device;
@@ -21,13 +21,41 @@ pub struct Factory;
 
 impl NodeFactory for Factory {
     fn descriptor(&self) -> NodeDescriptor {
-        let d = NodeDescriptor::new("net.context_encoder", NodeKind::Map, "Context of the reference view: initial GRU state and context input (RAFT `cnet`)")
-            .input(PortSpec::new("views", VIEW_SET, "Reference view (neighbours are ignored)"))
-            .output(PortSpec::new("context", CONTEXT, "net = tanh(first 64 ch.), inp = relu(last 64 ch.), at 1/4 resolution"))
-            .param(ParamSpec::float("rescale", 1.0, "Resize the image by this factor first (multi-resolution inference: 1 and 2)").range(0.125, 8.0))
-            .param(ParamSpec::choice("norm", &NORMS, "none", "Normalisation after each convolution (published cnet: none)"))
-            .with_weights();
-        if cfg!(feature = "gpu") { d.with_gpu() } else { d }
+        let d = NodeDescriptor::new(
+            "net.context_encoder",
+            NodeKind::Map,
+            "Context of the reference view: initial GRU state and context input (RAFT `cnet`)",
+        )
+        .input(PortSpec::new(
+            "views",
+            VIEW_SET,
+            "Reference view (neighbours are ignored)",
+        ))
+        .output(PortSpec::new(
+            "context",
+            CONTEXT,
+            "net = tanh(first 64 ch.), inp = relu(last 64 ch.), at 1/4 resolution",
+        ))
+        .param(
+            ParamSpec::float(
+                "rescale",
+                1.0,
+                "Resize the image by this factor first (multi-resolution inference: 1 and 2)",
+            )
+            .range(0.125, 8.0),
+        )
+        .param(ParamSpec::choice(
+            "norm",
+            &NORMS,
+            "none",
+            "Normalisation after each convolution (published cnet: none)",
+        ))
+        .with_weights();
+        if cfg!(feature = "gpu") {
+            d.with_gpu()
+        } else {
+            d
+        }
     }
 
     fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
@@ -51,7 +79,11 @@ struct ContextEncoder {
 impl MapNode for ContextEncoder {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
         let views = inputs.get::<ViewSet>("views")?;
-        let reference_only = ViewSet { reference: views.reference.clone(), neighbours: vec![], scale: views.scale };
+        let reference_only = ViewSet {
+            reference: views.reference.clone(),
+            neighbours: vec![],
+            scale: views.scale,
+        };
         let input = inputs::prepare(&reference_only, self.rescale, &self.device);
         let (net, inp) = split_context(self.encoder.forward(input.images, self.norm));
         Ok(Outputs::new().with("context", Context { net, inp }))

@@ -17,7 +17,9 @@ pub fn install() {
 
 #[cfg(feature = "gpu")]
 fn create_gpu() -> Result<mvsflow_core::GpuContext, String> {
-    let (device, setup) = Device::wgpu_options().init_with_setup().map_err(|e| format!("no GPU adapter ({e})"))?;
+    let (device, setup) = Device::wgpu_options()
+        .init_with_setup()
+        .map_err(|e| format!("no GPU adapter ({e})"))?;
     let info = setup.adapter.get_info();
     let _ = BURN_GPU.set(device);
     Ok(mvsflow_core::GpuContext {
@@ -49,9 +51,15 @@ pub fn burn_device(placement: &Placement) -> Device {
 }
 
 /// Tensor to host f32 values, as a node error on failure.
-pub fn host_values<const D: usize>(t: burn::tensor::Tensor<D>) -> Result<Vec<f32>, mvsflow_core::NodeError> {
+pub fn host_values<const D: usize>(
+    t: burn::tensor::Tensor<D>,
+) -> Result<Vec<f32>, mvsflow_core::NodeError> {
     t.try_into_data()
-        .map_err(|e| mvsflow_core::NodeError::msg(format!("reading a tensor from the device: {e:?}")))?
+        .map_err(|e| {
+            mvsflow_core::NodeError::msg(format!("reading a tensor from the device: {e:?}"))
+        })?
         .try_into_vec::<f32>()
-        .map_err(|e| mvsflow_core::NodeError::msg(format!("reading a tensor from the device: {e:?}")))
+        .map_err(|e| {
+            mvsflow_core::NodeError::msg(format!("reading a tensor from the device: {e:?}"))
+        })
 }

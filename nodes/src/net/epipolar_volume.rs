@@ -7,8 +7,8 @@
 use std::str::FromStr;
 
 use mvsflow_core::{
-    BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs, ParamSpec,
-    Params, PortSpec, RunCtx,
+    BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
+    ParamSpec, Params, PortSpec, RunCtx,
 };
 
 use crate::net::correlation::{Aggregation, CorrelationPyramid, pair_projections};
@@ -20,13 +20,48 @@ pub struct Factory;
 
 impl NodeFactory for Factory {
     fn descriptor(&self) -> NodeDescriptor {
-        NodeDescriptor::new("net.epipolar_volume", NodeKind::Map, "Correlation pyramid of one cascade stage over all neighbours")
-            .input(PortSpec::new("features", FEATURES, "Feature maps and cameras of every view"))
-            .input(PortSpec::new("hypotheses", HYPOTHESES, "The stage's hypotheses (net.cascade)"))
-            .output(PortSpec::new("volume", COST_VOLUME, "Pyramid levels (1, N, D_l, H/4, W/4) and the aggregations"))
-            .param(ParamSpec::int("pyramid_levels", 3, "Pyramid levels L (average-pooled by 2 along the hypotheses)").range(1.0, 8.0))
-            .param(ParamSpec::int("lookup_radius", 5, "Lookup radius R: 2R+1 samples per level").range(0.0, 32.0))
-            .param(ParamSpec::str_list("aggregation", Some(&AGGREGATIONS), &["mean"], "How lookups combine over neighbours; each adds L·(2R+1) channels"))
+        NodeDescriptor::new(
+            "net.epipolar_volume",
+            NodeKind::Map,
+            "Correlation pyramid of one cascade stage over all neighbours",
+        )
+        .input(PortSpec::new(
+            "features",
+            FEATURES,
+            "Feature maps and cameras of every view",
+        ))
+        .input(PortSpec::new(
+            "hypotheses",
+            HYPOTHESES,
+            "The stage's hypotheses (net.cascade)",
+        ))
+        .output(PortSpec::new(
+            "volume",
+            COST_VOLUME,
+            "Pyramid levels (1, N, D_l, H/4, W/4) and the aggregations",
+        ))
+        .param(
+            ParamSpec::int(
+                "pyramid_levels",
+                3,
+                "Pyramid levels L (average-pooled by 2 along the hypotheses)",
+            )
+            .range(1.0, 8.0),
+        )
+        .param(
+            ParamSpec::int(
+                "lookup_radius",
+                5,
+                "Lookup radius R: 2R+1 samples per level",
+            )
+            .range(0.0, 32.0),
+        )
+        .param(ParamSpec::str_list(
+            "aggregation",
+            Some(&AGGREGATIONS),
+            &["mean"],
+            "How lookups combine over neighbours; each adds L·(2R+1) channels",
+        ))
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
@@ -54,12 +89,31 @@ impl MapNode for EpipolarVolume {
         let features = inputs.get::<Features>("features")?;
         let plan = inputs.get::<StagePlan>("hypotheses")?;
         if features.maps.dims()[1] < 2 {
-            return Err(NodeError::msg("the view set has no neighbour view: a cost volume needs at least one"));
+            return Err(NodeError::msg(
+                "the view set has no neighbour view: a cost volume needs at least one",
+            ));
         }
         let err = |e: crate::net::correlation::CorrelationError| NodeError::msg(e.to_string());
-        let projections = pair_projections(features.cam_from_world.clone(), features.pixel_from_cam.clone()).map_err(err)?;
-        let pyramid = CorrelationPyramid::build(features.maps.clone(), &projections, plan.hypotheses.clone(), self.levels, self.radius)
-            .map_err(err)?;
-        Ok(Outputs::new().with("volume", CostVolume { pyramid, aggregations: self.aggregations.clone(), scale: features.scale }))
+        let projections = pair_projections(
+            features.cam_from_world.clone(),
+            features.pixel_from_cam.clone(),
+        )
+        .map_err(err)?;
+        let pyramid = CorrelationPyramid::build(
+            features.maps.clone(),
+            &projections,
+            plan.hypotheses.clone(),
+            self.levels,
+            self.radius,
+        )
+        .map_err(err)?;
+        Ok(Outputs::new().with(
+            "volume",
+            CostVolume {
+                pyramid,
+                aggregations: self.aggregations.clone(),
+                scale: features.scale,
+            },
+        ))
     }
 }

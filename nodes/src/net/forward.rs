@@ -7,8 +7,8 @@
 use burn::tensor::{Device, Tensor};
 
 use crate::net::correlation::{
-    Aggregation, CorrelationError, CorrelationPyramid, Hypotheses, aggregate, cascade_hypothesis_count,
-    pair_projections,
+    Aggregation, CorrelationError, CorrelationPyramid, Hypotheses, aggregate,
+    cascade_hypothesis_count, pair_projections,
 };
 use crate::net::encoder::{Norm, split_context};
 use crate::net::model::CerMvs;
@@ -42,7 +42,11 @@ impl Default for NetConfig {
         let (levels, radius) = (3, 5);
         NetConfig {
             stages: vec![
-                StageConfig { hypothesis_count: 64, increment: MAX_DISPARITY / 64.0, iterations: 8 },
+                StageConfig {
+                    hypothesis_count: 64,
+                    increment: MAX_DISPARITY / 64.0,
+                    iterations: 8,
+                },
                 StageConfig {
                     hypothesis_count: cascade_hypothesis_count(radius, levels),
                     increment: MAX_DISPARITY / 320.0,
@@ -186,7 +190,10 @@ mod tests {
     }
 
     fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
-        t.clone().into_data().try_to_vec::<f32>().expect("f32 tensor")
+        t.clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32 tensor")
     }
 
     fn run(file: &str, device: &Device) -> Option<(Vectors, ForwardOutput)> {
@@ -219,19 +226,48 @@ mod tests {
     #[test]
     fn forward_matches_reference_scale1() {
         let device = Device::flex();
-        let Some((vec, out)) = run("test_scale1", &device) else { return };
-        check("iter0.net", &values(out.first_state.as_ref().expect("state")), vec.get("iter0.net"), 1e-5);
-        check("stage0.corr_pyramid0", &values(&out.volumes[0].clone().permute([0, 1, 3, 4, 2])), vec.get("stage0.corr_pyramid0"), 1e-4);
-        check("stage1.corr_pyramid0", &values(&out.volumes[1].clone().permute([0, 1, 3, 4, 2])), vec.get("stage1.corr_pyramid0"), 1e-4);
+        let Some((vec, out)) = run("test_scale1", &device) else {
+            return;
+        };
+        check(
+            "iter0.net",
+            &values(out.first_state.as_ref().expect("state")),
+            vec.get("iter0.net"),
+            1e-5,
+        );
+        check(
+            "stage0.corr_pyramid0",
+            &values(&out.volumes[0].clone().permute([0, 1, 3, 4, 2])),
+            vec.get("stage0.corr_pyramid0"),
+            1e-4,
+        );
+        check(
+            "stage1.corr_pyramid0",
+            &values(&out.volumes[1].clone().permute([0, 1, 3, 4, 2])),
+            vec.get("stage1.corr_pyramid0"),
+            1e-4,
+        );
         check_trajectory(&vec, &out);
     }
 
     #[test]
     fn forward_matches_reference_scale2() {
         let device = Device::flex();
-        let Some((vec, out)) = run("test_scale2", &device) else { return };
-        check("stage0.disps_origin", &values(&out.origins[0]), vec.get("stage0.disps_origin"), 1e-6);
-        check("stage1.disps_origin", &values(&out.origins[1]), vec.get("stage1.disps_origin"), 1e-5);
+        let Some((vec, out)) = run("test_scale2", &device) else {
+            return;
+        };
+        check(
+            "stage0.disps_origin",
+            &values(&out.origins[0]),
+            vec.get("stage0.disps_origin"),
+            1e-6,
+        );
+        check(
+            "stage1.disps_origin",
+            &values(&out.origins[1]),
+            vec.get("stage1.disps_origin"),
+            1e-5,
+        );
         check_trajectory(&vec, &out);
     }
 }

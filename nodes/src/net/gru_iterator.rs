@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use burn::tensor::Tensor;
 use mvsflow_core::{
-    BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs, ParamSpec,
-    Params, PortSpec, RunCtx,
+    BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
+    ParamSpec, Params, PortSpec, RunCtx,
 };
 
 use crate::net::device::{burn_device, host_values};
@@ -22,26 +22,76 @@ pub struct Factory;
 
 impl NodeFactory for Factory {
     fn descriptor(&self) -> NodeDescriptor {
-        let d = NodeDescriptor::new("net.gru_iterator", NodeKind::Map, "GRU update iterations of one cascade stage")
-            .input(PortSpec::new("volume", COST_VOLUME, "The stage's correlation pyramid"))
-            .input(PortSpec::new("context", CONTEXT, "Context of the reference view"))
-            .input(PortSpec::new("state", GRU_STATE, "Previous stage's state; absent for stage 1 (disparity 0, state from the context)").optional())
-            .output(PortSpec::new("state", GRU_STATE, "Hidden state, disparity and every iteration's prediction"))
-            .output(PortSpec::new("depth", DEPTH_MAP, "Depth at 1/4 resolution in scene units (1 / (disparity · s); 0 where disparity <= 0)"))
-            .param(ParamSpec::int("iterations", 8, "GRU iterations of this stage").range(1.0, 256.0))
-            .param(ParamSpec::int("head", 0, "Disparity head: 0 = `delta0` (stage 1), 1 = `delta1` (later stages)").range(0.0, 1.0))
-            .param(ParamSpec::int("aggregations", 1, "Aggregation blocks in the volume's lookup (its `aggregation` list length)").range(1.0, 3.0))
-            .with_weights();
-        if cfg!(feature = "gpu") { d.with_gpu() } else { d }
+        let d = NodeDescriptor::new(
+            "net.gru_iterator",
+            NodeKind::Map,
+            "GRU update iterations of one cascade stage",
+        )
+        .input(PortSpec::new(
+            "volume",
+            COST_VOLUME,
+            "The stage's correlation pyramid",
+        ))
+        .input(PortSpec::new(
+            "context",
+            CONTEXT,
+            "Context of the reference view",
+        ))
+        .input(
+            PortSpec::new(
+                "state",
+                GRU_STATE,
+                "Previous stage's state; absent for stage 1 (disparity 0, state from the context)",
+            )
+            .optional(),
+        )
+        .output(PortSpec::new(
+            "state",
+            GRU_STATE,
+            "Hidden state, disparity and every iteration's prediction",
+        ))
+        .output(PortSpec::new(
+            "depth",
+            DEPTH_MAP,
+            "Depth at 1/4 resolution in scene units (1 / (disparity · s); 0 where disparity <= 0)",
+        ))
+        .param(ParamSpec::int("iterations", 8, "GRU iterations of this stage").range(1.0, 256.0))
+        .param(
+            ParamSpec::int(
+                "head",
+                0,
+                "Disparity head: 0 = `delta0` (stage 1), 1 = `delta1` (later stages)",
+            )
+            .range(0.0, 1.0),
+        )
+        .param(
+            ParamSpec::int(
+                "aggregations",
+                1,
+                "Aggregation blocks in the volume's lookup (its `aggregation` list length)",
+            )
+            .range(1.0, 3.0),
+        )
+        .with_weights();
+        if cfg!(feature = "gpu") {
+            d.with_gpu()
+        } else {
+            d
+        }
     }
 
     fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
         let device = burn_device(ctx.placement);
         let aggregations = params.usize("aggregations")?;
         let update = match ctx.weights.filter(|w| !w.path.as_os_str().is_empty()) {
-            Some(w) => shared_weights(&w.path, &w.prefix, &device, |d| UpdateBlock::new(d, aggregations))?,
+            Some(w) => shared_weights(&w.path, &w.prefix, &device, |d| {
+                UpdateBlock::new(d, aggregations)
+            })?,
             None => {
-                tracing::warn!(node = ctx.node_id, "no checkpoint: the update block is randomly initialised");
+                tracing::warn!(
+                    node = ctx.node_id,
+                    "no checkpoint: the update block is randomly initialised"
+                );
                 Arc::new(UpdateBlock::new(&device, aggregations))
             }
         };
@@ -74,7 +124,12 @@ impl MapNode for GruIterator {
         }
         let (net, disparity, mut predictions, scale) = if inputs.has("state") {
             let s = inputs.get::<GruState>("state")?;
-            (s.net.clone(), s.disparity.clone(), s.predictions.clone(), s.scale)
+            (
+                s.net.clone(),
+                s.disparity.clone(),
+                s.predictions.clone(),
+                s.scale,
+            )
         } else {
             let [b, _, h, w] = context.net.dims();
             let zeros = Tensor::<4>::zeros([b, 1, h, w], &context.net.device());
@@ -103,7 +158,22 @@ impl MapNode for GruIterator {
             })
             .collect();
         Ok(Outputs::new()
-            .with("state", GruState { net, disparity, predictions, scale })
-            .with("depth", DepthMap { width: w as u32, height: h as u32, data: depth }))
+            .with(
+                "state",
+                GruState {
+                    net,
+                    disparity,
+                    predictions,
+                    scale,
+                },
+            )
+            .with(
+                "depth",
+                DepthMap {
+                    width: w as u32,
+                    height: h as u32,
+                    data: depth,
+                },
+            ))
     }
 }

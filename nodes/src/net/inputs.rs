@@ -33,8 +33,13 @@ pub struct NetInput {
 
 /// Build the network input of `views` on `device`, resized by `rescale`.
 pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
-    let all: Vec<_> = std::iter::once(&views.reference).chain(views.neighbours.iter()).collect();
-    let (w, h) = (views.reference.image.width() as usize, views.reference.image.height() as usize);
+    let all: Vec<_> = std::iter::once(&views.reference)
+        .chain(views.neighbours.iter())
+        .collect();
+    let (w, h) = (
+        views.reference.image.width() as usize,
+        views.reference.image.height() as usize,
+    );
     let mut data = Vec::with_capacity(all.len() * 3 * h * w);
     for v in &all {
         let raw = v.image.as_raw();
@@ -48,7 +53,9 @@ pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
     if (rescale - 1.0).abs() > f64::EPSILON {
         oh = (h as f64 * rescale).round() as usize;
         ow = (w as f64 * rescale).round() as usize;
-        let opts = InterpolateOptions::new(InterpolateMode::Bilinear).with_align_corners(true).with_output_size([oh, ow]);
+        let opts = InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_align_corners(true)
+            .with_output_size([oh, ow]);
         images = interpolate(images, opts);
     }
     let images = crate::net::encoder::normalize_images(images);
@@ -76,5 +83,11 @@ pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
             k
         })
         .collect();
-    NetInput { images, poses, intrinsics_quarter, scale: views.scale, size: (oh, ow) }
+    NetInput {
+        images,
+        poses,
+        intrinsics_quarter,
+        scale: views.scale,
+        size: (oh, ow),
+    }
 }

@@ -17,9 +17,15 @@ pub fn parity_dir() -> Option<PathBuf> {
         return Some(dir);
     }
     if std::env::var_os("CI").is_some() {
-        panic!("parity vectors not found at {} (CI never skips parity tests)", dir.display());
+        panic!(
+            "parity vectors not found at {} (CI never skips parity tests)",
+            dir.display()
+        );
     }
-    eprintln!("SKIPPED: parity vectors not found at {}; set MVSFLOW_PARITY_DIR", dir.display());
+    eprintln!(
+        "SKIPPED: parity vectors not found at {}; set MVSFLOW_PARITY_DIR",
+        dir.display()
+    );
     None
 }
 
@@ -41,36 +47,60 @@ impl Vectors {
     pub fn load(file: &str) -> Option<Vectors> {
         let path = parity_dir()?.join(format!("{file}.safetensors"));
         let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let st =
+            SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let mut tensors = HashMap::new();
         for (name, view) in st.tensors() {
             let raw = view.data();
             let (data, data_f64) = match view.dtype() {
-                Dtype::F32 => (raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(), None),
+                Dtype::F32 => (
+                    raw.chunks_exact(4)
+                        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                        .collect(),
+                    None,
+                ),
                 Dtype::F64 => {
                     let v: Vec<f64> = raw
                         .chunks_exact(8)
-                        .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                        .map(|c| {
+                            f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])
+                        })
                         .collect();
                     (v.iter().map(|&x| x as f32).collect(), Some(v))
                 }
                 Dtype::U8 | Dtype::BOOL => (raw.iter().map(|&b| b as f32).collect(), None),
                 other => panic!("{name}: unsupported dtype {other:?}"),
             };
-            tensors.insert(name, Recorded { shape: view.shape().to_vec(), data, data_f64 });
+            tensors.insert(
+                name,
+                Recorded {
+                    shape: view.shape().to_vec(),
+                    data,
+                    data_f64,
+                },
+            );
         }
         Some(Vectors { tensors })
     }
 
     pub fn get(&self, name: &str) -> &Recorded {
-        self.tensors.get(name).unwrap_or_else(|| panic!("no tensor `{name}` in the vectors"))
+        self.tensors
+            .get(name)
+            .unwrap_or_else(|| panic!("no tensor `{name}` in the vectors"))
     }
 }
 
 /// Compare as the parity README says: `max|a-b| <= tol * max|b|`. On
 /// failure the message names the worst element (index, expected, got).
 pub fn check(name: &str, got: &[f32], expected: &Recorded, tol: f32) {
-    assert_eq!(got.len(), expected.data.len(), "{name}: {} values, expected {} (shape {:?})", got.len(), expected.data.len(), expected.shape);
+    assert_eq!(
+        got.len(),
+        expected.data.len(),
+        "{name}: {} values, expected {} (shape {:?})",
+        got.len(),
+        expected.data.len(),
+        expected.shape
+    );
     let scale = expected.data.iter().fold(0f32, |m, v| m.max(v.abs()));
     let mut worst = (0usize, 0f32);
     for (i, (a, b)) in got.iter().zip(&expected.data).enumerate() {
@@ -80,10 +110,17 @@ pub fn check(name: &str, got: &[f32], expected: &Recorded, tol: f32) {
         }
     }
     let rel = worst.1 / scale.max(f32::MIN_POSITIVE);
-    eprintln!("parity {name}: max_abs_err {:.3e}, relative to max|ref| {:.3e} (tol {tol:.0e})", worst.1, rel);
+    eprintln!(
+        "parity {name}: max_abs_err {:.3e}, relative to max|ref| {:.3e} (tol {tol:.0e})",
+        worst.1, rel
+    );
     assert!(
         rel <= tol,
         "{name}: max|a-b| = {:.3e} is {rel:.3e} of max|ref| = {scale:.3e} (tol {tol:.0e}); worst at flat index {} (shape {:?}): expected {}, got {}",
-        worst.1, worst.0, expected.shape, expected.data[worst.0], got[worst.0]
+        worst.1,
+        worst.0,
+        expected.shape,
+        expected.data[worst.0],
+        got[worst.0]
     );
 }

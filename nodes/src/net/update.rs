@@ -26,7 +26,9 @@ pub const DISP_FEATURE_SCALE: f64 = 100.0;
 
 fn conv(device: &Device, c_in: usize, c_out: usize, k: usize) -> Conv2d {
     let p = k / 2;
-    Conv2dConfig::new([c_in, c_out], [k, k]).with_padding(PaddingConfig2d::Explicit(p, p, p, p)).init(device)
+    Conv2dConfig::new([c_in, c_out], [k, k])
+        .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+        .init(device)
 }
 
 #[derive(Module, Debug)]
@@ -39,7 +41,11 @@ pub struct ConvGru {
 impl ConvGru {
     pub fn new(device: &Device, input: usize) -> Self {
         let c = HIDDEN + input;
-        ConvGru { convz: conv(device, c, HIDDEN, 3), convr: conv(device, c, HIDDEN, 3), convq: conv(device, c, HIDDEN, 3) }
+        ConvGru {
+            convz: conv(device, c, HIDDEN, 3),
+            convr: conv(device, c, HIDDEN, 3),
+            convq: conv(device, c, HIDDEN, 3),
+        }
     }
 
     /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w).
@@ -70,7 +76,10 @@ impl UpdateBlock {
     pub fn new(device: &Device, aggregations: usize) -> Self {
         let head = || vec![conv(device, HIDDEN, 256, 3), conv(device, 256, 1, 3)];
         UpdateBlock {
-            corr_encoder: vec![conv(device, LOOKUP_CHANNELS * aggregations, 64, 1), conv(device, 64, 64, 3)],
+            corr_encoder: vec![
+                conv(device, LOOKUP_CHANNELS * aggregations, 64, 1),
+                conv(device, 64, 64, 3),
+            ],
             gru: ConvGru::new(device, HIDDEN + DISP_FEATURES + 64),
             delta0: head(),
             delta1: head(),
@@ -96,7 +105,11 @@ impl UpdateBlock {
         let d = disparity_features(disp);
         let x = Tensor::cat(vec![inp, d, c], 1);
         let net = self.gru.forward(net, x);
-        let head = if stage == 0 { &self.delta0 } else { &self.delta1 };
+        let head = if stage == 0 {
+            &self.delta0
+        } else {
+            &self.delta1
+        };
         let mut y = net.clone();
         for (i, conv) in head.iter().enumerate() {
             y = conv.forward(y);
@@ -112,6 +125,10 @@ impl UpdateBlock {
 /// times 100: (B,1,h,w) -> (B,49,h,w).
 pub fn disparity_features(disp: Tensor<4>) -> Tensor<4> {
     let [b, _, h, w] = disp.dims();
-    let patches = unfold4d(disp.clone(), [7, 7], UnfoldOptions::new([1, 1], [3, 3], [1, 1]));
+    let patches = unfold4d(
+        disp.clone(),
+        [7, 7],
+        UnfoldOptions::new([1, 1], [3, 3], [1, 1]),
+    );
     (patches.reshape([b, DISP_FEATURES, h, w]) - disp) * DISP_FEATURE_SCALE
 }

@@ -33,9 +33,16 @@ pub struct Features {
 impl Features {
     pub fn new(maps: Tensor<5>, input: &NetInput, device: &Device) -> Self {
         let v = input.poses.len();
-        let poses: Vec<f32> = input.poses.iter().flat_map(|p| p.transpose().iter().copied().collect::<Vec<_>>()).collect();
-        let ks: Vec<f32> =
-            input.intrinsics_quarter.iter().flat_map(|k| k.transpose().iter().copied().collect::<Vec<_>>()).collect();
+        let poses: Vec<f32> = input
+            .poses
+            .iter()
+            .flat_map(|p| p.transpose().iter().copied().collect::<Vec<_>>())
+            .collect();
+        let ks: Vec<f32> = input
+            .intrinsics_quarter
+            .iter()
+            .flat_map(|k| k.transpose().iter().copied().collect::<Vec<_>>())
+            .collect();
         Features {
             maps,
             cam_from_world: Tensor::from_data(TensorData::new(poses, [1, v, 4, 4]), device),
