@@ -117,3 +117,52 @@ fn network_graph_equals_network_function() {
         }
     }
 }
+
+#[test]
+fn parity_tool_reports_every_tensor_within_tolerance() {
+    let Some(weights) = parity_weights() else {
+        return;
+    };
+    let dir = weights.parent().unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_mvsflow-parity"))
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        stderr(&o)
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
+        .collect();
+    let names: Vec<&str> = lines.iter().map(|l| l["name"].as_str().unwrap()).collect();
+    for n in [
+        "fnet.out",
+        "cnet.out",
+        "stage0.corr_pyramid0",
+        "iter0.net",
+        "iter.disp",
+        "output.disp",
+    ] {
+        assert!(names.contains(&n), "{n} missing: {names:?}");
+    }
+    assert!(lines.iter().all(
+        |l| l["ok"] == true && l["max_rel_err"].as_f64().unwrap() <= l["tol"].as_f64().unwrap()
+    ));
+
+    // A directory without vectors is an error, not an empty success.
+    let empty = tempfile::tempdir().unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_mvsflow-parity"))
+        .arg(empty.path())
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("no weights.safetensors or weights.pth"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -18,5 +18,4 @@ pub mod update;
 pub mod values;
 pub mod weights;
 
-#[cfg(test)]
-pub(crate) mod parity;
+pub mod parity;

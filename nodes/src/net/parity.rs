@@ -1,4 +1,4 @@
-//! Test support: the numerical vectors recorded from the published PyTorch
+//! The numerical vectors recorded from the published PyTorch
 //! code (`../shared/parity`, README there). Read from `$MVSFLOW_PARITY_DIR`,
 //! default `../shared/parity/public` beside the project root. Outside CI a
 //! missing directory skips the test with a message; under CI it fails.
@@ -44,11 +44,18 @@ pub struct Vectors {
 }
 
 impl Vectors {
+    /// The vectors of `file` (e.g. `test_scale1`) in the parity directory;
+    /// `None` (with a message) when the directory is absent outside CI.
     pub fn load(file: &str) -> Option<Vectors> {
         let path = parity_dir()?.join(format!("{file}.safetensors"));
-        let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        Some(Self::read(&path).unwrap_or_else(|e| panic!("{e}")))
+    }
+
+    /// Read one safetensors file of vectors.
+    pub fn read(path: &std::path::Path) -> Result<Vectors, String> {
+        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
         let st =
-            SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            SafeTensors::deserialize(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
         let mut tensors = HashMap::new();
         for (name, view) in st.tensors() {
             let raw = view.data();
@@ -69,7 +76,12 @@ impl Vectors {
                     (v.iter().map(|&x| x as f32).collect(), Some(v))
                 }
                 Dtype::U8 | Dtype::BOOL => (raw.iter().map(|&b| b as f32).collect(), None),
-                other => panic!("{name}: unsupported dtype {other:?}"),
+                other => {
+                    return Err(format!(
+                        "{}: tensor `{name}` has unsupported dtype {other:?}",
+                        path.display()
+                    ));
+                }
             };
             tensors.insert(
                 name,
@@ -80,7 +92,7 @@ impl Vectors {
                 },
             );
         }
-        Some(Vectors { tensors })
+        Ok(Vectors { tensors })
     }
 
     pub fn get(&self, name: &str) -> &Recorded {
@@ -88,6 +100,21 @@ impl Vectors {
             .get(name)
             .unwrap_or_else(|| panic!("no tensor `{name}` in the vectors"))
     }
+}
+
+/// The README's comparison: (max|a-b|, max|a-b| / max|b|, index of the
+/// worst element). NaN counts as infinitely wrong.
+pub fn compare(got: &[f32], expected: &[f32]) -> (f32, f32, usize) {
+    let scale = expected.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let mut worst = (0usize, 0f32);
+    for (i, (a, b)) in got.iter().zip(expected).enumerate() {
+        let d = (a - b).abs();
+        let d = if d.is_nan() { f32::INFINITY } else { d };
+        if d > worst.1 {
+            worst = (i, d);
+        }
+    }
+    (worst.1, worst.1 / scale.max(f32::MIN_POSITIVE), worst.0)
 }
 
 /// Compare as the parity README says: `max|a-b| <= tol * max|b|`. On
