@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 use mvsflow_nodes::io::pfm;
 use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
 use mvsflow_nodes::net::forward::{NetConfig, forward};
@@ -79,23 +79,14 @@ fn network_graph_equals_network_function() {
         };
         let input = prepare(&views, 1.0, &device);
         let v = input.poses.len();
-        let poses: Vec<f32> = input
-            .poses
-            .iter()
-            .flat_map(|p| p.transpose().iter().copied().collect::<Vec<_>>())
-            .collect();
-        let ks: Vec<f32> = input
-            .intrinsics_quarter
-            .iter()
-            .flat_map(|k| k.transpose().iter().copied().collect::<Vec<_>>())
-            .collect();
+        let (poses, ks) = input.camera_tensors(&device);
         let [_, c, h, w] = input.images.dims();
         let result = forward(
             &model,
             &NetConfig::default(),
             input.images.clone().reshape([1, v, c, h, w]),
-            Tensor::from_data(TensorData::new(poses, [1, v, 4, 4]), &device),
-            Tensor::from_data(TensorData::new(ks, [1, v, 3, 3]), &device),
+            poses,
+            ks,
         )
         .unwrap();
         let disp: Vec<f32> = result.predictions[15]

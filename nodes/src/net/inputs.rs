@@ -91,3 +91,26 @@ pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
         size: (oh, ow),
     }
 }
+
+impl NetInput {
+    /// The cameras as (1, V, 4, 4) world-to-camera and (1, V, 3, 3)
+    /// quarter-resolution intrinsics tensors, row-major, on `device`.
+    pub fn camera_tensors(&self, device: &Device) -> (Tensor<4>, Tensor<4>) {
+        let v = self.poses.len();
+        // nalgebra is column-major: the transpose iterates in row order.
+        let poses: Vec<f32> = self
+            .poses
+            .iter()
+            .flat_map(|p| p.transpose().iter().copied().collect::<Vec<_>>())
+            .collect();
+        let ks: Vec<f32> = self
+            .intrinsics_quarter
+            .iter()
+            .flat_map(|k| k.transpose().iter().copied().collect::<Vec<_>>())
+            .collect();
+        (
+            Tensor::from_data(TensorData::new(poses, [1, v, 4, 4]), device),
+            Tensor::from_data(TensorData::new(ks, [1, v, 3, 3]), device),
+        )
+    }
+}

@@ -1,7 +1,7 @@
 //! The values the network nodes pass along edges, with their port types.
 //! Tensors stay on the device that produced them.
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use mvsflow_core::{PortType, PortValue};
 
 use crate::net::correlation::{Aggregation, CorrelationPyramid, Hypotheses};
@@ -32,21 +32,11 @@ pub struct Features {
 
 impl Features {
     pub fn new(maps: Tensor<5>, input: &NetInput, device: &Device) -> Self {
-        let v = input.poses.len();
-        let poses: Vec<f32> = input
-            .poses
-            .iter()
-            .flat_map(|p| p.transpose().iter().copied().collect::<Vec<_>>())
-            .collect();
-        let ks: Vec<f32> = input
-            .intrinsics_quarter
-            .iter()
-            .flat_map(|k| k.transpose().iter().copied().collect::<Vec<_>>())
-            .collect();
+        let (cam_from_world, pixel_from_cam) = input.camera_tensors(device);
         Features {
             maps,
-            cam_from_world: Tensor::from_data(TensorData::new(poses, [1, v, 4, 4]), device),
-            pixel_from_cam: Tensor::from_data(TensorData::new(ks, [1, v, 3, 3]), device),
+            cam_from_world,
+            pixel_from_cam,
             scale: input.scale,
         }
     }
