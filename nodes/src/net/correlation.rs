@@ -7,6 +7,8 @@ use std::ops::Range;
 use std::str::FromStr;
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use crate::net::sampled_dot;
 use nalgebra::{Matrix3, Matrix4};
 
 /// Largest disparity of the hypothesis ranges (minimum depth 400 scene units).
@@ -253,6 +255,8 @@ impl PixelMap {
 /// rows), so autodiff gives the adjoints for both feature maps; the sampling
 /// positions are treated as constants (the kernel never writes a coords gradient).
 struct SampledDot {
+    /// Whether [`sampled_dot`](crate::net::sampled_dot) runs the op.
+    fused: bool,
     /// (B, P, C) reference features, one row per reference pixel.
     reference: Tensor<3>,
     /// (B * H2 * W2, C) neighbour features, one row per neighbour pixel.
@@ -264,13 +268,17 @@ struct SampledDot {
 }
 
 impl SampledDot {
-    /// `reference` (B, P, C), `neighbour` (B, H2, W2, C) channels-last.
-    fn new(reference: Tensor<3>, neighbour: Tensor<4>) -> Self {
+    /// `reference` (B, P, C), `neighbour` (B, H2, W2, C) channels-last; the
+    /// fused kernel where the device has one and `kernel` allows it.
+    fn new(reference: Tensor<3>, neighbour: Tensor<4>, kernel: Kernel) -> Self {
+        let fused = kernel == Kernel::Auto
+            && sampled_dot::fused_available(&reference.device(), reference.dtype());
         let [batch, height, width, channels] = neighbour.dims();
         let batch_rows = Tensor::<1, Int>::arange(0..batch as i64, &neighbour.device())
             .mul_scalar((height * width) as i64)
             .reshape([batch, 1, 1]);
         SampledDot {
+            fused,
             reference,
             neighbour: neighbour.reshape([batch * height * width, channels]),
             batch_rows,
@@ -279,8 +287,12 @@ impl SampledDot {
         }
     }
 
-    /// Per-chunk memory is dominated by the (B, K, P, C) gathered rows.
+    /// Hypotheses per chunk: the composed op's memory is dominated by the
+    /// (B, K, P, C) gathered rows; the fused op takes all at once.
     fn chunk(&self) -> usize {
+        if self.fused {
+            return usize::MAX;
+        }
         let [batch, pixels, channels] = self.reference.dims();
         (CHUNK_BUDGET_VALUES / (batch * pixels * channels).max(1)).max(1)
     }
@@ -288,6 +300,21 @@ impl SampledDot {
     /// `x`, `y` (B, K, P) neighbour pixel positions of the P reference pixels under
     /// K hypotheses → (B, K, P) correlation.
     fn eval(&self, x: Tensor<3>, y: Tensor<3>) -> Tensor<3> {
+        if self.fused {
+            let channels = self.reference.dims()[2];
+            let neighbour = self.neighbour.clone().reshape([
+                self.reference.dims()[0],
+                self.height,
+                self.width,
+                channels,
+            ]);
+            return sampled_dot::sampled_dot(self.reference.clone(), neighbour, x, y);
+        }
+        self.eval_composed(x, y)
+    }
+
+    /// [`Self::eval`] from burn ops: the reference of the fused kernel.
+    fn eval_composed(&self, x: Tensor<3>, y: Tensor<3>) -> Tensor<3> {
         let [batch, k, pixels] = x.dims();
         let channels = self.reference.dims()[2];
         let (x, y) = (x.detach(), y.detach());
@@ -348,14 +375,34 @@ impl SampledDot {
 /// channels-last, `coords` (B, N, H1, W1, 2) positions `(x, y)` in `fmap2` pixels
 /// → (B, N, 1, H1, W1) `dot(fmap1[b, y, x], bilinear_zero_pad(fmap2[b], coords))`.
 /// Gradients flow into both feature maps, never into `coords`. Processed in
-/// chunks of N so the gathered features stay within [`CHUNK_BUDGET_VALUES`].
+/// chunks of N so the gathered features stay within [`CHUNK_BUDGET_VALUES`]
+/// when composed; fused on devices with the kernel.
 pub fn direct_corr(fmap1: Tensor<4>, fmap2: Tensor<4>, coords: Tensor<5>) -> Tensor<5> {
+    direct_corr_with(fmap1, fmap2, coords, Kernel::Auto)
+}
+
+/// Which implementation of the correlation sampling to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// The fused kernel where the device has one, else composed.
+    Auto,
+    /// Always the composition of burn ops (the reference).
+    Composed,
+}
+
+/// [`direct_corr`] with a chosen [`Kernel`].
+pub fn direct_corr_with(
+    fmap1: Tensor<4>,
+    fmap2: Tensor<4>,
+    coords: Tensor<5>,
+    kernel: Kernel,
+) -> Tensor<5> {
     let [batch, h1, w1, channels] = fmap1.dims();
     let n = coords.dims()[1];
     let pixels = h1 * w1;
-    let sampler = SampledDot::new(fmap1.reshape([batch, pixels, channels]), fmap2);
+    let sampler = SampledDot::new(fmap1.reshape([batch, pixels, channels]), fmap2, kernel);
     let coords = coords.detach();
-    let chunk = sampler.chunk();
+    let chunk = sampler.chunk().min(n.max(1));
     let parts: Vec<Tensor<3>> = (0..n)
         .step_by(chunk)
         .map(|k0| {
@@ -373,15 +420,15 @@ pub fn direct_corr(fmap1: Tensor<4>, fmap2: Tensor<4>, coords: Tensor<5>) -> Ten
 /// (B, C, h, w) raw feature maps, → (B, D, h, w) with value
 /// `dot(fref / 8, bilinear(fnbr / 8, P(x, y, h_k)))` at hypothesis k.
 ///
-/// This is the one entry point the pyramid uses; a fused kernel can replace the
-/// body, with [`correlation_volume_composed`] kept as its reference.
+/// This is the one entry point the pyramid uses: the fused kernel where the
+/// device has one, [`correlation_volume_composed`] otherwise.
 pub fn correlation_volume(
     fref: Tensor<4>,
     fnbr: Tensor<4>,
     projection: &Projection,
     hypotheses: &Hypotheses,
 ) -> Result<Tensor<4>, CorrelationError> {
-    correlation_volume_composed(fref, fnbr, projection, hypotheses, None)
+    correlation_volume_with(fref, fnbr, projection, hypotheses, Kernel::Auto, None)
 }
 
 /// [`correlation_volume`] composed from burn ops (row gathers), processing
@@ -394,6 +441,17 @@ pub fn correlation_volume_composed(
     fnbr: Tensor<4>,
     projection: &Projection,
     hypotheses: &Hypotheses,
+    chunk: Option<usize>,
+) -> Result<Tensor<4>, CorrelationError> {
+    correlation_volume_with(fref, fnbr, projection, hypotheses, Kernel::Composed, chunk)
+}
+
+fn correlation_volume_with(
+    fref: Tensor<4>,
+    fnbr: Tensor<4>,
+    projection: &Projection,
+    hypotheses: &Hypotheses,
+    kernel: Kernel,
     chunk: Option<usize>,
 ) -> Result<Tensor<4>, CorrelationError> {
     let [batch, channels, height, width] = fref.dims();
@@ -415,9 +473,11 @@ pub fn correlation_volume_composed(
         .permute([0, 2, 3, 1])
         .reshape([batch, pixels, channels]);
     let neighbour = fnbr.div_scalar(FEATURE_SCALE).permute([0, 2, 3, 1]);
-    let sampler = SampledDot::new(reference, neighbour);
-    let chunk = chunk.unwrap_or_else(|| sampler.chunk()).max(1);
+    let sampler = SampledDot::new(reference, neighbour, kernel);
     let count = hypotheses.count;
+    let chunk = chunk
+        .unwrap_or_else(|| sampler.chunk())
+        .clamp(1, count.max(1));
     let parts: Vec<Tensor<4>> = (0..count)
         .step_by(chunk)
         .map(|k0| {
@@ -685,12 +745,20 @@ mod tests {
             return;
         };
         let dev = Device::flex();
-        let corr = direct_corr(
-            tensor(v.get("fmap1"), &dev),
-            tensor(v.get("fmap2"), &dev),
-            tensor(v.get("coords"), &dev),
-        );
-        check("directcorr.corr", &host(corr), v.get("corr"), 1e-5);
+        for (name, kernel) in [("fused", Kernel::Auto), ("composed", Kernel::Composed)] {
+            let corr = direct_corr_with(
+                tensor(v.get("fmap1"), &dev),
+                tensor(v.get("fmap2"), &dev),
+                tensor(v.get("coords"), &dev),
+                kernel,
+            );
+            check(
+                &format!("directcorr.corr ({name})"),
+                &host(corr),
+                v.get("corr"),
+                1e-5,
+            );
+        }
     }
 
     #[test]
@@ -896,12 +964,17 @@ mod tests {
     /// Scalar f64 transcription of the reference: project, bilinear with zero
     /// padding, dot of the features divided by 8.
     #[test]
-    fn composed_volume_matches_scalar_loop() {
+    fn fused_and_composed_volumes_match_scalar_loop() {
         let dev = Device::flex();
         let (fref, fnbr, projection, hyp) = synthetic_pair(&dev);
         let [b, c, h, w] = fref.dims();
-        let got = host(
+        assert!(sampled_dot::fused_available(&dev, fref.dtype()));
+        let fused = host(
             correlation_volume(fref.clone(), fnbr.clone(), &projection, &hyp).expect("shapes"),
+        );
+        let composed = host(
+            correlation_volume_composed(fref.clone(), fnbr.clone(), &projection, &hyp, None)
+                .expect("shapes"),
         );
         let (fr, fnb, origin) = (host(fref), host(fnbr), host(hyp.origin.clone()));
         let at = |f: &[f32], bi: usize, ci: usize, y: usize, x: usize| {
@@ -956,7 +1029,62 @@ mod tests {
             data: expected,
             data_f64: None,
         };
-        check("synthetic volume vs scalar loop", &got, &expected, 1e-5);
+        check("fused volume vs scalar loop", &fused, &expected, 1e-5);
+        check("composed volume vs scalar loop", &composed, &expected, 1e-5);
+    }
+
+    /// The fused kernel's hand-written backward against autodiff through the
+    /// composed op, on a sweep that crosses the border.
+    #[test]
+    fn fused_gradients_match_composed() {
+        let dev = Device::flex().autodiff();
+        let (fref, fnbr, projection, hyp) = synthetic_pair(&dev);
+        let [b, _, h, w] = fref.dims();
+        let weights = Tensor::<4>::from_data(
+            TensorData::new(noise(b * hyp.count * h * w, 9), [b, hyp.count, h, w]),
+            &dev,
+        );
+        let grads_of = |kernel: Kernel| {
+            let r = fref.clone().require_grad();
+            let n = fnbr.clone().require_grad();
+            let volume =
+                correlation_volume_with(r.clone(), n.clone(), &projection, &hyp, kernel, None)
+                    .expect("shapes");
+            let g = (volume.clone() * weights.clone()).sum().backward();
+            (
+                host(volume),
+                host(r.grad(&g).expect("reference gradient")),
+                host(n.grad(&g).expect("neighbour gradient")),
+            )
+        };
+        let (fv, fr, fnb) = grads_of(Kernel::Auto);
+        let (cv, cr, cnb) = grads_of(Kernel::Composed);
+        let rec = |data: Vec<f32>| Recorded {
+            shape: vec![data.len()],
+            data,
+            data_f64: None,
+        };
+        check("fused vs composed volume (autodiff)", &fv, &rec(cv), 1e-5);
+        check("fused vs composed d/d reference", &fr, &rec(cr), 1e-5);
+        check("fused vs composed d/d neighbour", &fnb, &rec(cnb), 1e-5);
+    }
+
+    /// Positions that are not finite (a camera plane at depth 0) contribute 0.
+    #[test]
+    fn fused_kernel_treats_non_finite_positions_as_outside() {
+        let dev = Device::flex();
+        let reference = Tensor::<3>::ones([1, 2, 3], &dev);
+        let neighbour = Tensor::<4>::ones([1, 2, 2, 3], &dev);
+        let x = Tensor::<3>::from_data(
+            TensorData::new(vec![f32::NAN, 0.5, f32::INFINITY, 0.0], [1, 2, 2]),
+            &dev,
+        );
+        let y = Tensor::<3>::from_data(
+            TensorData::new(vec![0.5, f32::NAN, 0.0, 0.0], [1, 2, 2]),
+            &dev,
+        );
+        let out = host(sampled_dot::sampled_dot(reference, neighbour, x, y));
+        assert_eq!(out, [0.0, 0.0, 0.0, 3.0]);
     }
 
     #[test]

@@ -14,6 +14,7 @@ pub mod forward;
 pub mod gru_iterator;
 pub mod inputs;
 pub mod model;
+pub mod sampled_dot;
 pub mod update;
 pub mod values;
 pub mod weights;
