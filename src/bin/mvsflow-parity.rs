@@ -40,6 +40,19 @@ struct Report {
 
 impl Report {
     fn line(&mut self, file: &str, name: &str, got: &[f32], expected: Option<&Recorded>, tol: f64) {
+        self.line_with_note(file, name, got, expected, tol, None)
+    }
+
+    /// `note` says how the tensor was compared when not element for element.
+    fn line_with_note(
+        &mut self,
+        file: &str,
+        name: &str,
+        got: &[f32],
+        expected: Option<&Recorded>,
+        tol: f64,
+        note: Option<&str>,
+    ) {
         let Some(expected) = expected else { return };
         let (abs, rel, _) = if got.len() == expected.data.len() {
             compare(got, &expected.data)
@@ -48,9 +61,12 @@ impl Report {
         };
         let ok = (rel as f64) <= tol;
         self.failed |= !ok;
-        let json = serde_json::json!({
+        let mut json = serde_json::json!({
             "file": file, "name": name, "max_abs_err": abs, "max_rel_err": rel, "tol": tol, "ok": ok,
         });
+        if let Some(note) = note {
+            json["compared"] = note.into();
+        }
         println!("{json}");
     }
 }
@@ -93,13 +109,24 @@ fn run_file(
         1e-5,
     );
     for (stage, volume) in out.volumes.iter().enumerate() {
+        // Mean aggregation builds the mean over neighbours into the volume
+        // (exact, see `Neighbours`): compare it with the reference's mean.
         let name = format!("stage{stage}.corr_pyramid0");
-        report.line(
+        let reduced = volume.dims()[1] == 1;
+        let expected = get(&name).map(|r| {
+            if reduced && r.shape.first().is_some_and(|&n| n > 1) {
+                r.mean_over_axis(0)
+            } else {
+                r.clone()
+            }
+        });
+        report.line_with_note(
             &file,
             &name,
             &values(&volume.clone().permute([0, 1, 3, 4, 2]))?,
-            get(&name),
+            expected.as_ref(),
             1e-4,
+            reduced.then_some("mean over neighbours"),
         );
     }
     for (stage, origin) in out.origins.iter().enumerate() {

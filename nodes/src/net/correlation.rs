@@ -43,6 +43,8 @@ pub enum CorrelationError {
     UnknownAggregation(String),
     #[error("at least one aggregation is needed")]
     NoAggregation,
+    #[error("the view set has no neighbour view: a cost volume needs at least one")]
+    NoNeighbour,
 }
 
 /// Number of stage-2 hypotheses: `(2R+1) * 2^(L-1)` (44 for R=5, L=3), so the
@@ -540,21 +542,27 @@ impl CorrelationPyramid {
 
     /// `features` (B, V, C, h, w) feature maps of all views (view 0 the
     /// reference), `projections` from the reference into views 1..V (see
-    /// [`pair_projections`]).
+    /// [`pair_projections`]). With [`Neighbours::Mean`] the level-0 volume is
+    /// the mean over neighbours, (B, 1, D, h, w): one neighbour's volume in
+    /// memory at a time, whatever the neighbour count.
     pub fn build(
         features: Tensor<5>,
         projections: &[Projection],
         hypotheses: Hypotheses,
         pyramid_levels: usize,
         lookup_radius: usize,
+        neighbours: Neighbours,
     ) -> Result<Self, CorrelationError> {
         let [batch, views, channels, height, width] = features.dims();
         if views != projections.len() + 1 {
             return Err(CorrelationError::Shape(format!(
                 "{views} views need {} projections, got {}",
-                views - 1,
+                views.saturating_sub(1),
                 projections.len()
             )));
+        }
+        if projections.is_empty() {
+            return Err(CorrelationError::NoNeighbour);
         }
         let view = |v: usize| {
             features
@@ -563,13 +571,29 @@ impl CorrelationPyramid {
                 .reshape([batch, channels, height, width])
         };
         let fref = view(0);
-        let volumes = projections
-            .iter()
-            .enumerate()
-            .map(|(j, p)| correlation_volume(fref.clone(), view(j + 1), p, &hypotheses))
-            .collect::<Result<Vec<_>, _>>()?;
+        let volume_of = |j: usize, p: &Projection| {
+            correlation_volume(fref.clone(), view(j + 1), p, &hypotheses)
+        };
+        let volume = match neighbours {
+            Neighbours::Each => {
+                let volumes = projections
+                    .iter()
+                    .enumerate()
+                    .map(|(j, p)| volume_of(j, p))
+                    .collect::<Result<Vec<_>, _>>()?;
+                Tensor::stack(volumes, 1)
+            }
+            Neighbours::Mean => {
+                let mut sum = volume_of(0, &projections[0])?;
+                for (j, p) in projections.iter().enumerate().skip(1) {
+                    sum = sum + volume_of(j, p)?;
+                }
+                sum.div_scalar(projections.len() as f64)
+                    .unsqueeze_dim::<5>(1)
+            }
+        };
         Ok(Self::from_volume(
-            Tensor::stack(volumes, 1),
+            volume,
             hypotheses,
             pyramid_levels,
             lookup_radius,
@@ -624,6 +648,28 @@ impl CorrelationPyramid {
             })
             .collect();
         Tensor::cat(parts, 2)
+    }
+}
+
+/// Whether a pyramid keeps one volume per neighbour or their mean. The
+/// pyramid and the lookup are linear in the volume, so for mean aggregation
+/// the mean can be taken when the volume is built (design.md "Performance
+/// directions"): exact up to rounding, and memory independent of N. Max and
+/// std are not linear and need every neighbour's volume.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Neighbours {
+    Each,
+    Mean,
+}
+
+impl Neighbours {
+    /// `Mean` when every aggregation is the mean, else `Each`.
+    pub fn for_aggregations(aggregations: &[Aggregation]) -> Self {
+        if !aggregations.is_empty() && aggregations.iter().all(|a| *a == Aggregation::Mean) {
+            Neighbours::Mean
+        } else {
+            Neighbours::Each
+        }
     }
 }
 
@@ -858,6 +904,7 @@ mod tests {
             hyp,
             PYRAMID_LEVELS,
             LOOKUP_RADIUS,
+            Neighbours::Each,
         )
         .expect("consistent shapes");
         let sizes: Vec<usize> = pyramid.levels.iter().map(|l| l.dims()[2]).collect();
@@ -901,6 +948,7 @@ mod tests {
             hyp,
             PYRAMID_LEVELS,
             LOOKUP_RADIUS,
+            Neighbours::Each,
         )
         .expect("consistent shapes");
         let sizes: Vec<usize> = pyramid.levels.iter().map(|l| l.dims()[2]).collect();
@@ -917,6 +965,71 @@ mod tests {
             v.get("lookup.iter8"),
             1e-4,
         );
+    }
+
+    /// Building the mean over neighbours into the volume gives what the
+    /// reference's mean over the lookups gives.
+    #[test]
+    fn mean_volume_equals_mean_of_neighbour_lookups() {
+        let Some(v) = Vectors::load("test_scale1") else {
+            return;
+        };
+        let dev = Device::flex();
+        let build = |neighbours| {
+            let hyp = Hypotheses::first_stage(
+                &dev,
+                1,
+                24,
+                32,
+                FIRST_STAGE_HYPOTHESIS_COUNT,
+                FIRST_STAGE_INCREMENT,
+            );
+            CorrelationPyramid::build(
+                tensor(v.get("fnet.out"), &dev),
+                &scene_projections(&v, &dev),
+                hyp,
+                PYRAMID_LEVELS,
+                LOOKUP_RADIUS,
+                neighbours,
+            )
+            .expect("consistent shapes")
+        };
+        let (each, mean) = (build(Neighbours::Each), build(Neighbours::Mean));
+        assert_eq!(mean.levels[0].dims(), [1, 1, 64, 24, 32]);
+        check(
+            "stage0.corr_pyramid0 (mean over neighbours)",
+            &recorded_order(mean.levels[0].clone()),
+            &v.get("stage0.corr_pyramid0").mean_over_axis(0),
+            1e-4,
+        );
+        let agg = [Aggregation::Mean];
+        for t in [0, 3, 7] {
+            let disp = tensor::<4>(&index(v.get("iter.disp"), t), &dev);
+            let per_neighbour = host(aggregate(each.lookup(disp.clone()), &agg).expect("mean"));
+            let reduced = host(aggregate(mean.lookup(disp), &agg).expect("mean"));
+            let expected = Recorded {
+                shape: vec![per_neighbour.len()],
+                data: per_neighbour,
+                data_f64: None,
+            };
+            check(
+                &format!("mean lookup at iteration {t}"),
+                &reduced,
+                &expected,
+                1e-5,
+            );
+        }
+        assert!(matches!(
+            CorrelationPyramid::build(
+                tensor::<5>(v.get("fnet.out"), &dev).narrow(1, 0, 1),
+                &[],
+                Hypotheses::first_stage(&dev, 1, 24, 32, 64, FIRST_STAGE_INCREMENT),
+                3,
+                5,
+                Neighbours::Mean,
+            ),
+            Err(CorrelationError::NoNeighbour)
+        ));
     }
 
     /// A small synthetic pair: a camera translated sideways and forwards, so the
@@ -1273,6 +1386,7 @@ mod tests {
             hyp,
             PYRAMID_LEVELS,
             LOOKUP_RADIUS,
+            Neighbours::Each,
         )
         .expect("consistent shapes");
         check(

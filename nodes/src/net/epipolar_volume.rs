@@ -11,7 +11,7 @@ use mvsflow_core::{
     ParamSpec, Params, PortSpec, RunCtx,
 };
 
-use crate::net::correlation::{Aggregation, CorrelationPyramid, pair_projections};
+use crate::net::correlation::{Aggregation, CorrelationPyramid, Neighbours, pair_projections};
 use crate::net::values::{COST_VOLUME, CostVolume, FEATURES, Features, HYPOTHESES, StagePlan};
 
 pub const AGGREGATIONS: [&str; 3] = ["mean", "max", "std"];
@@ -38,7 +38,7 @@ impl NodeFactory for Factory {
         .output(PortSpec::new(
             "volume",
             COST_VOLUME,
-            "Pyramid levels (1, N, D_l, H/4, W/4) and the aggregations",
+            "Pyramid levels (1, N, D_l, H/4, W/4), N = 1 when the mean of the neighbours is all the lookup needs, and the aggregations",
         ))
         .param(
             ParamSpec::int(
@@ -105,6 +105,7 @@ impl MapNode for EpipolarVolume {
             plan.hypotheses.clone(),
             self.levels,
             self.radius,
+            Neighbours::for_aggregations(&self.aggregations),
         )
         .map_err(err)?;
         Ok(Outputs::new().with(

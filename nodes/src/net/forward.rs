@@ -7,7 +7,7 @@
 use burn::tensor::{Device, Tensor};
 
 use crate::net::correlation::{
-    Aggregation, CorrelationError, CorrelationPyramid, Hypotheses, aggregate,
+    Aggregation, CorrelationError, CorrelationPyramid, Hypotheses, Neighbours, aggregate,
     cascade_hypothesis_count, pair_projections,
 };
 use crate::net::encoder::{Norm, split_context};
@@ -72,7 +72,8 @@ pub struct ForwardOutput {
     pub deltas: Vec<Tensor<4>>,
     /// GRU state after the first iteration (for parity).
     pub first_state: Option<Tensor<4>>,
-    /// Level-0 volume of each stage (B, N, D, h, w).
+    /// Level-0 volume of each stage (B, N, D, h, w); N = 1 (the mean over
+    /// neighbours) for mean aggregation.
     pub volumes: Vec<Tensor<5>>,
     /// Hypothesis origin of each stage.
     pub origins: Vec<Tensor<4>>,
@@ -150,6 +151,7 @@ pub fn forward(
             hypotheses,
             config.pyramid_levels,
             config.lookup_radius,
+            Neighbours::for_aggregations(&config.aggregations),
         )?;
         out.volumes.push(pyramid.levels[0].clone());
         let head = stage.min(1);
@@ -236,15 +238,15 @@ mod tests {
             1e-5,
         );
         check(
-            "stage0.corr_pyramid0",
+            "stage0.corr_pyramid0 (mean over neighbours)",
             &values(&out.volumes[0].clone().permute([0, 1, 3, 4, 2])),
-            vec.get("stage0.corr_pyramid0"),
+            &vec.get("stage0.corr_pyramid0").mean_over_axis(0),
             1e-4,
         );
         check(
-            "stage1.corr_pyramid0",
+            "stage1.corr_pyramid0 (mean over neighbours)",
             &values(&out.volumes[1].clone().permute([0, 1, 3, 4, 2])),
-            vec.get("stage1.corr_pyramid0"),
+            &vec.get("stage1.corr_pyramid0").mean_over_axis(0),
             1e-4,
         );
         check_trajectory(&vec, &out);

@@ -102,6 +102,31 @@ impl Vectors {
     }
 }
 
+impl Recorded {
+    /// The mean over `axis` (that axis removed from the shape), in f64.
+    pub fn mean_over_axis(&self, axis: usize) -> Recorded {
+        let outer: usize = self.shape[..axis].iter().product();
+        let n = self.shape[axis];
+        let inner: usize = self.shape[axis + 1..].iter().product();
+        let mut data = vec![0f32; outer * inner];
+        for o in 0..outer {
+            for i in 0..inner {
+                let sum: f64 = (0..n)
+                    .map(|k| self.data[(o * n + k) * inner + i] as f64)
+                    .sum();
+                data[o * inner + i] = (sum / n.max(1) as f64) as f32;
+            }
+        }
+        let mut shape = self.shape.clone();
+        shape.remove(axis);
+        Recorded {
+            shape,
+            data,
+            data_f64: None,
+        }
+    }
+}
+
 /// The README's comparison: (max|a-b|, max|a-b| / max|b|, index of the
 /// worst element). NaN counts as infinitely wrong.
 pub fn compare(got: &[f32], expected: &[f32]) -> (f32, f32, usize) {
