@@ -3,7 +3,10 @@
 //! (`weights.safetensors` or `weights.pth`, `test_scale*.safetensors`) and
 //! prints one JSON line per recorded tensor: name, max_abs_err, max_rel_err
 //! (relative to the reference's largest magnitude, as the parity README
-//! defines it), tol and ok. Exits 1 when any tensor is outside tolerance.
+//! defines it), tol, ok, and the device. Runs on the CPU (burn flex) and on
+//! the GPU (burn wgpu) when an adapter exists; `--device cpu|gpu|all`
+//! chooses (default all; `gpu` without an adapter is an error, `all`
+//! notes the skip on stderr). Exits 1 when any tensor is outside tolerance.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -36,6 +39,8 @@ fn values<const D: usize>(t: &Tensor<D>) -> Result<Vec<f32>, String> {
 
 struct Report {
     failed: bool,
+    /// `cpu` or `gpu`, written on every line.
+    device: &'static str,
 }
 
 impl Report {
@@ -67,6 +72,7 @@ impl Report {
         if let Some(note) = note {
             json["compared"] = note.into();
         }
+        json["device"] = self.device.into();
         println!("{json}");
     }
 }
@@ -163,10 +169,68 @@ fn run_file(
     Ok(())
 }
 
+/// `[--device cpu|gpu|all] [<vectors-dir>]` in any order.
+fn parse_args() -> Result<(String, Option<PathBuf>), String> {
+    let mut device = "all".to_string();
+    let mut dir = None;
+    let mut args = std::env::args_os().skip(1);
+    while let Some(a) = args.next() {
+        if a == "--device" {
+            device = args
+                .next()
+                .map(|d| d.to_string_lossy().into_owned())
+                .ok_or("--device needs a value: cpu, gpu or all")?;
+        } else if a == "-h" || a == "--help" {
+            return Err("usage: mvsflow-parity [--device cpu|gpu|all] [<vectors-dir>]".into());
+        } else {
+            dir = Some(PathBuf::from(a));
+        }
+    }
+    if !["cpu", "gpu", "all"].contains(&device.as_str()) {
+        return Err(format!("--device `{device}`: expected cpu, gpu or all"));
+    }
+    Ok((device, dir))
+}
+
+/// The devices to run on, by name.
+fn devices(choice: &str) -> Result<Vec<(&'static str, Device)>, String> {
+    let mut out = Vec::new();
+    if choice != "gpu" {
+        out.push(("cpu", Device::flex()));
+    }
+    if choice != "cpu" {
+        match gpu_device() {
+            Ok(d) => out.push(("gpu", d)),
+            Err(e) if choice == "all" => eprintln!("note: no GPU run: {e}"),
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(feature = "gpu")]
+fn gpu_device() -> Result<Device, String> {
+    mvsflow_nodes::net::device::install();
+    let ctx = mvsflow_core::device::gpu()?;
+    Ok(mvsflow_nodes::net::device::burn_device(
+        &mvsflow_core::Placement::Gpu(ctx),
+    ))
+}
+
+#[cfg(not(feature = "gpu"))]
+fn gpu_device() -> Result<Device, String> {
+    Err("this build has no GPU support (feature `gpu` off)".into())
+}
+
 fn main() -> ExitCode {
-    let dir = std::env::args_os()
-        .nth(1)
-        .map(PathBuf::from)
+    let (device_choice, dir) = match parse_args() {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let dir = dir
         .or_else(|| std::env::var_os("MVSFLOW_PARITY_DIR").map(PathBuf::from))
         .unwrap_or_else(|| PathBuf::from("../shared/parity/public"));
     let weights = ["weights.safetensors", "weights.pth"]
@@ -203,15 +267,28 @@ fn main() -> ExitCode {
         );
         return ExitCode::FAILURE;
     }
-    let device = Device::flex();
-    let mut report = Report { failed: false };
-    for f in &files {
-        if let Err(e) = run_file(f, &weights, &device, &mut report) {
+    let devices = match devices(&device_choice) {
+        Ok(d) => d,
+        Err(e) => {
             eprintln!("error: {e}");
             return ExitCode::FAILURE;
         }
+    };
+    let mut failed = false;
+    for (name, device) in &devices {
+        let mut report = Report {
+            failed: false,
+            device: name,
+        };
+        for f in &files {
+            if let Err(e) = run_file(f, &weights, device, &mut report) {
+                eprintln!("error ({name}): {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+        failed |= report.failed;
     }
-    if report.failed {
+    if failed {
         ExitCode::FAILURE
     } else {
         ExitCode::SUCCESS
