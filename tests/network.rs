@@ -77,7 +77,7 @@ fn network_graph_equals_network_function() {
             neighbours,
             scale: 1.0,
         };
-        let input = prepare(&views, 1.0, &device);
+        let input = prepare(&views, 1.0, &device).unwrap();
         let v = input.poses.len();
         let (poses, ks) = input.camera_tensors(&device);
         let [_, c, h, w] = input.images.dims();
@@ -162,4 +162,170 @@ fn parity_tool_reports_every_tensor_within_tolerance() {
         "{}",
         stderr(&o)
     );
+}
+
+// ---------------------------------------------------------------- bad input
+
+/// `mvsflow validate graphs/demo.toml --set weights=<file>`: must fail
+/// cleanly; returns stderr.
+fn validate_with_weights(weights: &std::path::Path) -> String {
+    crate::common::expect_clean_failure(&mvsflow(&[
+        "validate",
+        "graphs/demo.toml",
+        "--set",
+        &format!("weights={}", weights.display()),
+    ]))
+}
+
+/// Writes `tensors` (name, shape, f32 values) as a safetensors file.
+fn write_safetensors(path: &std::path::Path, tensors: &[(String, Vec<usize>, Vec<f32>)]) {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), b)| {
+            (
+                name.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), b)
+                    .unwrap(),
+            )
+        })
+        .collect();
+    safetensors::serialize_to_file(views, None, path).unwrap();
+}
+
+/// All tensors of a safetensors file as (name, shape, f32 values).
+fn read_safetensors(path: &std::path::Path) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    let data = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&data).unwrap();
+    let mut out: Vec<_> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, t)| {
+            let v = t
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            (name, t.shape().to_vec(), v)
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+#[test]
+fn checkpoint_of_another_architecture_fails_validation() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("other.safetensors");
+    write_safetensors(
+        &ckpt,
+        &[
+            // RAFT's 1/8 encoder: conv1 has 64 outputs, ours too, but a 5x5 kernel.
+            (
+                "module.fnet.conv1.weight".into(),
+                vec![64, 3, 5, 5],
+                vec![0.0; 64 * 75],
+            ),
+            (
+                "module.flow_head.conv1.weight".into(),
+                vec![2, 2],
+                vec![0.0; 4],
+            ),
+        ],
+    );
+    let err = validate_with_weights(&ckpt);
+    for want in [
+        "net/fnet",
+        "other.safetensors",
+        "fnet.conv1.weight",
+        "checkpoint shape [64, 3, 5, 5], model expects [32, 3, 7, 7]",
+        "missing key `fnet.conv1.bias`",
+        "cer-mvs-net.toml:",
+    ] {
+        assert!(err.contains(want), "`{want}` missing from:\n{err}");
+    }
+    // Every weighted node is checked, not just the first.
+    assert!(
+        err.contains("net/cnet") && err.contains("net/gru0"),
+        "{err}"
+    );
+}
+
+#[test]
+fn truncated_or_foreign_pth_fails_validation() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.pth");
+    std::fs::write(&junk, b"this is not a torch checkpoint").unwrap();
+    let err = validate_with_weights(&junk);
+    assert!(
+        err.contains("junk.pth") && err.contains("cannot read checkpoint"),
+        "{err}"
+    );
+    let Some(weights) = parity_weights() else {
+        return;
+    };
+    let full = std::fs::read(weights.with_extension("pth")).unwrap();
+    let cut = dir.path().join("cut.pth");
+    std::fs::write(&cut, &full[..full.len() / 2]).unwrap();
+    let err = validate_with_weights(&cut);
+    assert!(
+        err.contains("cut.pth") && err.contains("cannot read checkpoint"),
+        "{err}"
+    );
+}
+
+#[test]
+fn non_finite_weights_fail_validation() {
+    let Some(weights) = parity_weights() else {
+        return;
+    };
+    let mut tensors = read_safetensors(&weights);
+    let t = tensors
+        .iter_mut()
+        .find(|(n, _, v)| n.contains("update_block") && n.ends_with("weight") && v.len() > 8)
+        .expect("an update-block weight in the parity checkpoint");
+    t.2[3] = f32::NAN;
+    t.2[5] = f32::INFINITY;
+    let name = t.0.clone();
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("diverged.safetensors");
+    write_safetensors(&bad, &tensors);
+    let err = validate_with_weights(&bad);
+    let key = name.trim_start_matches("module.");
+    assert!(
+        err.contains("NaN or infinite") && err.contains(key) && err.contains("(2 of"),
+        "{err}"
+    );
+}
+
+#[test]
+fn zero_neighbours_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("scene");
+    crate::common::write_mvsnet(&scene, &crate::common::small_scene(3));
+    // Every reference view lists no neighbour.
+    std::fs::write(scene.join("pair.txt"), "3\n0\n0\n1\n0\n2\n0\n").unwrap();
+    let graph = crate::common::write_graph(
+        dir.path(),
+        "g.toml",
+        &format!(
+            "[weights.cer]\npath = \"\"\n[nodes.scene]\ntype = \"io.mvsnet_scene\"\ndir = \"scene\"\n[nodes.net]\ntype = \"graph\"\nfile = \"{}\"\ninputs = {{ views = \"scene.views\" }}\n[nodes.depth]\ntype = \"io.pfm_writer\"\ninputs = {{ depth = \"net.depth\" }}\n",
+            crate::common::project_root()
+                .join("graphs/cer-mvs-net.toml")
+                .display()
+        ),
+    );
+    let out = dir.path().join("out");
+    let err = crate::common::expect_clean_failure(&mvsflow(&[
+        "run",
+        graph.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+    ]));
+    assert!(err.contains("no neighbour"), "{err}");
 }

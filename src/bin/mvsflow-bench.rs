@@ -140,7 +140,7 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
             .collect::<Result<_, _>>()?,
         scale: 1.0,
     };
-    let input = prepare(&views, 1.0, &device);
+    let input = prepare(&views, 1.0, &device).map_err(|e| e.to_string())?;
     let (poses, ks) = input.camera_tensors(&device);
     let images = input.images.clone().unsqueeze_dim::<5>(0);
     let model = CerMvs::new(&device, 1);
@@ -194,7 +194,11 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
         Ok(t.elapsed().as_secs_f64())
     };
     sync(&features)?;
-    let corr_auto = median((0..repeats.max(1)).map(|_| time_volumes(true)).collect::<Result<_, _>>()?);
+    let corr_auto = median(
+        (0..repeats.max(1))
+            .map(|_| time_volumes(true))
+            .collect::<Result<_, _>>()?,
+    );
     let corr_composed = median(
         (0..repeats.max(1))
             .map(|_| time_volumes(false))

@@ -48,6 +48,7 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
         let params = check_params(&fnode, &desc.params, &desc.name, diags);
         let device = check_device(&fnode, desc.gpu, diags);
         let weights = check_weights(&fnode, desc.weights, diags);
+        let weights_loc = fnode.weights.as_ref().map(|(_, loc)| loc.clone());
         let i = nodes.len();
         index.insert(fnode.id.clone(), i);
         pending_inputs.push((i, fnode.inputs));
@@ -60,6 +61,7 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
             device,
             graph_dir: fnode.graph_dir,
             weights,
+            weights_loc,
             loc: fnode.id_loc,
             type_loc,
             rate: Rate::Stream,

@@ -15,7 +15,7 @@ pub use load::suggest;
 pub use tv::Loc;
 
 use crate::device::DeviceChoice;
-use crate::diag::{Diagnostics, SourceMap};
+use crate::diag::{Diagnostic, Diagnostics, SourceMap};
 use crate::node::{NodeDescriptor, NodeFactory};
 use crate::param::Params;
 use crate::registry::Registry;
@@ -48,6 +48,8 @@ pub struct GraphNode {
     /// Directory of the file that declared the node.
     pub graph_dir: PathBuf,
     pub weights: Option<WeightsRef>,
+    /// Where `weights = "..."` is written.
+    pub weights_loc: Option<Loc>,
     pub loc: Loc,
     pub type_loc: Loc,
     pub rate: Rate,
@@ -70,6 +72,36 @@ pub struct Loaded {
     pub graph: Option<Graph>,
 }
 
+/// Every node that reads a checkpoint is built once on the CPU, so a
+/// checkpoint that does not fit the node (missing or unexpected keys,
+/// shapes, unreadable file) is a validation error at its `weights` entry,
+/// not a failure after a run has started.
+fn check_checkpoints(graph: &Graph, diagnostics: &mut Diagnostics) {
+    for n in &graph.nodes {
+        let Some(weights) = &n.weights else { continue };
+        if weights.path.as_os_str().is_empty() {
+            continue; // random initialisation
+        }
+        let ctx = crate::node::BuildCtx {
+            node_id: &n.id,
+            weights: Some(weights),
+            graph_dir: &n.graph_dir,
+            placement: &crate::device::Placement::Cpu,
+        };
+        if let Err(e) = n.factory.build(&n.params, &ctx) {
+            let loc = n.weights_loc.as_ref().unwrap_or(&n.loc);
+            diagnostics.push(
+                Diagnostic::error(format!(
+                    "node `{}`: weights `{}` do not fit: {e}",
+                    n.id, weights.resource
+                ))
+                .at_opt(loc.pair())
+                .label("checkpoint does not fit this node"),
+            );
+        }
+    }
+}
+
 /// Read, flatten and validate the graph at `path` with `--set` overrides.
 pub fn load(path: &Path, sets: &[(String, String)], registry: &Registry) -> Loaded {
     let mut sources = SourceMap::new();
@@ -77,6 +109,11 @@ pub fn load(path: &Path, sets: &[(String, String)], registry: &Registry) -> Load
     let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
     let flat = load::Loader::new(&mut sources, &mut diagnostics).load_top(&abs, sets);
     let graph = flat.and_then(|f| check::check(f, registry, &mut diagnostics));
+    if let Some(g) = &graph
+        && !diagnostics.has_errors()
+    {
+        check_checkpoints(g, &mut diagnostics);
+    }
     diagnostics.sort();
     let graph = if diagnostics.has_errors() {
         None

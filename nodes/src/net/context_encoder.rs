@@ -84,7 +84,7 @@ impl MapNode for ContextEncoder {
             neighbours: vec![],
             scale: views.scale,
         };
-        let input = inputs::prepare(&reference_only, self.rescale, &self.device);
+        let input = inputs::prepare(&reference_only, self.rescale, &self.device)?;
         let (net, inp) = split_context(self.encoder.forward(input.images, self.norm));
         Ok(Outputs::new().with("context", Context { net, inp }))
     }

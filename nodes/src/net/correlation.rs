@@ -1032,6 +1032,34 @@ mod tests {
         ));
     }
 
+    /// A neighbour that sees none of the reference's hypotheses: the volume
+    /// is exactly 0 (defined, finite), and so are its lookups.
+    #[test]
+    fn neighbour_seeing_nothing_gives_an_all_zero_volume() {
+        let dev = Device::flex();
+        let (fref, fnbr, _, hyp) = synthetic_pair(&dev);
+        let k = Matrix3::new(5.0, 0.0, 3.1, 0.0, 5.5, 2.4, 0.0, 0.0, 1.0);
+        let far = Matrix4::new(
+            1.0, 0.0, 0.0, 1e7, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0,
+        );
+        let p = pixel_projection(&k, &Matrix4::identity(), &k, &far).expect("invertible");
+        let projection = Projection {
+            nbr_pixel_from_ref_pixel: vec![p, p],
+        };
+        for kernel in [Kernel::Auto, Kernel::Composed] {
+            let v = correlation_volume_with(
+                fref.clone(),
+                fnbr.clone(),
+                &projection,
+                &hyp,
+                kernel,
+                None,
+            )
+            .expect("shapes");
+            assert!(host(v).iter().all(|&x| x == 0.0), "{kernel:?}");
+        }
+    }
+
     /// A small synthetic pair: a camera translated sideways and forwards, so the
     /// sweep crosses the map border.
     fn synthetic_pair(dev: &Device) -> (Tensor<4>, Tensor<4>, Projection, Hypotheses) {

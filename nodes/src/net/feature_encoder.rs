@@ -109,7 +109,7 @@ struct FeatureEncoder {
 impl MapNode for FeatureEncoder {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
         let views = inputs.get::<ViewSet>("views")?;
-        let input = inputs::prepare(views, self.rescale, &self.device);
+        let input = inputs::prepare(views, self.rescale, &self.device)?;
         let maps = self.encoder.forward(input.images.clone(), self.norm);
         let [v, c, h, w] = maps.dims();
         let features = Features::new(maps.reshape([1, v, c, h, w]), &input, &self.device);

@@ -9,6 +9,8 @@ use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 use nalgebra::{Matrix3, Matrix4};
 
+use mvsflow_core::NodeError;
+
 use crate::scene::ViewSet;
 
 /// The network works at 1/4 of the input resolution.
@@ -32,7 +34,9 @@ pub struct NetInput {
 }
 
 /// Build the network input of `views` on `device`, resized by `rescale`.
-pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
+/// Every view must have the reference's image size (the views are stacked
+/// into one tensor, as the reference implementation does).
+pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> Result<NetInput, NodeError> {
     let all: Vec<_> = std::iter::once(&views.reference)
         .chain(views.neighbours.iter())
         .collect();
@@ -40,6 +44,18 @@ pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
         views.reference.image.width() as usize,
         views.reference.image.height() as usize,
     );
+    if let Some(odd) = all
+        .iter()
+        .find(|v| (v.image.width() as usize, v.image.height() as usize) != (w, h))
+    {
+        return Err(NodeError::msg(format!(
+            "neighbour view `{}` is {}x{} but reference view `{}` is {w}x{h}: every view of a set must have one size (undistort or resize them to one size first)",
+            odd.name,
+            odd.image.width(),
+            odd.image.height(),
+            views.reference.name
+        )));
+    }
     let mut data = Vec::with_capacity(all.len() * 3 * h * w);
     for v in &all {
         let raw = v.image.as_raw();
@@ -83,13 +99,13 @@ pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> NetInput {
             k
         })
         .collect();
-    NetInput {
+    Ok(NetInput {
         images,
         poses,
         intrinsics_quarter,
         scale: views.scale,
         size: (oh, ow),
-    }
+    })
 }
 
 impl NetInput {
@@ -112,5 +128,38 @@ impl NetInput {
             Tensor::from_data(TensorData::new(poses, [1, v, 4, 4]), device),
             Tensor::from_data(TensorData::new(ks, [1, v, 3, 3]), device),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::io::synthetic_scene::{SceneParams, SyntheticScene};
+
+    #[test]
+    fn views_of_different_sizes_are_an_error_naming_both() {
+        let scene = SyntheticScene::new(SceneParams {
+            width: 32,
+            height: 24,
+            views: 2,
+            ..SceneParams::default()
+        });
+        let reference = Arc::new(scene.render(0).expect("view 0"));
+        let mut small = scene.render(1).expect("view 1");
+        small.image = Arc::new(image::RgbImage::new(16, 24));
+        let views = ViewSet {
+            reference,
+            neighbours: vec![Arc::new(small)],
+            scale: 1.0,
+        };
+        let err = prepare(&views, 1.0, &Device::flex())
+            .expect_err("sizes differ")
+            .to_string();
+        assert!(
+            err.contains("`00000001` is 16x24") && err.contains("`00000000` is 32x24"),
+            "{err}"
+        );
     }
 }

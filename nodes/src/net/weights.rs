@@ -194,6 +194,24 @@ pub fn load_checkpoint_prefix<M: Module>(
         .filter(|k| !k.starts_with(OUTSIDE))
         .collect();
     if result.missing.is_empty() && result.errors.is_empty() && unexpected.is_empty() {
+        let bad = non_finite_parameters(module);
+        if !bad.is_empty() {
+            let scope = if prefix.is_empty() {
+                String::new()
+            } else {
+                format!("{prefix}.")
+            };
+            return Err(NodeError::file(
+                path,
+                format!(
+                    "checkpoint holds NaN or infinite values (a diverged training run?): {}",
+                    bad.iter()
+                        .map(|(k, n, of)| format!("`{scope}{k}` ({n} of {of})"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            ));
+        }
         return Ok(result.applied.len());
     }
 
@@ -280,6 +298,26 @@ pub fn load_checkpoint_prefix<M: Module>(
         message.push_str(p);
     }
     Err(NodeError::file(path, message))
+}
+
+/// Parameters holding NaN or ±inf: (field path, how many, of how many).
+fn non_finite_parameters<M: Module>(module: &M) -> Vec<(String, usize, usize)> {
+    module
+        .collect(None, None, false)
+        .iter()
+        .filter_map(|t| {
+            if t.dtype != DType::F32 {
+                return None; // the network's parameters are all f32
+            }
+            let bytes = t.to_bytes().ok()?;
+            let values: Vec<f32> = bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            let bad = values.iter().filter(|v| !v.is_finite()).count();
+            (bad > 0).then(|| (t.name.clone(), bad, values.len()))
+        })
+        .collect()
 }
 
 /// [`load_checkpoint_prefix`] for the whole checkpoint.
