@@ -204,6 +204,39 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
             .map(|_| time_volumes(false))
             .collect::<Result<_, _>>()?,
     );
+    // The dominant layer, a GRU gate (3x3, 384 -> 128 at feature
+    // resolution): our im2col + GEMM path against burn's convolution.
+    let gate = burn::nn::conv::Conv2dConfig::new([384, 128], [3, 3])
+        .with_padding(burn::nn::PaddingConfig2d::Explicit(1, 1, 1, 1))
+        .init(&device);
+    let hx = Tensor::<4>::random(
+        [1, 384, h, w],
+        burn::tensor::Distribution::Uniform(-1.0, 1.0),
+        &device,
+    );
+    let time_conv = |fast: bool| -> Result<f64, String> {
+        let t = Instant::now();
+        let y = if fast {
+            mvsflow_nodes::net::conv::conv2d(&gate, hx.clone())
+        } else {
+            gate.forward(hx.clone())
+        };
+        sync(&y)?;
+        Ok(t.elapsed().as_secs_f64())
+    };
+    time_conv(true)?;
+    time_conv(false)?;
+    let conv_fast = median(
+        (0..repeats.max(1))
+            .map(|_| time_conv(true))
+            .collect::<Result<_, _>>()?,
+    );
+    let conv_burn = median(
+        (0..repeats.max(1))
+            .map(|_| time_conv(false))
+            .collect::<Result<_, _>>()?,
+    );
+
     let seconds = median(times.clone());
     let mut json = serde_json::json!({
         "bench": "cer-mvs forward, 2 stages x 8 iterations",
@@ -216,6 +249,8 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
         "runs": times,
         "correlation_seconds": corr_auto,
         "correlation_composed_seconds": corr_composed,
+        "gru_gate_conv_seconds": conv_fast,
+        "gru_gate_conv_burn_seconds": conv_burn,
         "fused_kernel": mvsflow_nodes::net::sampled_dot::fused_available(&device, burn::tensor::DType::F32),
         "peak_rss_bytes": peak_rss_bytes(),
     });

@@ -5,6 +5,8 @@
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
+
+use crate::net::conv::conv2d;
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Tensor};
 
@@ -85,10 +87,10 @@ impl ResidualBlock {
 
     /// (B,C_in,H,W) -> (B,C_out,H/stride,W/stride).
     pub fn forward(&self, x: Tensor<4>, norm: Norm) -> Tensor<4> {
-        let y = relu(norm.forward(self.conv1.forward(x.clone())));
-        let y = relu(norm.forward(self.conv2.forward(y)));
+        let y = relu(norm.forward(conv2d(&self.conv1, x.clone())));
+        let y = relu(norm.forward(conv2d(&self.conv2, y)));
         let shortcut = match self.downsample.first() {
-            Some(projection) => norm.forward(projection.forward(x)),
+            Some(projection) => norm.forward(conv2d(projection, x)),
             None => x,
         };
         relu(shortcut + y)
@@ -130,11 +132,11 @@ impl BasicEncoder {
     /// [`Norm::Instance`] for the feature encoder, [`Norm::None`] for the
     /// context encoder.
     pub fn forward(&self, x: Tensor<4>, norm: Norm) -> Tensor<4> {
-        let mut x = relu(norm.forward(self.conv1.forward(x)));
+        let mut x = relu(norm.forward(conv2d(&self.conv1, x)));
         for block in self.layer1.iter().chain(&self.layer2) {
             x = block.forward(x, norm);
         }
-        self.conv2.forward(x)
+        conv2d(&self.conv2, x)
     }
 }
 

@@ -5,6 +5,7 @@
 
 pub mod cascade;
 pub mod context_encoder;
+pub mod conv;
 pub mod correlation;
 pub mod device;
 pub mod encoder;

@@ -8,6 +8,8 @@
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
+
+use crate::net::conv::conv2d;
 use burn::tensor::activation::{relu, sigmoid, tanh};
 use burn::tensor::module::unfold4d;
 use burn::tensor::ops::UnfoldOptions;
@@ -51,9 +53,9 @@ impl ConvGru {
     /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w).
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
-        let z = sigmoid(self.convz.forward(hx.clone()));
-        let r = sigmoid(self.convr.forward(hx));
-        let q = tanh(self.convq.forward(Tensor::cat(vec![r * h.clone(), x], 1)));
+        let z = sigmoid(conv2d(&self.convz, hx.clone()));
+        let r = sigmoid(conv2d(&self.convr, hx));
+        let q = tanh(conv2d(&self.convq, Tensor::cat(vec![r * h.clone(), x], 1)));
         // (1 - z) * h + z * q
         h.clone() + z * (q - h)
     }
@@ -100,7 +102,7 @@ impl UpdateBlock {
     ) -> (Tensor<4>, Tensor<4>) {
         let mut c = corr;
         for conv in &self.corr_encoder {
-            c = relu(conv.forward(c));
+            c = relu(conv2d(conv, c));
         }
         let d = disparity_features(disp);
         let x = Tensor::cat(vec![inp, d, c], 1);
@@ -112,7 +114,7 @@ impl UpdateBlock {
         };
         let mut y = net.clone();
         for (i, conv) in head.iter().enumerate() {
-            y = conv.forward(y);
+            y = conv2d(conv, y);
             if i + 1 < head.len() {
                 y = relu(y);
             }
