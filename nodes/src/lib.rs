@@ -10,6 +10,7 @@ pub mod fusion;
 pub mod io;
 pub mod net;
 pub mod scene;
+pub mod train;
 
 /// Add every built-in node type to `registry`.
 pub fn register_builtin(registry: &mut Registry) {
