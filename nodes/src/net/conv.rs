@@ -44,7 +44,7 @@ fn fast_geometry(conv: &Conv2d, x: &Tensor<4>) -> Option<Geometry> {
     let device = x.device();
     if device.is_autodiff()
         || x.dtype() != DType::F32
-        || !crate::net::sampled_dot::fused_available(&device, DType::F32)
+        || !crate::net::sampled_dot::on_cpu(&device)
         || conv.groups != 1
     {
         return None;

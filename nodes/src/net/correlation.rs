@@ -1383,6 +1383,37 @@ mod tests {
         assert!(matches!(bad, Err(CorrelationError::Shape(_))));
     }
 
+    /// The wgpu kernel against the composed op on the same device, on a sweep
+    /// that crosses the border (lavapipe on CI).
+    #[cfg(feature = "gpu")]
+    #[test]
+    fn gpu_kernel_matches_composed() {
+        let dev = match Device::wgpu_options().init() {
+            Ok(d) => d,
+            Err(e) => {
+                eprintln!("SKIPPED wgpu: {e:?}");
+                return;
+            }
+        };
+        assert!(sampled_dot::fused_available(&dev, burn::tensor::DType::F32));
+        let (fref, fnbr, projection, hyp) = synthetic_pair(&dev);
+        let fused = host(
+            correlation_volume(fref.clone(), fnbr.clone(), &projection, &hyp).expect("shapes"),
+        );
+        let composed =
+            host(correlation_volume_composed(fref, fnbr, &projection, &hyp, None).expect("shapes"));
+        let expected = Recorded {
+            shape: vec![composed.len()],
+            data: composed,
+            data_f64: None,
+        };
+        check("wgpu kernel vs composed", &fused, &expected, 1e-5);
+        assert!(
+            !sampled_dot::fused_available(&dev.autodiff(), burn::tensor::DType::F32),
+            "autodiff on wgpu runs the composed op"
+        );
+    }
+
     /// The stage-0 pyramid and the iteration-0 lookup on wgpu (lavapipe on CI).
     #[cfg(feature = "gpu")]
     #[test]

@@ -16,6 +16,8 @@ pub mod gru_iterator;
 pub mod inputs;
 pub mod model;
 pub mod sampled_dot;
+#[cfg(feature = "gpu")]
+pub mod sampled_dot_gpu;
 pub mod update;
 pub mod values;
 pub mod weights;

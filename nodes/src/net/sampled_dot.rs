@@ -44,6 +44,42 @@ pub trait SampledDotBackend: Backend {
     ) -> FloatTensor<Self>;
 }
 
+/// The forward without autodiff, on every device with a kernel: the CPU
+/// and, with the `gpu` feature, wgpu (`sampled_dot_gpu.rs`).
+#[backend_extension(Flex, Cube: cfg(feature = "gpu"))]
+pub trait SampledDotInference: Backend {
+    /// As [`SampledDotBackend::sampled_dot`].
+    fn sampled_dot_inference(
+        reference: FloatTensor<Self>,
+        neighbour: FloatTensor<Self>,
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+}
+
+impl SampledDotInference for Flex {
+    fn sampled_dot_inference(
+        reference: FloatTensor<Self>,
+        neighbour: FloatTensor<Self>,
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        <Flex as SampledDotBackend>::sampled_dot(reference, neighbour, x, y)
+    }
+}
+
+#[cfg(feature = "gpu")]
+impl SampledDotInference for burn_cubecl::CubeBackend {
+    fn sampled_dot_inference(
+        reference: FloatTensor<Self>,
+        neighbour: FloatTensor<Self>,
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        crate::net::sampled_dot_gpu::sampled_dot_cube(reference, neighbour, x, y)
+    }
+}
+
 /// The two adjoints, for the backends the forward has a kernel on.
 pub trait SampledDotGrads: Backend {
     /// `grad` (B, K, P) → d/d reference (B, P, C).
@@ -63,14 +99,32 @@ pub trait SampledDotGrads: Backend {
     ) -> FloatTensor<Self>;
 }
 
-/// Whether [`sampled_dot`] has a kernel for tensors on `device` in `dtype`
-/// (the CPU backend, f32, with or without autodiff).
+/// Whether [`sampled_dot`] has a kernel for tensors on `device` in `dtype`:
+/// f32 on the CPU backend (with or without autodiff) or, without autodiff,
+/// on wgpu.
 pub fn fused_available(device: &burn::tensor::Device, dtype: DType) -> bool {
-    dtype == DType::F32
-        && matches!(
-            device.clone().inner().as_dispatch(),
-            DispatchDevice::Flex(_)
-        )
+    dtype == DType::F32 && (on_cpu(device) || (on_gpu(device) && !device.is_autodiff()))
+}
+
+/// The CPU (flex) backend, with or without autodiff.
+pub fn on_cpu(device: &burn::tensor::Device) -> bool {
+    matches!(
+        device.clone().inner().as_dispatch(),
+        DispatchDevice::Flex(_)
+    )
+}
+
+#[cfg(feature = "gpu")]
+fn on_gpu(device: &burn::tensor::Device) -> bool {
+    matches!(
+        device.clone().inner().as_dispatch(),
+        DispatchDevice::Cube(_)
+    )
+}
+
+#[cfg(not(feature = "gpu"))]
+fn on_gpu(_device: &burn::tensor::Device) -> bool {
+    false
 }
 
 /// The fused op on high-level tensors; call only where [`fused_available`].
@@ -81,12 +135,22 @@ pub fn sampled_dot(
     x: Tensor<3>,
     y: Tensor<3>,
 ) -> Tensor<3> {
-    Tensor::from_dispatch(<Dispatch as SampledDotBackend>::sampled_dot(
-        reference.into_dispatch(),
-        neighbour.into_dispatch(),
-        x.detach().into_dispatch(),
-        y.detach().into_dispatch(),
-    ))
+    let (x, y) = (x.detach().into_dispatch(), y.detach().into_dispatch());
+    if reference.device().is_autodiff() {
+        Tensor::from_dispatch(<Dispatch as SampledDotBackend>::sampled_dot(
+            reference.into_dispatch(),
+            neighbour.into_dispatch(),
+            x,
+            y,
+        ))
+    } else {
+        Tensor::from_dispatch(<Dispatch as SampledDotInference>::sampled_dot_inference(
+            reference.into_dispatch(),
+            neighbour.into_dispatch(),
+            x,
+            y,
+        ))
+    }
 }
 
 impl<B: Backend + SampledDotBackend + SampledDotGrads, C: CheckpointStrategy> SampledDotBackend
