@@ -11,30 +11,18 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use mvsflow_nodes::net::encoder::normalize_images;
 use mvsflow_nodes::net::forward::{ForwardOutput, NetConfig, forward};
-use mvsflow_nodes::net::parity::{Recorded, Vectors, compare};
+use mvsflow_nodes::net::parity::{Recorded, Vectors, compare, host_f32};
 use mvsflow_nodes::net::weights::load_cer_mvs;
 
 fn tensor<const D: usize>(r: &Recorded, device: &Device) -> Result<Tensor<D>, String> {
-    let shape: [usize; D] = r
-        .shape
-        .clone()
-        .try_into()
-        .map_err(|s| format!("expected rank {D}, found shape {s:?}"))?;
-    Ok(Tensor::from_data(
-        TensorData::new(r.data.clone(), shape),
-        device,
-    ))
+    r.try_tensor(device)
 }
 
 fn values<const D: usize>(t: &Tensor<D>) -> Result<Vec<f32>, String> {
-    t.clone()
-        .try_into_data()
-        .map_err(|e| format!("{e:?}"))?
-        .try_into_vec::<f32>()
-        .map_err(|e| format!("{e:?}"))
+    host_f32(t.clone())
 }
 
 struct Report {

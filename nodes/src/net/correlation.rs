@@ -729,15 +729,10 @@ pub fn aggregate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::net::parity::{Recorded, Vectors, check};
+    use crate::net::parity::{Recorded, Vectors, check, host_f32};
 
     fn tensor<const D: usize>(r: &Recorded, device: &Device) -> Tensor<D> {
-        let shape: [usize; D] = r
-            .shape
-            .clone()
-            .try_into()
-            .expect("rank of the recorded tensor");
-        Tensor::from_data(TensorData::new(r.data.clone(), shape), device)
+        r.try_tensor(device).expect("rank of the recorded tensor")
     }
 
     /// Element `t` along the first axis of a recorded tensor.
@@ -751,10 +746,7 @@ mod tests {
     }
 
     fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("f32 data")
+        host_f32(t).expect("f32 data")
     }
 
     /// Deterministic values in [-1, 1).
@@ -1007,11 +999,7 @@ mod tests {
             let disp = tensor::<4>(&index(v.get("iter.disp"), t), &dev);
             let per_neighbour = host(aggregate(each.lookup(disp.clone()), &agg).expect("mean"));
             let reduced = host(aggregate(mean.lookup(disp), &agg).expect("mean"));
-            let expected = Recorded {
-                shape: vec![per_neighbour.len()],
-                data: per_neighbour,
-                data_f64: None,
-            };
+            let expected = Recorded::flat(per_neighbour);
             check(
                 &format!("mean lookup at iteration {t}"),
                 &reduced,
@@ -1200,11 +1188,7 @@ mod tests {
         };
         let (fv, fr, fnb) = grads_of(Kernel::Auto);
         let (cv, cr, cnb) = grads_of(Kernel::Composed);
-        let rec = |data: Vec<f32>| Recorded {
-            shape: vec![data.len()],
-            data,
-            data_f64: None,
-        };
+        let rec = Recorded::flat;
         check("fused vs composed volume (autodiff)", &fv, &rec(cv), 1e-5);
         check("fused vs composed d/d reference", &fr, &rec(cr), 1e-5);
         check("fused vs composed d/d neighbour", &fnb, &rec(cnb), 1e-5);
@@ -1402,11 +1386,7 @@ mod tests {
         );
         let composed =
             host(correlation_volume_composed(fref, fnbr, &projection, &hyp, None).expect("shapes"));
-        let expected = Recorded {
-            shape: vec![composed.len()],
-            data: composed,
-            data_f64: None,
-        };
+        let expected = Recorded::flat(composed);
         check("wgpu kernel vs composed", &fused, &expected, 1e-5);
         assert!(
             !sampled_dot::fused_available(&dev.autodiff(), burn::tensor::DType::F32),

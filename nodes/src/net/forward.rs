@@ -180,22 +180,17 @@ pub fn forward(
 
 #[cfg(test)]
 mod tests {
-    use burn::tensor::TensorData;
 
     use super::*;
-    use crate::net::parity::{Recorded, Vectors, check, parity_dir};
+    use crate::net::parity::{Recorded, Vectors, check, host_f32, parity_dir};
     use crate::net::weights::load_checkpoint_prefix;
 
     fn tensor<const D: usize>(r: &Recorded, device: &Device) -> Tensor<D> {
-        let shape: [usize; D] = r.shape.clone().try_into().expect("rank");
-        Tensor::from_data(TensorData::new(r.data.clone(), shape), device)
+        r.try_tensor(device).expect("rank of the recorded tensor")
     }
 
     fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
-        t.clone()
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32 tensor")
+        host_f32(t.clone()).expect("f32 tensor")
     }
 
     fn run(file: &str, device: &Device) -> Option<(Vectors, ForwardOutput)> {

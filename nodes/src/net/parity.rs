@@ -103,6 +103,31 @@ impl Vectors {
 }
 
 impl Recorded {
+    /// Plain f32 values of shape `[len]` (for comparing two computations).
+    pub fn flat(data: Vec<f32>) -> Recorded {
+        Recorded {
+            shape: vec![data.len()],
+            data,
+            data_f64: None,
+        }
+    }
+
+    /// As a rank-`D` tensor on `device`; the error names both ranks.
+    pub fn try_tensor<const D: usize>(
+        &self,
+        device: &burn::tensor::Device,
+    ) -> Result<burn::tensor::Tensor<D>, String> {
+        let shape: [usize; D] = self
+            .shape
+            .clone()
+            .try_into()
+            .map_err(|s| format!("expected rank {D}, found shape {s:?}"))?;
+        Ok(burn::tensor::Tensor::from_data(
+            burn::tensor::TensorData::new(self.data.clone(), shape),
+            device,
+        ))
+    }
+
     /// The mean over `axis` (that axis removed from the shape), in f64.
     pub fn mean_over_axis(&self, axis: usize) -> Recorded {
         let outer: usize = self.shape[..axis].iter().product();
@@ -125,6 +150,15 @@ impl Recorded {
             data_f64: None,
         }
     }
+}
+
+/// A tensor's values as host f32 (converting other float types).
+pub fn host_f32<const D: usize>(t: burn::tensor::Tensor<D>) -> Result<Vec<f32>, String> {
+    t.try_into_data()
+        .map_err(|e| format!("{e:?}"))?
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| format!("{e:?}"))
 }
 
 /// The README's comparison: (max|a-b|, max|a-b| / max|b|, index of the

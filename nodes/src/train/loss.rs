@@ -123,19 +123,15 @@ mod tests {
     use super::*;
     use crate::net::forward::{NetConfig, forward};
     use crate::net::model::CerMvs;
-    use crate::net::parity::{Recorded, Vectors, check, parity_dir};
+    use crate::net::parity::{Recorded, Vectors, check, host_f32, parity_dir};
     use crate::net::weights::load_checkpoint_prefix;
 
     fn tensor<const D: usize>(r: &Recorded, device: &Device) -> Tensor<D> {
-        let shape: [usize; D] = r.shape.clone().try_into().expect("rank");
-        Tensor::from_data(TensorData::new(r.data.clone(), shape), device)
+        r.try_tensor(device).expect("rank of the recorded tensor")
     }
 
     fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("f32")
+        host_f32(t).expect("f32")
     }
 
     /// Training-mode forward + loss + backward on the public vectors: the
