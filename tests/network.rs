@@ -329,3 +329,30 @@ fn zero_neighbours_is_a_clear_error() {
     ]));
     assert!(err.contains("no neighbour"), "{err}");
 }
+
+/// The aggregation ablation is one edit on the network node: the volume and
+/// the update block both follow `aggregation` (two blocks of 33 channels).
+#[test]
+fn aggregation_ablation_is_one_graph_edit() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = crate::common::write_graph(
+        dir.path(),
+        "g.toml",
+        &format!(
+            "[weights.cer]\npath = \"\"\n[nodes.scene]\ntype = \"io.synthetic_scene\"\nviews = 3\nwidth = 64\nheight = 48\n[nodes.net]\ntype = \"graph\"\nfile = \"{}\"\ninputs = {{ views = \"scene.views\" }}\naggregation = [\"mean\", \"max\"]\niterations = 2\n[nodes.depth]\ntype = \"io.pfm_writer\"\ninputs = {{ depth = \"net.depth\" }}\n",
+            crate::common::project_root()
+                .join("graphs/cer-mvs-net.toml")
+                .display()
+        ),
+    );
+    let out = dir.path().join("out");
+    let o = mvsflow(&[
+        "run",
+        graph.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read_dir(out.join("depth")).unwrap().count(), 3);
+}

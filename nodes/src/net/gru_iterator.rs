@@ -3,6 +3,7 @@
 //! current disparity, shared correlation encoder and ConvGRU, the stage's
 //! disparity head, disparity detached before every iteration.
 
+use std::str::FromStr;
 use std::sync::Arc;
 
 use burn::tensor::Tensor;
@@ -11,7 +12,9 @@ use mvsflow_core::{
     ParamSpec, Params, PortSpec, RunCtx,
 };
 
+use crate::net::correlation::Aggregation;
 use crate::net::device::{burn_device, host_values};
+use crate::net::epipolar_volume::AGGREGATIONS;
 use crate::net::forward::iterate_stage;
 use crate::net::update::UpdateBlock;
 use crate::net::values::{CONTEXT, COST_VOLUME, Context, CostVolume, GRU_STATE, GruState};
@@ -64,14 +67,12 @@ impl NodeFactory for Factory {
             )
             .range(0.0, 1.0),
         )
-        .param(
-            ParamSpec::int(
-                "aggregations",
-                1,
-                "Aggregation blocks in the volume's lookup (its `aggregation` list length)",
-            )
-            .range(1.0, 3.0),
-        )
+        .param(ParamSpec::str_list(
+            "aggregation",
+            Some(&AGGREGATIONS),
+            &["mean"],
+            "The volume's `aggregation` list (sizes the update block: 33 channels each)",
+        ))
         .with_weights();
         if cfg!(feature = "gpu") {
             d.with_gpu()
@@ -82,7 +83,12 @@ impl NodeFactory for Factory {
 
     fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
         let device = burn_device(ctx.placement);
-        let aggregations = params.usize("aggregations")?;
+        let aggregation = params
+            .str_list("aggregation")?
+            .iter()
+            .map(|a| Aggregation::from_str(a).map_err(|e| NodeError::msg(e.to_string())))
+            .collect::<Result<Vec<_>, _>>()?;
+        let aggregations = aggregation.len();
         let update = match ctx.weights.filter(|w| !w.path.as_os_str().is_empty()) {
             Some(w) => shared_weights(&w.path, &w.prefix, &device, |d| {
                 UpdateBlock::new(d, aggregations)
@@ -99,7 +105,7 @@ impl NodeFactory for Factory {
             update,
             iterations: params.usize("iterations")?,
             head: params.usize("head")?,
-            aggregations,
+            aggregation,
         })))
     }
 }
@@ -108,18 +114,17 @@ struct GruIterator {
     update: Arc<UpdateBlock>,
     iterations: usize,
     head: usize,
-    aggregations: usize,
+    aggregation: Vec<Aggregation>,
 }
 
 impl MapNode for GruIterator {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
         let volume = inputs.get::<CostVolume>("volume")?;
         let context = inputs.get::<Context>("context")?;
-        if volume.aggregations.len() != self.aggregations {
+        if volume.aggregations != self.aggregation {
             return Err(NodeError::msg(format!(
-                "the volume stacks {} aggregations but `aggregations` = {}: set them equal",
-                volume.aggregations.len(),
-                self.aggregations
+                "the volume aggregates {:?} but this node's `aggregation` is {:?}: give both nodes the same list",
+                volume.aggregations, self.aggregation
             )));
         }
         let (net, disparity, mut predictions, scale) = if inputs.has("state") {
