@@ -1,11 +1,12 @@
 //! mvsflow-nodes: every built-in node, grouped by concern (`io`: scene
 //! loaders and writers; `net`: the CER-MVS network; `fusion`: depth maps to
-//! point clouds).
+//! point clouds; `eval`: metrics against ground truth).
 
 use std::sync::Arc;
 
 use mvsflow_core::Registry;
 
+pub mod eval;
 pub mod fusion;
 pub mod io;
 pub mod net;
@@ -26,6 +27,9 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(net::epipolar_volume::Factory));
     registry.register(Arc::new(net::gru_iterator::Factory));
     registry.register(Arc::new(fusion::backproject::Factory));
+    registry.register(Arc::new(eval::depth::Factory));
+    registry.register(Arc::new(eval::depth_summary::Factory));
+    registry.register(Arc::new(eval::pointcloud::Factory));
 }
 
 /// A registry holding the built-in nodes.
