@@ -67,6 +67,42 @@ enum Command {
         #[arg(long)]
         markdown: bool,
     },
+    /// Score a point cloud against a ground-truth cloud (PLY files from anywhere):
+    /// DTU accuracy/completeness and T&T precision/recall/F-score.
+    Eval {
+        /// The predicted cloud (PLY).
+        #[arg(long, value_name = "PLY")]
+        pred: PathBuf,
+        /// The ground-truth cloud (PLY).
+        #[arg(long, value_name = "PLY")]
+        gt: PathBuf,
+        /// Precision/recall threshold (T&T: per scene, e.g. Barn 0.01).
+        #[arg(long, default_value_t = 1.0)]
+        tau: f64,
+        /// Distances >= this are outliers, left out of the means (DTU: 20 mm).
+        #[arg(long, default_value_t = 20.0, value_name = "DIST")]
+        max_dist: f64,
+        /// Count outliers as max-dist instead of leaving them out.
+        #[arg(long)]
+        clamp: bool,
+        /// Decimate both clouds to this spacing first (DTU: 0.2 mm); 0 = off.
+        #[arg(long, default_value_t = 0.2, value_name = "DIST")]
+        spacing: f64,
+        /// How to decimate: radius (DTU) or voxel (mean per voxel, T&T).
+        #[arg(long, default_value = "radius", value_parser = ["radius", "voxel"])]
+        decimation: String,
+        /// Observation mask for predicted points: xmin,ymin,zmin,xmax,ymax,zmax.
+        #[arg(
+            long,
+            value_name = "BOX",
+            value_delimiter = ',',
+            allow_hyphen_values = true
+        )]
+        mask_box: Option<Vec<f64>>,
+        /// Also write the metrics as JSON to this file.
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
+    },
 }
 
 fn parse_set(s: &str) -> Result<(String, String), String> {
@@ -158,6 +194,49 @@ fn main() -> ExitCode {
             json,
             markdown,
         } => nodes(name.as_deref(), json, markdown),
+        Command::Eval {
+            pred,
+            gt,
+            tau,
+            max_dist,
+            clamp,
+            spacing,
+            decimation,
+            mask_box,
+            json,
+        } => {
+            use mvsflow_nodes::eval::pointcloud::{
+                CloudEvalParams, Decimation, ObservationMask, Outliers,
+            };
+            let mut mask = ObservationMask::default();
+            if let Some(b) = mask_box {
+                if b.len() != 6 {
+                    eprintln!(
+                        "error: --mask-box needs 6 numbers xmin,ymin,zmin,xmax,ymax,zmax, got {}",
+                        b.len()
+                    );
+                    return ExitCode::from(2);
+                }
+                mask.bounds = Some(([b[0], b[1], b[2]], [b[3], b[4], b[5]]));
+            }
+            let params = CloudEvalParams {
+                spacing,
+                decimation: if decimation == "voxel" {
+                    Decimation::Voxel
+                } else {
+                    Decimation::Radius
+                },
+                max_dist,
+                outliers: if clamp {
+                    Outliers::Clamp
+                } else {
+                    Outliers::Exclude
+                },
+                tau,
+                mask,
+            };
+            eval(&pred, &gt, &params, json.as_deref())
+        }
         Command::Run {
             graph,
             sets,
@@ -231,6 +310,64 @@ fn error_chain(e: &dyn std::error::Error) -> String {
         cur = c.source();
     }
     text
+}
+
+/// `mvsflow eval`: read both clouds, score, print, optionally write JSON.
+fn eval(
+    pred: &Path,
+    gt: &Path,
+    params: &mvsflow_nodes::eval::pointcloud::CloudEvalParams,
+    json: Option<&Path>,
+) -> ExitCode {
+    use mvsflow_nodes::eval::pointcloud::{evaluate_clouds, render_report, write_json};
+    use mvsflow_nodes::io::ply::read_ply;
+    let bad = [
+        ("--tau", params.tau, params.tau > 0.0),
+        ("--max-dist", params.max_dist, params.max_dist > 0.0),
+        ("--spacing", params.spacing, params.spacing >= 0.0),
+    ];
+    for (flag, value, ok) in bad {
+        if !(ok && value.is_finite()) {
+            eprintln!("error: {flag} {value} must be a finite number > 0 (--spacing may be 0)");
+            return ExitCode::from(2);
+        }
+    }
+    if let Some((lo, hi)) = &params.mask.bounds
+        && (0..3).any(|i| !(lo[i] <= hi[i]))
+    {
+        eprintln!("error: --mask-box: min {lo:?} exceeds max {hi:?}");
+        return ExitCode::from(2);
+    }
+    let read = |what: &str, path: &Path| {
+        read_ply(path).map_err(|e| {
+            eprintln!("error: cannot read the {what} cloud: {}", error_chain(&e));
+        })
+    };
+    let (Ok(pred_cloud), Ok(gt_cloud)) = (read("predicted", pred), read("ground-truth", gt)) else {
+        return ExitCode::FAILURE;
+    };
+    if pred_cloud.is_empty() {
+        eprintln!("warning: {}: the predicted cloud is empty", pred.display());
+    }
+    let m = match evaluate_clouds(&pred_cloud, &gt_cloud, params) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("error: {}: {}", gt.display(), error_chain(&e));
+            return ExitCode::FAILURE;
+        }
+    };
+    print!(
+        "{}",
+        render_report(&m, &format!("{} vs {}", pred.display(), gt.display()))
+    );
+    if let Some(path) = json {
+        if let Err(e) = output::write_atomic(path, |w| write_json(w, &m)) {
+            eprintln!("error: cannot write {}: {e}", path.display());
+            return ExitCode::FAILURE;
+        }
+        println!("wrote {}", path.display());
+    }
+    ExitCode::SUCCESS
 }
 
 fn nodes(name: Option<&str>, json: bool, markdown: bool) -> ExitCode {

@@ -4,6 +4,7 @@
 mod bad_input;
 mod cli;
 mod common;
+mod eval;
 mod graphs;
 mod network;
 mod readme;

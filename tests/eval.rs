@@ -1,0 +1,146 @@
+//! `mvsflow eval` on PLY files, and the evaluators inside graphs.
+
+use mvsflow_nodes::io::ply::write_ply;
+use mvsflow_nodes::scene::PointCloud;
+
+use crate::common::{expect_clean_failure, mvsflow_in, stdout};
+
+/// A 5 x 5 x 5 grid of unit spacing, shifted by `d`.
+fn grid(d: [f32; 3]) -> PointCloud {
+    let mut c = PointCloud::default();
+    for x in 0..5 {
+        for y in 0..5 {
+            for z in 0..5 {
+                c.positions
+                    .push([x as f32 + d[0], y as f32 + d[1], z as f32 + d[2]]);
+                c.colors.push([200, 100, 50]);
+            }
+        }
+    }
+    c
+}
+
+fn write(dir: &std::path::Path, name: &str, c: &PointCloud) {
+    let mut f = std::fs::File::create(dir.join(name)).unwrap();
+    write_ply(&mut f, c).unwrap();
+}
+
+#[test]
+fn eval_cli_scores_a_shifted_cloud_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), "gt.ply", &grid([0.0; 3]));
+    // |offset| = 0.3: every point's nearest neighbour is its twin.
+    write(dir.path(), "pred.ply", &grid([0.0, 0.3, 0.0]));
+    let o = mvsflow_in(
+        dir.path(),
+        &[
+            "eval",
+            "--pred",
+            "pred.ply",
+            "--gt",
+            "gt.ply",
+            "--spacing",
+            "0",
+            "--tau",
+            "0.5",
+            "--json",
+            "m.json",
+        ],
+    );
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    let text = stdout(&o);
+    for needle in [
+        "accuracy",
+        "completeness",
+        "f_score",
+        "100.00%",
+        "wrote m.json",
+    ] {
+        assert!(text.contains(needle), "missing {needle}:\n{text}");
+    }
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("m.json")).unwrap()).unwrap();
+    let close = |k: &str, v: f64| {
+        let got = json[k].as_f64().unwrap();
+        assert!((got - v).abs() < 1e-6, "{k}: {got} != {v}");
+    };
+    close("accuracy", 0.3);
+    close("completeness", 0.3);
+    close("precision", 1.0);
+    close("recall", 1.0);
+    close("fscore", 1.0);
+    assert_eq!(json["gt_points_scored"], 125);
+
+    // tau below the offset: nothing is within it.
+    let o = mvsflow_in(
+        dir.path(),
+        &[
+            "eval",
+            "--pred",
+            "pred.ply",
+            "--gt",
+            "gt.ply",
+            "--spacing",
+            "0",
+            "--tau",
+            "0.25",
+        ],
+    );
+    assert!(o.status.success());
+    assert!(stdout(&o).contains("f_score       0.00%"), "{}", stdout(&o));
+
+    // A mask box that keeps the x <= 1 slabs of the prediction (50 points).
+    let o = mvsflow_in(
+        dir.path(),
+        &[
+            "eval",
+            "--pred",
+            "pred.ply",
+            "--gt",
+            "gt.ply",
+            "--spacing",
+            "0",
+            "--mask-box",
+            "-1,-1,-1,1.5,10,10",
+        ],
+    );
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    assert!(
+        stdout(&o).contains("(50 of 125 predicted"),
+        "{}",
+        stdout(&o)
+    );
+}
+
+#[test]
+fn eval_cli_names_missing_and_bad_files() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), "gt.ply", &grid([0.0; 3]));
+    std::fs::write(
+        dir.path().join("bad.ply"),
+        "ply\nformat ascii 1.0\nelement vertex 2\n",
+    )
+    .unwrap();
+    let o = mvsflow_in(
+        dir.path(),
+        &["eval", "--pred", "nope.ply", "--gt", "gt.ply"],
+    );
+    let err = expect_clean_failure(&o);
+    assert!(
+        err.contains("predicted cloud") && err.contains("nope.ply"),
+        "{err}"
+    );
+    let o = mvsflow_in(dir.path(), &["eval", "--pred", "gt.ply", "--gt", "bad.ply"]);
+    let err = expect_clean_failure(&o);
+    assert!(
+        err.contains("ground-truth cloud") && err.contains("bad.ply") && err.contains("end_header"),
+        "{err}"
+    );
+    let o = mvsflow_in(
+        dir.path(),
+        &["eval", "--pred", "gt.ply", "--gt", "gt.ply", "--tau", "0"],
+    );
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("--tau"), "{err}");
+    assert_eq!(o.status.code(), Some(2));
+}
