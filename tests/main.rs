@@ -3,6 +3,7 @@
 
 mod bad_input;
 mod cli;
+mod colmap;
 mod common;
 mod eval;
 mod graphs;

@@ -3,6 +3,7 @@
 
 pub mod colmap_model;
 pub mod colmap_scene;
+pub mod colmap_workspace;
 pub mod depth_png;
 pub mod mvsnet_scene;
 pub mod pfm;
