@@ -71,7 +71,7 @@ fn nodes_lists_every_type_as_text_and_json() {
     let o = mvsflow(&["nodes", "--json"]);
     let json: serde_json::Value = serde_json::from_slice(&o.stdout).expect("valid JSON");
     let arr = json.as_array().unwrap();
-    assert_eq!(arr.len(), 16);
+    assert_eq!(arr.len(), 18);
     let scene = arr
         .iter()
         .find(|n| n["name"] == "io.synthetic_scene")

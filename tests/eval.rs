@@ -144,3 +144,77 @@ fn eval_cli_names_missing_and_bad_files() {
     assert!(err.contains("--tau"), "{err}");
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn evaluators_in_a_graph_have_exact_ground_truth() {
+    // The exact depth scored against itself, and a stride-2 back-projection
+    // of it against the full one (a subset of the GT points).
+    let dir = tempfile::tempdir().unwrap();
+    crate::common::write_graph(
+        dir.path(),
+        "exact.toml",
+        r#"[graph]
+name = "exact"
+
+[nodes.scene]
+type = "io.synthetic_scene"
+views = 3
+width = 64
+height = 48
+seed = 1
+
+[nodes.eval]
+type = "eval.depth"
+inputs = { depth = "scene.depth", gt = "scene.depth" }
+
+[nodes.summary]
+type = "eval.depth_summary"
+inputs = { metrics = "eval.metrics" }
+
+[nodes.full]
+type = "fusion.backproject"
+inputs = { depth = "scene.depth", views = "scene.views" }
+
+[nodes.sparse]
+type = "fusion.backproject"
+inputs = { depth = "scene.depth", views = "scene.views" }
+stride = 2
+
+[nodes.score]
+type = "eval.pointcloud"
+inputs = { points = "sparse.points", gt = "full.points" }
+spacing = 0.0
+tau = 0.05
+
+[nodes.figure]
+type = "io.metrics_png"
+inputs = { metrics = "score.metrics" }
+file = "eval/pointcloud.png"
+"#,
+    );
+    let o = mvsflow_in(
+        dir.path(),
+        &["run", "exact.toml", "--out", "out", "--no-progress"],
+    );
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("point-cloud evaluation"), "{text}");
+    let read = |f: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.path().join("out").join(f)).unwrap()).unwrap()
+    };
+    let depth = read("eval/depth.json");
+    assert_eq!(depth["summary"]["abs_rel"], 0.0);
+    assert_eq!(depth["summary"]["rmse"], 0.0);
+    assert_eq!(depth["summary"]["completeness"], 1.0);
+    assert_eq!(
+        depth["summary"]["within"],
+        serde_json::json!([1.0, 1.0, 1.0])
+    );
+    assert_eq!(depth["summary"]["gt_pixels"], 3 * 64 * 48);
+    let cloud = read("eval/pointcloud.json");
+    assert_eq!(cloud["accuracy"], 0.0);
+    assert_eq!(cloud["precision"], 1.0);
+    assert_eq!(cloud["pred_points_scored"], 3 * 32 * 24);
+    assert!(cloud["completeness"].as_f64().unwrap() > 0.0);
+    assert!(dir.path().join("out/eval/pointcloud.png").is_file());
+}

@@ -61,7 +61,11 @@ fn demo_runs_end_to_end() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
-    assert!(text.contains("3 views; wrote 10 files"), "{text}");
+    assert!(text.contains("3 views; wrote 15 files"), "{text}");
+    assert!(
+        text.contains("depth evaluation (3 views)") && text.contains("completeness"),
+        "the run prints the evaluation summary: {text}"
+    );
     assert!(
         text.contains("points.ply"),
         "the run ends by saying what it wrote: {text}"
@@ -79,6 +83,18 @@ fn demo_runs_end_to_end() {
                 .is_file()
         );
     }
+    for i in 0..3 {
+        assert!(out.path().join(format!("error_png/{i:08}.png")).is_file());
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("eval/depth.json")).unwrap())
+            .unwrap();
+    assert_eq!(report["views"], 3);
+    // GT pixels are counted at the network's 16x12 resolution.
+    assert_eq!(report["summary"]["gt_pixels"], 3 * 16 * 12);
+    assert_eq!(report["per_view"].as_array().unwrap().len(), 3);
+    let figure = image::open(out.path().join("eval/depth.png")).unwrap();
+    assert!(figure.width() > 200 && figure.height() > 100);
     let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
     // stride 2 over 3 views of 64x48, every pixel has depth.
     assert_eq!(cloud.len(), 3 * 32 * 24);

@@ -22,6 +22,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(io::depth_png::Factory));
     registry.register(Arc::new(io::ply_writer::Factory));
     registry.register(Arc::new(io::colmap_workspace::Factory));
+    registry.register(Arc::new(io::error_png::Factory));
+    registry.register(Arc::new(io::metrics_png::Factory));
     registry.register(Arc::new(net::feature_encoder::Factory));
     registry.register(Arc::new(net::context_encoder::Factory));
     registry.register(Arc::new(net::cascade::Factory));

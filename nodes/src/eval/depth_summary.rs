@@ -29,8 +29,9 @@ pub struct ViewReport {
     pub view: String,
     pub abs_rel: f64,
     pub rmse: f64,
-    /// `within 1%` etc., in threshold order.
-    pub within: Vec<(String, f64)>,
+    /// Relative-error thresholds t, and the share of pixels within each.
+    pub thresholds: Vec<f64>,
+    pub within: Vec<f64>,
     pub completeness: f64,
     pub gt_pixels: u64,
     pub evaluated_pixels: u64,
@@ -43,12 +44,8 @@ impl ViewReport {
             view: m.view.clone(),
             abs_rel: m.abs_rel(),
             rmse: m.rmse(),
-            within: m
-                .thresholds
-                .iter()
-                .enumerate()
-                .map(|(i, t)| (DepthMetrics::threshold_name(*t), m.within(i)))
-                .collect(),
+            thresholds: m.thresholds.clone(),
+            within: (0..m.thresholds.len()).map(|i| m.within(i)).collect(),
             completeness: m.completeness(),
             gt_pixels: m.gt_pixels,
             evaluated_pixels: m.evaluated_pixels,
@@ -177,7 +174,8 @@ mod tests {
         let json: serde_json::Value = serde_json::to_value(&report).unwrap();
         assert_eq!(json["summary"]["completeness"], 0.75);
         assert_eq!(json["per_view"][0]["completeness"], 0.5);
-        assert_eq!(json["summary"]["within"][0][0], "within 1%");
+        assert_eq!(json["summary"]["thresholds"][0], 0.01);
+        assert_eq!(json["summary"]["within"][0], 1.0);
         assert!(summarize(&[]).is_err());
     }
 }

@@ -1,0 +1,165 @@
+//! `io.error_png`: the relative depth error |pred − gt| / gt of each view
+//! (`eval.depth`'s `error` output) as a colour-mapped PNG with its key:
+//! turbo from 0 (blue) to `max_error` (red, and everything above), black
+//! where the GT has no depth, white where the GT has depth but the
+//! prediction has none. Small maps are enlarged by whole pixels.
+
+use std::path::{Path, PathBuf};
+
+use image::{Rgb, RgbImage};
+use mvsflow_core::{
+    BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
+    ParamSpec, Params, PortSpec, RunCtx,
+};
+
+use crate::eval::ERROR_MAP;
+use crate::eval::depth::ErrorMap;
+use crate::io::depth_png::{turbo, write_png};
+use crate::io::figure::{BLACK, GLYPH, WHITE, draw_text, fill_rect};
+
+/// Maps narrower than this are enlarged by an integer factor.
+const MIN_WIDTH: u32 = 320;
+/// The key needs this much width.
+const KEY_WIDTH: u32 = 248;
+
+fn error_color(e: f32, max_error: f32) -> [u8; 3] {
+    if e.is_nan() {
+        BLACK
+    } else if e.is_infinite() {
+        WHITE
+    } else {
+        turbo(0.04 + 0.92 * (e / max_error).clamp(0.0, 1.0))
+    }
+}
+
+/// The figure: the enlarged error map above a colour key.
+pub fn render_error_map(error: &ErrorMap, max_error: f32) -> RgbImage {
+    let (w, h) = (error.width.max(1), error.height.max(1));
+    let k = MIN_WIDTH.div_ceil(w).clamp(1, 64);
+    let width = (w * k).max(KEY_WIDTH);
+    let key_top = h * k + 4;
+    let height = key_top + 3 * (GLYPH + 4);
+    let mut img = RgbImage::from_pixel(width, height, Rgb([40, 40, 40]));
+    for row in 0..error.height {
+        for col in 0..error.width {
+            let e = error.data[(row * error.width + col) as usize];
+            fill_rect(&mut img, col * k, row * k, k, k, error_color(e, max_error));
+        }
+    }
+    // Key, line 1: the colour bar from 0 to max_error.
+    let pct = |x: f32| {
+        let s = format!("{:.2}", 100.0 * x);
+        format!("{}%", s.trim_end_matches('0').trim_end_matches('.'))
+    };
+    let x0 = draw_text(&mut img, 4, key_top, "0", 1, WHITE) + 4;
+    let right = pct(max_error) + "+";
+    let x1 = width.saturating_sub(4 + crate::io::figure::text_width(&right, 1) + 4);
+    for x in x0..x1.max(x0 + 1) {
+        let t = (x - x0) as f32 / (x1.saturating_sub(x0).max(1)) as f32;
+        fill_rect(&mut img, x, key_top, 1, GLYPH, turbo(0.04 + 0.92 * t));
+    }
+    draw_text(&mut img, x1 + 4, key_top, &right, 1, WHITE);
+    draw_text(&mut img, 4, key_top + GLYPH + 4, "|pred-gt|/gt", 1, WHITE);
+    let y = key_top + 2 * (GLYPH + 4);
+    fill_rect(&mut img, 4, y, GLYPH, GLYPH, BLACK);
+    let x = draw_text(&mut img, 4 + GLYPH + 4, y, "no GT", 1, WHITE);
+    fill_rect(&mut img, x + 12, y, GLYPH, GLYPH, WHITE);
+    draw_text(&mut img, x + 12 + GLYPH + 4, y, "no prediction", 1, WHITE);
+    img
+}
+
+pub struct Factory;
+
+impl NodeFactory for Factory {
+    fn descriptor(&self) -> NodeDescriptor {
+        NodeDescriptor::new(
+            "io.error_png",
+            NodeKind::Map,
+            "Write each view's relative depth error as a colour-mapped PNG with a key (black: no GT, white: no prediction)",
+        )
+        .input(PortSpec::new("error", ERROR_MAP, "Relative error map from eval.depth"))
+        .param(ParamSpec::output_path(
+            "dir",
+            "error_png",
+            "Output directory; files are `{item}.png` (`error.png` for a scene-level run)",
+        ))
+        .param(
+            ParamSpec::float(
+                "max_error",
+                0.05,
+                "Relative error at the red end of the colour scale (larger errors saturate)",
+            )
+            .range(1e-9, 1e9),
+        )
+    }
+
+    fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        Ok(NodeImpl::Map(Box::new(ErrorPng {
+            dir: params.path("dir")?.to_path_buf(),
+            max_error: params.float("max_error")? as f32,
+        })))
+    }
+}
+
+struct ErrorPng {
+    dir: PathBuf,
+    max_error: f32,
+}
+
+fn rel_path(dir: &Path, ctx: &RunCtx) -> PathBuf {
+    let stem = ctx.item.map_or("error", |k| k.name.as_str());
+    dir.join(format!("{stem}.png"))
+}
+
+impl MapNode for ErrorPng {
+    fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
+        let error = inputs.get::<ErrorMap>("error")?;
+        if error.data.len() != error.width as usize * error.height as usize {
+            return Err(NodeError::msg(format!(
+                "error map is {}x{} with {} values",
+                error.width,
+                error.height,
+                error.data.len()
+            )));
+        }
+        let img = render_error_map(error, self.max_error);
+        ctx.write_atomic(&rel_path(&self.dir, ctx), |w| write_png(w, &img))?;
+        Ok(Outputs::new())
+    }
+
+    fn outputs_exist(&self, ctx: &RunCtx) -> bool {
+        ctx.output_path(&rel_path(&self.dir, ctx)).exists()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn colours_and_layout() {
+        let error = ErrorMap {
+            width: 4,
+            height: 2,
+            data: vec![0.0, 0.025, 0.05, 1.0, f32::NAN, f32::INFINITY, 0.0, 0.0],
+        };
+        let img = render_error_map(&error, 0.05);
+        // 4 px wide -> enlarged 64x (at most) to 256 px.
+        assert_eq!(img.width(), 256);
+        let at = |col: u32, row: u32| img.get_pixel(col * 64 + 32, row * 64 + 32).0;
+        assert_eq!(at(0, 0), turbo(0.04));
+        assert_eq!(at(1, 0), turbo(0.5));
+        assert_eq!(at(2, 0), turbo(0.96));
+        assert_eq!(at(3, 0), turbo(0.96), "saturates above max_error");
+        assert_eq!(at(0, 1), BLACK);
+        assert_eq!(at(1, 1), WHITE);
+        assert!(img.height() > 128 + 3 * GLYPH, "room for the key");
+        // A wide map is not enlarged, and the key still fits.
+        let wide = ErrorMap {
+            width: 400,
+            height: 3,
+            data: vec![0.01; 1200],
+        };
+        assert_eq!(render_error_map(&wide, 0.05).width(), 400);
+    }
+}
