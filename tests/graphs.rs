@@ -2,7 +2,7 @@
 
 use mvsflow_nodes::io::{pfm, ply};
 
-use crate::common::{mvsflow, project_root, stderr, stdout};
+use crate::common::{mvsflow, project_root, small_scene, stderr, stdout, write_colmap};
 
 fn graph_files() -> Vec<std::path::PathBuf> {
     let mut v: Vec<_> = walk(&project_root().join("graphs"));
@@ -101,5 +101,60 @@ fn demo_runs_end_to_end() {
     assert!(
         cloud.colors.iter().any(|c| c != &cloud.colors[0]),
         "the cloud is coloured"
+    );
+}
+
+#[test]
+fn colmap_graph_runs_on_a_colmap_workspace() {
+    let scene_dir = tempfile::tempdir().unwrap();
+    write_colmap(scene_dir.path(), &small_scene(3));
+    let out = tempfile::tempdir().unwrap();
+    let o = mvsflow(&[
+        "run",
+        "graphs/cer-mvs-colmap.toml",
+        "--set",
+        &format!("scene={}", scene_dir.path().display()),
+        "--set",
+        "iterations=2",
+        "--out",
+        out.path().to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // 64x48 images: the network's depth is 16x12, back-projected in full.
+    let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
+    assert!(
+        !cloud.is_empty() && cloud.len() <= 3 * 16 * 12,
+        "{}",
+        cloud.len()
+    );
+    for name in ["view_0", "view_1", "view_2"] {
+        let d = pfm::read_pfm(out.path().join(format!("depth/{name}.pfm"))).unwrap();
+        assert_eq!((d.width, d.height), (16, 12));
+        assert!(
+            out.path()
+                .join(format!("colmap/stereo/depth_maps/{name}.png.geometric.bin"))
+                .is_file()
+        );
+    }
+    let model =
+        mvsflow_nodes::io::colmap_model::ColmapModel::read(&out.path().join("colmap/sparse"))
+            .unwrap();
+    assert_eq!(model.cameras.values().next().unwrap().width, 16);
+}
+
+#[test]
+fn colmap_graph_without_a_scene_says_so() {
+    let out = tempfile::tempdir().unwrap();
+    let o = mvsflow(&[
+        "run",
+        "graphs/cer-mvs-colmap.toml",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    let err = crate::common::expect_clean_failure(&o);
+    assert!(
+        err.contains("image folder not found") && err.contains("scene"),
+        "{err}"
     );
 }

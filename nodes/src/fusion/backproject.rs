@@ -8,7 +8,7 @@ use mvsflow_core::{
 };
 use rayon::prelude::*;
 
-use crate::scene::{DEPTH_MAP, DepthMap, POINT_CLOUD, PointCloud, VIEW_SET, View, ViewSet};
+use crate::scene::{Camera, DEPTH_MAP, DepthMap, POINT_CLOUD, PointCloud, VIEW_SET, View, ViewSet};
 
 /// Back-project each (depth, reference view) pair, taking every `stride`-th
 /// pixel in each direction. Depths that are not finite or not > 0 are
@@ -18,9 +18,16 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
     let stride = stride.max(1);
     for (depth, view) in items {
         let cam = &view.camera;
-        if (depth.width, depth.height) != (cam.width, cam.height) {
+        // Another resolution of the same image (the network predicts at
+        // 1/4) is fine: K is scaled to the depth map's pixels below.
+        let sx = depth.width as f64 / cam.width as f64;
+        let sy = depth.height as f64 / cam.height as f64;
+        if depth.width == 0
+            || depth.height == 0
+            || (sx - sy).abs() * (depth.width.max(depth.height) as f64) > 1.0
+        {
             return Err(NodeError::msg(format!(
-                "view `{}`: depth map is {}x{} but the camera is {}x{}",
+                "view `{}`: depth map is {}x{} but the camera is {}x{}: not the same image at another resolution",
                 view.name, depth.width, depth.height, cam.width, cam.height
             )));
         }
@@ -44,7 +51,8 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
     let parts = items
         .par_iter()
         .map(|(depth, view)| {
-            let cam = &view.camera;
+            let cam = depth_camera(&view.camera, depth);
+            let cam = &cam;
             let world_from_cam = cam.world_from_cam().ok_or_else(|| {
                 NodeError::msg(format!(
                     "view `{}`: camera pose is not invertible",
@@ -60,7 +68,14 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
                     }
                     let p = cam.backproject(&world_from_cam, col as f64, row as f64, d as f64);
                     part.positions.push([p.x as f32, p.y as f32, p.z as f32]);
-                    part.colors.push(view.image.get_pixel(col, row).0);
+                    // The image pixel at the same place (nearest; the
+                    // same pixel when the resolutions agree).
+                    let (iw, ih) = view.image.dimensions();
+                    let ic =
+                        ((col as f64 * iw as f64 / depth.width as f64).round() as u32).min(iw - 1);
+                    let ir =
+                        ((row as f64 * ih as f64 / depth.height as f64).round() as u32).min(ih - 1);
+                    part.colors.push(view.image.get_pixel(ic, ir).0);
                 }
             }
             Ok(part)
@@ -76,6 +91,24 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
         cloud.colors.extend(part.colors);
     }
     Ok(cloud)
+}
+
+/// `camera` with K scaled to the pixels of `depth` (fx·s, cx·s: pixel
+/// centres at integers, as the network scales K for its 1/4 maps).
+fn depth_camera(camera: &Camera, depth: &DepthMap) -> Camera {
+    let mut cam = camera.clone();
+    if (depth.width, depth.height) != (camera.width, camera.height) {
+        let sx = depth.width as f64 / camera.width as f64;
+        let sy = depth.height as f64 / camera.height as f64;
+        let k = &mut cam.pixel_from_cam;
+        k[(0, 0)] *= sx;
+        k[(0, 2)] *= sx;
+        k[(1, 1)] *= sy;
+        k[(1, 2)] *= sy;
+        cam.width = depth.width;
+        cam.height = depth.height;
+    }
+    cam
 }
 
 pub struct Factory;
@@ -206,11 +239,33 @@ mod tests {
     fn size_mismatch_names_the_view() {
         let scene = SyntheticScene::new(SceneParams::default());
         let v0 = scene.render(0).unwrap();
-        let d = DepthMap::new(80, 60);
+        let d = DepthMap::new(80, 20);
         let err = backproject(&[(&d, &v0)], 1).unwrap_err().to_string();
         assert!(
-            err.contains("view `00000000`") && err.contains("80x60") && err.contains("160x120"),
+            err.contains("view `00000000`") && err.contains("80x20") && err.contains("160x120"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn lower_resolution_depth_lands_on_the_same_points() {
+        // Half resolution: depth pixel (c, r) is image pixel (2c, 2r).
+        let scene = SyntheticScene::new(SceneParams::default());
+        let v0 = scene.render(0).unwrap();
+        let full = v0.gt_depth.clone().unwrap();
+        let mut half = DepthMap::new(80, 60);
+        for r in 0..60 {
+            for c in 0..80 {
+                half.set(c, r, full.get(2 * c, 2 * r));
+            }
+        }
+        let a = backproject(&[(&half, &v0)], 1).unwrap();
+        let b = backproject(&[(&full, &v0)], 2).unwrap();
+        assert_eq!(a.len(), b.len());
+        for (p, q) in a.positions.iter().zip(&b.positions) {
+            let d = (0..3).map(|k| (p[k] - q[k]).abs()).fold(0f32, f32::max);
+            assert!(d < 1e-5, "{p:?} {q:?}");
+        }
+        assert_eq!(a.colors, b.colors);
     }
 }
