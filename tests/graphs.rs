@@ -121,13 +121,10 @@ fn colmap_graph_runs_on_a_colmap_workspace() {
         "--no-progress",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    // 64x48 images: the network's depth is 16x12, back-projected in full.
+    // 64x48 images: the network's depth is 16x12, back-projected in full
+    // (random weights: how many of its depths are valid means nothing).
     let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
-    assert!(
-        !cloud.is_empty() && cloud.len() <= 3 * 16 * 12,
-        "{}",
-        cloud.len()
-    );
+    assert!(cloud.len() <= 3 * 16 * 12, "{}", cloud.len());
     for name in ["view_0", "view_1", "view_2"] {
         let d = pfm::read_pfm(out.path().join(format!("depth/{name}.pfm"))).unwrap();
         assert_eq!((d.width, d.height), (16, 12));

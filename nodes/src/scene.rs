@@ -70,6 +70,49 @@ impl Camera {
     }
 }
 
+/// The factors (sx, sy) that take pixel coordinates of an image of size
+/// `from` to an image of size `to` showing the same field of view (pixel
+/// centres at integers: x_to = sx · x_from, K scaled by the same factors).
+/// The network scales K by exact powers of two (rescale · 1/4) whatever the
+/// rounding of its map sizes, so a size within a pixel of a power-of-two
+/// scaling (1/16 … 4) takes that exact factor; other sizes take the ratio of
+/// the sizes when both axes agree within a pixel. `None`: not the same
+/// image at another resolution.
+pub fn resolution_scale(from: (u32, u32), to: (u32, u32)) -> Option<(f64, f64)> {
+    let (fw, fh) = (from.0 as f64, from.1 as f64);
+    let (tw, th) = (to.0 as f64, to.1 as f64);
+    if fw == 0.0 || fh == 0.0 || tw == 0.0 || th == 0.0 {
+        return None;
+    }
+    for k in -4..=2 {
+        let s = 2f64.powi(k);
+        if (fw * s - tw).abs() < 1.0 && (fh * s - th).abs() < 1.0 {
+            return Some((s, s));
+        }
+    }
+    let (sx, sy) = (tw / fw, th / fh);
+    ((sx - sy).abs() * fw.max(fh) <= 1.0 + 1e-9).then_some((sx, sy))
+}
+
+impl Camera {
+    /// This camera for an image of `width` x `height` showing the same
+    /// field of view (a depth map at another resolution), K scaled by
+    /// [`resolution_scale`]; `None` when the sizes do not correspond.
+    pub fn at_resolution(&self, width: u32, height: u32) -> Option<Camera> {
+        let (sx, sy) = resolution_scale((self.width, self.height), (width, height))?;
+        let mut cam = self.clone();
+        let k = &mut cam.pixel_from_cam;
+        k[(0, 0)] *= sx;
+        k[(0, 1)] *= sx;
+        k[(0, 2)] *= sx;
+        k[(1, 1)] *= sy;
+        k[(1, 2)] *= sy;
+        cam.width = width;
+        cam.height = height;
+        Some(cam)
+    }
+}
+
 /// One calibrated image of a scene.
 #[derive(Clone, Debug)]
 pub struct View {
@@ -202,5 +245,38 @@ mod tests {
         let back = cam.backproject(&cam.world_from_cam().unwrap(), c, r, d);
         assert!((back - p).norm() < 1e-9);
         assert!((cam.center() - Vector3::new(-0.3, 0.0, -2.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn resolution_scale_prefers_the_networks_exact_factors() {
+        // 1/4 of 1599x1199 is 400x300 (rounded up) or 399x299: exactly 1/4.
+        assert_eq!(
+            resolution_scale((1599, 1199), (400, 300)),
+            Some((0.25, 0.25))
+        );
+        assert_eq!(
+            resolution_scale((1599, 1199), (399, 299)),
+            Some((0.25, 0.25))
+        );
+        assert_eq!(resolution_scale((64, 48), (64, 48)), Some((1.0, 1.0)));
+        assert_eq!(resolution_scale((16, 12), (64, 48)), Some((4.0, 4.0)));
+        // Not a power of two: the ratio of the sizes.
+        assert_eq!(
+            resolution_scale((300, 200), (200, 133)).map(|s| s.0),
+            Some(2.0 / 3.0)
+        );
+        assert_eq!(resolution_scale((160, 120), (80, 20)), None);
+        assert_eq!(resolution_scale((160, 120), (0, 20)), None);
+        let k = Matrix3::new(400.0, 0.0, 200.0, 0.0, 400.0, 150.0, 0.0, 0.0, 1.0);
+        let cam = Camera {
+            pixel_from_cam: k,
+            cam_from_world: Matrix4::identity(),
+            width: 400,
+            height: 300,
+        };
+        let q = cam.at_resolution(100, 75).unwrap();
+        assert_eq!(q.pixel_from_cam[(0, 2)], 50.0);
+        assert_eq!((q.width, q.height), (100, 75));
+        assert!(cam.at_resolution(100, 20).is_none());
     }
 }

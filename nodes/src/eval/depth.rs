@@ -19,8 +19,9 @@
 //!   (NaN, `null` in JSON).
 //! - When the prediction and GT differ in size (the network predicts at 1/4
 //!   resolution), the prediction's pixel (col, row) is compared with the GT
-//!   pixel nearest to (col · W_gt / W_pred, row · H_gt / H_pred): pixel
-//!   centres at integers, as the network scales K (formats.md).
+//!   pixel nearest to (col · s, row · s): pixel centres at integers, s the
+//!   exact power of two the network scales K by (4 for a 1/4 map, whatever
+//!   the rounding of its size), else W_gt / W_pred (`scene::resolution_scale`).
 
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
@@ -187,16 +188,15 @@ pub fn evaluate_depth(
         }
     }
     let (w, h) = (pred.width as usize, pred.height as usize);
-    let sx = gt.width as f64 / pred.width as f64;
-    let sy = gt.height as f64 / pred.height as f64;
-    // The same field of view at another resolution: the two scale factors
-    // agree up to the rounding of one dimension.
-    if (sx - sy).abs() * (pred.width.max(pred.height) as f64) > 1.0 + 1e-9 * sx.max(sy) {
+    // GT pixel coordinates of a prediction pixel (module docs).
+    let Some((sx, sy)) =
+        crate::scene::resolution_scale((pred.width, pred.height), (gt.width, gt.height))
+    else {
         return Err(NodeError::msg(format!(
             "view `{view}`: prediction is {}x{} but ground truth is {}x{}: not the same image at another resolution",
             pred.width, pred.height, gt.width, gt.height
         )));
-    }
+    };
     let gt_index = |col: usize, row: usize| -> usize {
         let gc = ((col as f64 * sx).round() as usize).min(gt.width as usize - 1);
         let gr = ((row as f64 * sy).round() as usize).min(gt.height as usize - 1);

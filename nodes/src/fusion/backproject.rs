@@ -8,7 +8,7 @@ use mvsflow_core::{
 };
 use rayon::prelude::*;
 
-use crate::scene::{Camera, DEPTH_MAP, DepthMap, POINT_CLOUD, PointCloud, VIEW_SET, View, ViewSet};
+use crate::scene::{DEPTH_MAP, DepthMap, POINT_CLOUD, PointCloud, VIEW_SET, View, ViewSet};
 
 /// Back-project each (depth, reference view) pair, taking every `stride`-th
 /// pixel in each direction. Depths that are not finite or not > 0 are
@@ -20,12 +20,7 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
         let cam = &view.camera;
         // Another resolution of the same image (the network predicts at
         // 1/4) is fine: K is scaled to the depth map's pixels below.
-        let sx = depth.width as f64 / cam.width as f64;
-        let sy = depth.height as f64 / cam.height as f64;
-        if depth.width == 0
-            || depth.height == 0
-            || (sx - sy).abs() * (depth.width.max(depth.height) as f64) > 1.0
-        {
+        if cam.at_resolution(depth.width, depth.height).is_none() {
             return Err(NodeError::msg(format!(
                 "view `{}`: depth map is {}x{} but the camera is {}x{}: not the same image at another resolution",
                 view.name, depth.width, depth.height, cam.width, cam.height
@@ -51,7 +46,13 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
     let parts = items
         .par_iter()
         .map(|(depth, view)| {
-            let cam = depth_camera(&view.camera, depth);
+            // Checked above: the sizes correspond.
+            let Some(cam) = view.camera.at_resolution(depth.width, depth.height) else {
+                return Err(NodeError::msg(format!(
+                    "view `{}`: depth map size",
+                    view.name
+                )));
+            };
             let cam = &cam;
             let world_from_cam = cam.world_from_cam().ok_or_else(|| {
                 NodeError::msg(format!(
@@ -59,6 +60,16 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
                     view.name
                 ))
             })?;
+            let (iw, ih) = view.image.dimensions();
+            let (sx, sy) = (cam.width as f64 / iw as f64, cam.height as f64 / ih as f64);
+            let (sx, sy) = crate::scene::resolution_scale((iw, ih), (cam.width, cam.height))
+                .unwrap_or((sx, sy));
+            let image_pixel = |col: u32, row: u32| {
+                (
+                    ((col as f64 / sx).round() as u32).min(iw - 1),
+                    ((row as f64 / sy).round() as u32).min(ih - 1),
+                )
+            };
             let mut part = PointCloud::default();
             for row in (0..depth.height).step_by(stride) {
                 for col in (0..depth.width).step_by(stride) {
@@ -70,11 +81,7 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
                     part.positions.push([p.x as f32, p.y as f32, p.z as f32]);
                     // The image pixel at the same place (nearest; the
                     // same pixel when the resolutions agree).
-                    let (iw, ih) = view.image.dimensions();
-                    let ic =
-                        ((col as f64 * iw as f64 / depth.width as f64).round() as u32).min(iw - 1);
-                    let ir =
-                        ((row as f64 * ih as f64 / depth.height as f64).round() as u32).min(ih - 1);
+                    let (ic, ir) = image_pixel(col, row);
                     part.colors.push(view.image.get_pixel(ic, ir).0);
                 }
             }
@@ -91,24 +98,6 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
         cloud.colors.extend(part.colors);
     }
     Ok(cloud)
-}
-
-/// `camera` with K scaled to the pixels of `depth` (fx·s, cx·s: pixel
-/// centres at integers, as the network scales K for its 1/4 maps).
-fn depth_camera(camera: &Camera, depth: &DepthMap) -> Camera {
-    let mut cam = camera.clone();
-    if (depth.width, depth.height) != (camera.width, camera.height) {
-        let sx = depth.width as f64 / camera.width as f64;
-        let sy = depth.height as f64 / camera.height as f64;
-        let k = &mut cam.pixel_from_cam;
-        k[(0, 0)] *= sx;
-        k[(0, 2)] *= sx;
-        k[(1, 1)] *= sy;
-        k[(1, 2)] *= sy;
-        cam.width = depth.width;
-        cam.height = depth.height;
-    }
-    cam
 }
 
 pub struct Factory;

@@ -204,21 +204,12 @@ pub fn export_view<'a>(depth: &'a DepthMap, view: &'a View) -> Result<ExportView
     let mut camera = cam.clone();
     let mut image = std::borrow::Cow::Borrowed(view.image.as_ref());
     if (depth.width, depth.height) != (cam.width, cam.height) {
-        let sx = depth.width as f64 / cam.width as f64;
-        let sy = depth.height as f64 / cam.height as f64;
-        if (sx - sy).abs() * (depth.width.max(depth.height) as f64) > 1.0 {
-            return Err(NodeError::msg(format!(
+        camera = cam.at_resolution(depth.width, depth.height).ok_or_else(|| {
+            NodeError::msg(format!(
                 "view `{}`: depth map is {}x{} but the camera is {}x{}: not the same image at another resolution",
                 view.name, depth.width, depth.height, cam.width, cam.height
-            )));
-        }
-        let k = &mut camera.pixel_from_cam;
-        k[(0, 0)] *= sx;
-        k[(0, 2)] *= sx;
-        k[(1, 1)] *= sy;
-        k[(1, 2)] *= sy;
-        camera.width = depth.width;
-        camera.height = depth.height;
+            ))
+        })?;
         image = std::borrow::Cow::Owned(image::imageops::resize(
             view.image.as_ref(),
             depth.width,
