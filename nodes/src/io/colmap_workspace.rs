@@ -682,6 +682,47 @@ mod tests {
     }
 
     #[test]
+    fn invalid_depths_are_written_as_no_depth() {
+        let scene = SyntheticScene::new(SceneParams {
+            width: 32,
+            height: 24,
+            views: 2,
+            neighbours: 1,
+            ..Default::default()
+        });
+        let views: Vec<View> = (0..2).map(|i| scene.render(i).unwrap()).collect();
+        let mut bad = (**views[0].gt_depth.as_ref().unwrap()).clone();
+        for (i, v) in [f32::NAN, f32::INFINITY, -1.0, 0.0].into_iter().enumerate() {
+            bad.data[i] = v;
+        }
+        let exported = vec![
+            export_view(&bad, &views[0]).unwrap(),
+            export_view(views[1].gt_depth.as_deref().unwrap(), &views[1]).unwrap(),
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        write_workspace(&exported, 4, &file_sink(dir.path())).unwrap();
+        let bin = |sub: &str| {
+            read_colmap_bin(
+                &dir.path()
+                    .join(format!("stereo/{sub}/00000000.png.geometric.bin")),
+            )
+            .unwrap()
+            .3
+        };
+        let depth = bin("depth_maps");
+        assert_eq!(&depth[..4], &[0.0; 4]);
+        assert_eq!(depth[4], bad.data[4]);
+        let normals = bin("normal_maps");
+        let plane = 32 * 24;
+        for i in 0..4 {
+            assert_eq!(
+                [normals[i], normals[plane + i], normals[2 * plane + i]],
+                [0.0; 3]
+            );
+        }
+    }
+
+    #[test]
     fn mismatched_sizes_are_named() {
         let scene = SyntheticScene::new(SceneParams::default());
         let v = scene.render(0).unwrap();
