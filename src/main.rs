@@ -333,7 +333,7 @@ fn eval(
         }
     }
     if let Some((lo, hi)) = &params.mask.bounds
-        && (0..3).any(|i| !(lo[i] <= hi[i]))
+        && (0..3).any(|i| lo[i].is_nan() || hi[i].is_nan() || lo[i] > hi[i])
     {
         eprintln!("error: --mask-box: min {lo:?} exceeds max {hi:?}");
         return ExitCode::from(2);

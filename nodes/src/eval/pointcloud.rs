@@ -199,7 +199,8 @@ pub fn finite_points(cloud: &PointCloud) -> (Vec<Point>, usize) {
 /// Decimate to `spacing` (module docs, step 2); `spacing <= 0` returns the
 /// points unchanged.
 pub fn decimate(points: &[Point], spacing: f64, how: Decimation) -> Vec<Point> {
-    if !(spacing > 0.0) {
+    // NaN counts as "off" too.
+    if spacing.is_nan() || spacing <= 0.0 {
         return points.to_vec();
     }
     match how {
@@ -240,8 +241,8 @@ pub fn decimate(points: &[Point], spacing: f64, how: Decimation) -> Vec<Point> {
             let mut sums: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::new();
             for p in points {
                 let e = sums.entry(voxel_of(p, spacing)).or_insert(([0.0; 3], 0));
-                for k in 0..3 {
-                    e.0[k] += p[k];
+                for (sum, x) in e.0.iter_mut().zip(p) {
+                    *sum += x;
                 }
                 e.1 += 1;
             }
@@ -489,7 +490,7 @@ impl NodeFactory for Factory {
             6 => {
                 let lo = [b[0], b[1], b[2]];
                 let hi = [b[3], b[4], b[5]];
-                if (0..3).any(|i| !(lo[i] <= hi[i])) {
+                if (0..3).any(|i| lo[i].is_nan() || hi[i].is_nan() || lo[i] > hi[i]) {
                     return Err(NodeError::msg(format!(
                         "parameter `mask_box`: min {lo:?} exceeds max {hi:?}"
                     )));

@@ -310,9 +310,11 @@ pub fn sparse_model(views: &[ExportView], sparse_step: u32) -> Result<SparseText
             })
         })
         .collect::<Result<Vec<_>, _>>()?;
-    // Per view: its sampled points with the observations in every view.
+    // Per view: its sampled points (position, colour, observations as
+    // (view, col, row)) in every view that agrees.
     type Track = Vec<(usize, f64, f64)>;
-    let sampled: Vec<Vec<(Vector3<f64>, [u8; 3], Track)>> = views
+    type Sampled = Vec<(Vector3<f64>, [u8; 3], Track)>;
+    let sampled: Vec<Sampled> = views
         .par_iter()
         .enumerate()
         .map(|(i, v)| {
@@ -506,11 +508,9 @@ mod tests {
     use crate::io::colmap_model::{CameraModel, ColmapModel};
     use crate::io::synthetic_scene::{SceneParams, SyntheticScene};
 
-    fn file_sink(
-        root: &Path,
-    ) -> impl Fn(&Path, &mut dyn FnMut(&mut dyn Write) -> io::Result<()>) -> Result<(), NodeError>
-    + Sync
-    + '_ {
+    type Writer<'w> = &'w mut dyn FnMut(&mut dyn Write) -> io::Result<()>;
+
+    fn file_sink(root: &Path) -> impl Fn(&Path, Writer) -> Result<(), NodeError> + Sync + '_ {
         move |rel, write| {
             let path = root.join(rel);
             mvsflow_core::output::write_atomic(&path, |w| write(w))
