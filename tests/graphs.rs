@@ -2,7 +2,7 @@
 
 use mvsflow_nodes::io::{pfm, ply};
 
-use crate::common::{mvsflow, project_root, stderr, stdout};
+use crate::common::{mvsflow, project_root, small_scene, stderr, stdout, write_colmap};
 
 fn graph_files() -> Vec<std::path::PathBuf> {
     let mut v: Vec<_> = walk(&project_root().join("graphs"));
@@ -61,7 +61,11 @@ fn demo_runs_end_to_end() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
-    assert!(text.contains("3 views; wrote 10 files"), "{text}");
+    assert!(text.contains("3 views; wrote 15 files"), "{text}");
+    assert!(
+        text.contains("depth evaluation (3 views)") && text.contains("completeness"),
+        "the run prints the evaluation summary: {text}"
+    );
     assert!(
         text.contains("points.ply"),
         "the run ends by saying what it wrote: {text}"
@@ -79,11 +83,75 @@ fn demo_runs_end_to_end() {
                 .is_file()
         );
     }
+    for i in 0..3 {
+        assert!(out.path().join(format!("error_png/{i:08}.png")).is_file());
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("eval/depth.json")).unwrap())
+            .unwrap();
+    assert_eq!(report["views"], 3);
+    // GT pixels are counted at the network's 16x12 resolution.
+    assert_eq!(report["summary"]["gt_pixels"], 3 * 16 * 12);
+    assert_eq!(report["per_view"].as_array().unwrap().len(), 3);
+    let figure = image::open(out.path().join("eval/depth.png")).unwrap();
+    assert!(figure.width() > 200 && figure.height() > 100);
     let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
     // stride 2 over 3 views of 64x48, every pixel has depth.
     assert_eq!(cloud.len(), 3 * 32 * 24);
     assert!(
         cloud.colors.iter().any(|c| c != &cloud.colors[0]),
         "the cloud is coloured"
+    );
+}
+
+#[test]
+fn colmap_graph_runs_on_a_colmap_workspace() {
+    let scene_dir = tempfile::tempdir().unwrap();
+    write_colmap(scene_dir.path(), &small_scene(3));
+    let out = tempfile::tempdir().unwrap();
+    let o = mvsflow(&[
+        "run",
+        "graphs/cer-mvs-colmap.toml",
+        "--set",
+        &format!("scene={}", scene_dir.path().display()),
+        "--set",
+        "iterations=2",
+        "--out",
+        out.path().to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // 64x48 images: the network's depth is 16x12, back-projected in full
+    // (random weights: how many of its depths are valid means nothing).
+    let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
+    assert!(cloud.len() <= 3 * 16 * 12, "{}", cloud.len());
+    for name in ["view_0", "view_1", "view_2"] {
+        let d = pfm::read_pfm(out.path().join(format!("depth/{name}.pfm"))).unwrap();
+        assert_eq!((d.width, d.height), (16, 12));
+        assert!(
+            out.path()
+                .join(format!("colmap/stereo/depth_maps/{name}.png.geometric.bin"))
+                .is_file()
+        );
+    }
+    let model =
+        mvsflow_nodes::io::colmap_model::ColmapModel::read(&out.path().join("colmap/sparse"))
+            .unwrap();
+    assert_eq!(model.cameras.values().next().unwrap().width, 16);
+}
+
+#[test]
+fn colmap_graph_without_a_scene_says_so() {
+    let out = tempfile::tempdir().unwrap();
+    let o = mvsflow(&[
+        "run",
+        "graphs/cer-mvs-colmap.toml",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    let err = crate::common::expect_clean_failure(&o);
+    assert!(
+        err.contains("image folder not found") && err.contains("scene"),
+        "{err}"
     );
 }

@@ -3,7 +3,9 @@
 
 mod bad_input;
 mod cli;
+mod colmap;
 mod common;
+mod eval;
 mod graphs;
 mod network;
 mod readme;

@@ -3,7 +3,11 @@
 
 pub mod colmap_model;
 pub mod colmap_scene;
+pub mod colmap_workspace;
 pub mod depth_png;
+pub mod error_png;
+pub mod figure;
+pub mod metrics_png;
 pub mod mvsnet_scene;
 pub mod pfm;
 pub mod pfm_writer;
