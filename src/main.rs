@@ -18,6 +18,9 @@ struct Cli {
     /// More log output (-v: info, -vv: debug, -vvv: trace). RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     verbose: u8,
+    /// Load node types from a plugin library (repeatable); see "Writing a plugin".
+    #[arg(long = "plugin", value_name = "LIB", global = true)]
+    plugins: Vec<PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -104,8 +107,20 @@ fn parse_bytes(s: &str) -> Result<u64, String> {
     Ok((x * mult) as u64)
 }
 
+/// The `--plugin` libraries, loaded into every registry a command uses.
+static PLUGINS: std::sync::OnceLock<Vec<PathBuf>> = std::sync::OnceLock::new();
+
+/// The built-in nodes and those of `--plugin` libraries. A plugin that
+/// cannot be loaded ends the command (exit status 1) before anything runs.
 fn registry() -> Registry {
-    mvsflow_nodes::builtin_registry()
+    let mut reg = mvsflow_nodes::builtin_registry();
+    for path in PLUGINS.get().into_iter().flatten() {
+        if let Err(e) = mvsflow_core::plugin::load_plugin(&mut reg, path) {
+            eprintln!("error: {e}");
+            std::process::exit(1);
+        }
+    }
+    reg
 }
 
 fn init_logging(verbose: u8) {
@@ -145,6 +160,7 @@ fn load(path: &Path, sets: &[(String, String)], reg: &Registry) -> Option<graph:
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging(cli.verbose);
+    let _ = PLUGINS.set(cli.plugins.clone());
     match cli.command {
         Command::Validate { graph, sets } => match load(&graph, &sets, &registry()) {
             Some(_) => {

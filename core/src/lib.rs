@@ -9,6 +9,7 @@ pub mod graph;
 pub mod node;
 pub mod output;
 pub mod param;
+pub mod plugin;
 pub mod registry;
 pub mod value;
 

@@ -186,6 +186,9 @@ pub struct NodeDescriptor {
     pub gpu: bool,
     /// Whether the node borrows learnable parameters (`weights = "res:prefix"`).
     pub weights: bool,
+    /// The plugin file the node type comes from; `None` for built-in nodes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub origin: Option<String>,
 }
 
 impl NodeDescriptor {
@@ -199,6 +202,7 @@ impl NodeDescriptor {
             params: vec![],
             gpu: false,
             weights: false,
+            origin: None,
         }
     }
     pub fn input(mut self, p: PortSpec) -> Self {

@@ -1,18 +1,24 @@
-//! The registry of node types: built-in nodes and, later, plugins.
+//! The registry of node types (built-in nodes and those plugins add), and
+//! of the port types that cross the plugin boundary as tensors.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use crate::node::{NodeDescriptor, NodeFactory};
+use crate::plugin::TensorPort;
 
+#[derive(Clone)]
 pub struct RegisteredNode {
     pub descriptor: NodeDescriptor,
     pub factory: Arc<dyn NodeFactory>,
 }
 
-#[derive(Default)]
+/// Cloning is cheap (descriptors and shared factories): a graph that loads
+/// plugins extends a copy of the registry it was given.
+#[derive(Default, Clone)]
 pub struct Registry {
     nodes: BTreeMap<String, RegisteredNode>,
+    tensor_ports: BTreeMap<&'static str, Arc<dyn TensorPort>>,
 }
 
 impl Registry {
@@ -48,6 +54,20 @@ impl Registry {
     pub fn descriptors(&self) -> impl Iterator<Item = &NodeDescriptor> {
         self.nodes.values().map(|n| &n.descriptor)
     }
+
+    /// Let plugin ports of this type exchange values with the host as tensors.
+    pub fn register_tensor_port(&mut self, port: Arc<dyn TensorPort>) {
+        self.tensor_ports.insert(port.port_type().0, port);
+    }
+
+    pub fn tensor_port(&self, port_type: &str) -> Option<Arc<dyn TensorPort>> {
+        self.tensor_ports.get(port_type).cloned()
+    }
+
+    /// Port types plugins may use, sorted.
+    pub fn tensor_port_names(&self) -> impl Iterator<Item = &str> {
+        self.tensor_ports.keys().copied()
+    }
 }
 
 impl Registry {
@@ -65,7 +85,15 @@ impl Registry {
     pub fn render_markdown(&self) -> String {
         let mut out = String::new();
         for d in self.descriptors() {
-            out.push_str(&format!("### `{}` ({})\n\n{}\n\n", d.name, d.kind, d.doc));
+            let origin = d
+                .origin
+                .as_ref()
+                .map(|o| format!(", plugin `{o}`"))
+                .unwrap_or_default();
+            out.push_str(&format!(
+                "### `{}` ({}{origin})\n\n{}\n\n",
+                d.name, d.kind, d.doc
+            ));
             let ports = |title: &str, ports: &[crate::node::PortSpec], out: &mut String| {
                 if ports.is_empty() {
                     return;
@@ -122,6 +150,9 @@ pub fn render_node_text(d: &NodeDescriptor) -> String {
         if d.gpu { ", gpu" } else { "" },
         d.doc
     );
+    if let Some(origin) = &d.origin {
+        out.push_str(&format!("  from plugin {origin}\n"));
+    }
     for (title, ports) in [("in ", &d.inputs), ("out", &d.outputs)] {
         for p in ports.iter() {
             let opt = if p.optional { " (optional)" } else { "" };

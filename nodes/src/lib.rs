@@ -10,10 +10,12 @@ pub mod fusion;
 pub mod io;
 pub mod net;
 pub mod scene;
+pub mod tensor_ports;
 
 /// Add every built-in node type to `registry`.
 pub fn register_builtin(registry: &mut Registry) {
     net::device::install();
+    tensor_ports::register(registry);
     registry.register(Arc::new(io::synthetic_scene::Factory));
     registry.register(Arc::new(io::mvsnet_scene::Factory));
     registry.register(Arc::new(io::colmap_scene::Factory));

@@ -11,7 +11,7 @@ use crate::diag::{Diagnostic, Diagnostics, FileId, SourceMap};
 
 /// Keys of a node table that are not parameters.
 pub const RESERVED_NODE_KEYS: [&str; 4] = ["type", "inputs", "device", "weights"];
-const TOP_LEVEL_KEYS: [&str; 4] = ["graph", "params", "weights", "nodes"];
+const TOP_LEVEL_KEYS: [&str; 5] = ["graph", "params", "weights", "plugins", "nodes"];
 const GRAPH_KEYS: [&str; 4] = ["name", "description", "inputs", "outputs"];
 
 /// A declared input of a graph used as a subgraph.
@@ -32,7 +32,15 @@ pub struct RawGraph {
     pub inputs: Vec<GraphInput>,
     pub outputs: Vec<Entry>,
     pub weights: Vec<Entry>,
+    pub plugins: Vec<Entry>,
     pub nodes: Vec<Entry>,
+}
+
+/// A plugin library a graph file asks for, resolved relative to that file.
+#[derive(Clone, Debug)]
+pub struct PluginRef {
+    pub path: PathBuf,
+    pub loc: Loc,
 }
 
 /// A checkpoint resource a node borrows from, resolved to a file.
@@ -85,6 +93,8 @@ pub struct Flattened {
     pub subgraphs: HashMap<String, Vec<String>>,
     /// Local ids per scope, for "did you mean".
     pub scope_ids: HashMap<String, Vec<String>>,
+    /// Plugins named by `[plugins] paths` in any of the graph's files.
+    pub plugins: Vec<PluginRef>,
 }
 
 pub fn suggest<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<String> {
@@ -129,6 +139,7 @@ impl<'a> Loader<'a> {
                 aliases: HashMap::new(),
                 subgraphs: HashMap::new(),
                 scope_ids: HashMap::new(),
+                plugins: vec![],
             },
         }
     }
@@ -220,6 +231,7 @@ impl<'a> Loader<'a> {
             inputs: vec![],
             outputs: vec![],
             weights: vec![],
+            plugins: vec![],
             nodes: vec![],
         };
         let root = tv::from_item(doc.as_item(), file);
@@ -245,13 +257,9 @@ impl<'a> Loader<'a> {
                 "params" => raw.params = table.clone(),
                 "weights" => raw.weights = table.clone(),
                 "nodes" => raw.nodes = table.clone(),
+                "plugins" => raw.plugins = table.clone(),
                 other => {
-                    let msg = if other == "plugins" {
-                        "`[plugins]` is not supported by this version of mvsflow yet".to_string()
-                    } else {
-                        format!("unknown section `[{other}]`")
-                    };
-                    let d = Diagnostic::error(msg)
+                    let d = Diagnostic::error(format!("unknown section `[{other}]`"))
                         .at_opt(e.key_loc.pair())
                         .note(format!(
                             "a graph file has the sections {}",
@@ -334,6 +342,8 @@ impl<'a> Loader<'a> {
         let weights = self.weights_scope(raw, &params, parent_weights);
         let ids: Vec<String> = raw.nodes.iter().map(|e| e.key.clone()).collect();
         self.out.scope_ids.insert(prefix.to_string(), ids);
+
+        self.plugins(raw, &params);
 
         for out in &raw.outputs {
             let value = self.subst(&out.value, &params);
@@ -567,6 +577,49 @@ impl<'a> Loader<'a> {
         );
         self.instantiate(&child, &child_prefix, &overrides, weights);
         self.stack.pop();
+    }
+
+    /// `[plugins] paths = ["lib.so", ...]`, resolved relative to the file.
+    fn plugins(&mut self, raw: &RawGraph, params: &HashMap<String, Tv>) {
+        for e in &raw.plugins {
+            if e.key != "paths" {
+                let d = Diagnostic::error(format!("unknown key `{}` in [plugins]", e.key))
+                    .at_opt(e.key_loc.pair())
+                    .note("[plugins] has one key, `paths = [\"libmyplugin.so\", ...]`");
+                self.diags.push(did_you_mean(d, &e.key, &["paths"]));
+                continue;
+            }
+            let value = self.subst(&e.value, params);
+            let TvKind::Array(items) = &value.kind else {
+                self.diags.push(
+                    Diagnostic::error(format!(
+                        "`plugins.paths` must be an array of strings, found {}",
+                        value.kind_name()
+                    ))
+                    .at_opt(value.loc.pair()),
+                );
+                continue;
+            };
+            for item in items {
+                match item.as_str() {
+                    Some(p) if !p.is_empty() => self.out.plugins.push(PluginRef {
+                        path: raw.dir.join(p),
+                        loc: item.loc.clone(),
+                    }),
+                    _ => self.diags.push(
+                        Diagnostic::error(format!(
+                            "a plugin path must be a non-empty string, found {}",
+                            if item.as_str().is_some() {
+                                "\"\""
+                            } else {
+                                item.kind_name()
+                            }
+                        ))
+                        .at_opt(item.loc.pair()),
+                    ),
+                }
+            }
+        }
     }
 
     /// The graph's parameter values: declared defaults, replaced by overrides

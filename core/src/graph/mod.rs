@@ -4,7 +4,7 @@
 //! See the README section "Writing a graph" for the language itself.
 
 mod check;
-mod load;
+pub(crate) mod load;
 mod tv;
 
 use std::path::{Path, PathBuf};
@@ -70,12 +70,42 @@ pub struct Loaded {
     pub graph: Option<Graph>,
 }
 
+fn load_plugins(
+    plugins: &[load::PluginRef],
+    registry: &Registry,
+    diagnostics: &mut Diagnostics,
+) -> Registry {
+    let mut registry = registry.clone();
+    for p in plugins {
+        if let Err(e) = crate::plugin::load_plugin(&mut registry, &p.path) {
+            let label = match e {
+                crate::plugin::PluginError::NotFound { .. } => {
+                    "resolved relative to this graph file"
+                }
+                _ => "plugin loaded from here",
+            };
+            diagnostics.push(
+                crate::diag::Diagnostic::error(e.to_string())
+                    .at_opt(p.loc.pair())
+                    .label(label),
+            );
+        }
+    }
+    registry
+}
+
 /// Read, flatten and validate the graph at `path` with `--set` overrides.
 pub fn load(path: &Path, sets: &[(String, String)], registry: &Registry) -> Loaded {
     let mut sources = SourceMap::new();
     let mut diagnostics = Diagnostics::default();
     let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
     let flat = load::Loader::new(&mut sources, &mut diagnostics).load_top(&abs, sets);
+    // A graph's plugins extend a copy of the registry, for this graph only.
+    let with_plugins = flat
+        .as_ref()
+        .filter(|f| !f.plugins.is_empty())
+        .map(|f| load_plugins(&f.plugins, registry, &mut diagnostics));
+    let registry = with_plugins.as_ref().unwrap_or(registry);
     let graph = flat.and_then(|f| check::check(f, registry, &mut diagnostics));
     diagnostics.sort();
     let graph = if diagnostics.has_errors() {
