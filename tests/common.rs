@@ -13,9 +13,17 @@ pub fn project_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// The binary under test: cargo's, or `MVSFLOW_BIN` when set (checkouts
+/// sharing one target directory overwrite each other's `debug/mvsflow`).
+pub fn mvsflow_bin() -> PathBuf {
+    std::env::var_os("MVSFLOW_BIN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_mvsflow")))
+}
+
 /// Run `mvsflow` with `args` from `cwd`.
 pub fn mvsflow_in(cwd: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mvsflow"))
+    Command::new(mvsflow_bin())
         .args(args)
         .current_dir(cwd)
         .env_remove("RUST_LOG")

@@ -36,7 +36,15 @@ fn every_graph_validates() {
     let files = graph_files();
     assert!(!files.is_empty());
     for f in files.into_iter().filter(|f| !is_subgraph(f)) {
-        let o = mvsflow(&["validate", f.to_str().unwrap()]);
+        let mut args = vec!["validate".to_string(), f.to_str().unwrap().to_string()];
+        // Graphs that load a plugin take its path as the `plugin` parameter
+        // (defaulting to a release build); use the one the tests built.
+        if std::fs::read_to_string(&f).unwrap().contains("[plugins]") {
+            let lib = crate::plugins::example_plugin();
+            args.extend(["--set".into(), format!("plugin={}", lib.display())]);
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = mvsflow(&args);
         assert!(o.status.success(), "{}:\n{}", f.display(), stderr(&o));
         assert_eq!(stdout(&o).trim(), "ok");
     }

@@ -6,5 +6,6 @@ mod cli;
 mod common;
 mod graphs;
 mod network;
+mod plugins;
 mod readme;
 mod scenes;
