@@ -518,3 +518,47 @@ fn one_library_twice_is_loaded_once_but_a_second_copy_clashes() {
         "located at the path in the graph: {err}"
     );
 }
+
+#[test]
+fn run_takes_plugins_from_the_command_line_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = write_graph(
+        dir.path(),
+        "main.toml",
+        r#"[graph]
+name = "flag"
+
+[nodes.scene]
+type = "io.synthetic_scene"
+views = 2
+width = 32
+height = 24
+
+[nodes.median]
+type = "depthfilter.median"
+inputs = { depth = "scene.depth" }
+radius = 2
+
+[nodes.write]
+type = "io.pfm_writer"
+inputs = { depth = "median.depth" }
+"#,
+    );
+    let out = dir.path().join("out");
+    let o = mvsflow(&["validate", s(&graph)]);
+    let err = expect_clean_failure(&o);
+    assert!(
+        err.contains("unknown node type `depthfilter.median`"),
+        "{err}"
+    );
+    let lib = example_plugin();
+    let o = mvsflow(&["run", s(&graph), "--out", s(&out), "--plugin", s(&lib)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("2 views; wrote 2 files"),
+        "{}",
+        stdout(&o)
+    );
+    let d = pfm::read_pfm(out.join("depth/00000001.pfm")).unwrap();
+    assert_eq!((d.width, d.height), (32, 24));
+}

@@ -505,7 +505,9 @@ fn param_spec(p: &abi::ParamDesc) -> Result<(ParamSpec, ParamInfo), String> {
         ParamKind(k) => return Err(format!("parameter `{name}` has unknown kind code {k}")),
     };
     let range = if p.has_range != 0 {
-        if !matches!(p.kind, ParamKind::FLOAT | ParamKind::INT) || !(p.min <= p.max) {
+        // False for NaN bounds too.
+        let ordered = p.min <= p.max;
+        if !matches!(p.kind, ParamKind::FLOAT | ParamKind::INT) || !ordered {
             return Err(format!(
                 "parameter `{name}`: a range needs a float or integer parameter and min <= max"
             ));

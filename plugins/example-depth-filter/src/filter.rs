@@ -89,7 +89,7 @@ fn uniform(state: &mut u64) -> f32 {
 /// Replace a `fraction` of the valid pixels by depth·(1 ± u·amplitude),
 /// u uniform in [0.5, 1]: far enough off the surface to be outliers.
 pub fn speckle(depth: &mut [f32], fraction: f32, amplitude: f32, seed: u64) {
-    let mut state = seed ^ 0x5eed_0f_0de9;
+    let mut state = seed ^ 0x005e_ed0f_0de9;
     for d in depth.iter_mut() {
         let hit = uniform(&mut state) < fraction;
         let u = 0.5 + 0.5 * uniform(&mut state);

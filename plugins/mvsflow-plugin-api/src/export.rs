@@ -489,7 +489,7 @@ pub struct __Exported {
     _descs: Vec<NodeDesc>,
     _ports: Vec<(Vec<PortDesc>, Vec<PortDesc>)>,
     _params: Vec<Vec<ParamDesc>>,
-    _nodes: Vec<Box<Node>>,
+    _nodes: Vec<Node>,
     _meta: Box<(String, String, String)>,
 }
 
@@ -518,7 +518,7 @@ fn param_value(kind: ParamKind, d: &Default) -> ParamValue {
 impl __Exported {
     fn new(plugin: Plugin) -> Self {
         let meta = Box::new((plugin.name, plugin.version, plugin.doc));
-        let nodes: Vec<Box<Node>> = plugin.nodes.into_iter().map(Box::new).collect();
+        let nodes: Vec<Node> = plugin.nodes;
         let port = |p: &Port| PortDesc {
             name: StrRef::new(&p.name),
             port_type: StrRef::new(&p.port_type),
@@ -569,7 +569,7 @@ impl __Exported {
                 params: ps.as_ptr(),
                 param_count: ps.len(),
                 run: Some(trampoline),
-                user_data: (&**n as *const Node).cast(),
+                user_data: (n as *const Node).cast(),
             })
             .collect();
         let info = PluginInfo {
@@ -644,7 +644,7 @@ unsafe extern "C" fn trampoline(user_data: *const c_void, call: *mut Call) -> St
     if user_data.is_null() || call.is_null() {
         return Status::ERROR;
     }
-    // SAFETY: `user_data` is the `Box<Node>` this table put there, alive
+    // SAFETY: `user_data` is the `Node` this table put there, alive
     // forever; the host passes a valid, exclusive `Call`.
     let node = unsafe { &*user_data.cast::<Node>() };
     let call = unsafe { &mut *call };
