@@ -11,6 +11,7 @@ pub mod io;
 pub mod net;
 pub mod scene;
 pub mod tensor_ports;
+pub mod train;
 
 /// Add every built-in node type to `registry`.
 pub fn register_builtin(registry: &mut Registry) {

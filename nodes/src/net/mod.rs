@@ -5,6 +5,7 @@
 
 pub mod cascade;
 pub mod context_encoder;
+pub mod conv;
 pub mod correlation;
 pub mod device;
 pub mod encoder;
@@ -14,6 +15,7 @@ pub mod forward;
 pub mod gru_iterator;
 pub mod inputs;
 pub mod model;
+pub mod sampled_dot;
 pub mod update;
 pub mod values;
 pub mod weights;
