@@ -43,6 +43,25 @@ pub struct PluginRef {
     pub loc: Loc,
 }
 
+/// `a/b/../c` as `a/c`, so messages show the path a reader would write
+/// (lexical: the plugin host resolves symbolic links itself).
+fn normalize(path: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in path.components() {
+        match c {
+            Component::ParentDir
+                if matches!(out.components().next_back(), Some(Component::Normal(_))) =>
+            {
+                out.pop();
+            }
+            Component::CurDir => {}
+            other => out.push(other),
+        }
+    }
+    out
+}
+
 /// A checkpoint resource a node borrows from, resolved to a file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct WeightsRef {
@@ -603,7 +622,7 @@ impl<'a> Loader<'a> {
             for item in items {
                 match item.as_str() {
                     Some(p) if !p.is_empty() => self.out.plugins.push(PluginRef {
-                        path: raw.dir.join(p),
+                        path: normalize(&raw.dir.join(p)),
                         loc: item.loc.clone(),
                     }),
                     _ => self.diags.push(

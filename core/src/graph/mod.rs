@@ -80,17 +80,15 @@ fn load_plugins(
     let mut registry = registry.clone();
     for p in plugins {
         if let Err(e) = crate::plugin::load_plugin(&mut registry, &p.path) {
-            let label = match e {
+            let d = Diagnostic::error(e.to_string()).at_opt(p.loc.pair());
+            diagnostics.push(match e {
                 crate::plugin::PluginError::NotFound { .. } => {
-                    "resolved relative to this graph file"
+                    d.label("resolved relative to this graph file").help(
+                        "build the plugin (`cargo build --release` in its crate) or fix the path",
+                    )
                 }
-                _ => "plugin loaded from here",
-            };
-            diagnostics.push(
-                crate::diag::Diagnostic::error(e.to_string())
-                    .at_opt(p.loc.pair())
-                    .label(label),
-            );
+                _ => d.label("plugin loaded from here"),
+            });
         }
     }
     registry
@@ -133,12 +131,23 @@ pub fn load(path: &Path, sets: &[(String, String)], registry: &Registry) -> Load
     let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
     let flat = load::Loader::new(&mut sources, &mut diagnostics).load_top(&abs, sets);
     // A graph's plugins extend a copy of the registry, for this graph only.
+    let before = diagnostics.items.len();
     let with_plugins = flat
         .as_ref()
         .filter(|f| !f.plugins.is_empty())
         .map(|f| load_plugins(&f.plugins, registry, &mut diagnostics));
+    let after = diagnostics.items.len();
     let registry = with_plugins.as_ref().unwrap_or(registry);
     let graph = flat.and_then(|f| check::check(f, registry, &mut diagnostics));
+    if after > before {
+        // Unknown node types are most likely those of the plugin that failed.
+        for d in &mut diagnostics.items[after..] {
+            if d.message.contains(": unknown node type `") {
+                d.notes
+                    .push("a plugin in [plugins] failed to load (see above)".into());
+            }
+        }
+    }
     if let Some(g) = &graph
         && !diagnostics.has_errors()
     {
