@@ -8,5 +8,6 @@ mod common;
 mod eval;
 mod graphs;
 mod network;
+mod plugins;
 mod readme;
 mod scenes;

@@ -4,7 +4,7 @@
 //! See the README section "Writing a graph" for the language itself.
 
 mod check;
-mod load;
+pub(crate) mod load;
 mod tv;
 
 use std::path::{Path, PathBuf};
@@ -72,6 +72,28 @@ pub struct Loaded {
     pub graph: Option<Graph>,
 }
 
+fn load_plugins(
+    plugins: &[load::PluginRef],
+    registry: &Registry,
+    diagnostics: &mut Diagnostics,
+) -> Registry {
+    let mut registry = registry.clone();
+    for p in plugins {
+        if let Err(e) = crate::plugin::load_plugin(&mut registry, &p.path) {
+            let d = Diagnostic::error(e.to_string()).at_opt(p.loc.pair());
+            diagnostics.push(match e {
+                crate::plugin::PluginError::NotFound { .. } => {
+                    d.label("resolved relative to this graph file").help(
+                        "build the plugin (`cargo build --release` in its crate) or fix the path",
+                    )
+                }
+                _ => d.label("plugin loaded from here"),
+            });
+        }
+    }
+    registry
+}
+
 /// Every node that reads a checkpoint is built once on the CPU, so a
 /// checkpoint that does not fit the node (missing or unexpected keys,
 /// shapes, unreadable file) is a validation error at its `weights` entry,
@@ -108,7 +130,24 @@ pub fn load(path: &Path, sets: &[(String, String)], registry: &Registry) -> Load
     let mut diagnostics = Diagnostics::default();
     let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
     let flat = load::Loader::new(&mut sources, &mut diagnostics).load_top(&abs, sets);
+    // A graph's plugins extend a copy of the registry, for this graph only.
+    let before = diagnostics.items.len();
+    let with_plugins = flat
+        .as_ref()
+        .filter(|f| !f.plugins.is_empty())
+        .map(|f| load_plugins(&f.plugins, registry, &mut diagnostics));
+    let after = diagnostics.items.len();
+    let registry = with_plugins.as_ref().unwrap_or(registry);
     let graph = flat.and_then(|f| check::check(f, registry, &mut diagnostics));
+    if after > before {
+        // Unknown node types are most likely those of the plugin that failed.
+        for d in &mut diagnostics.items[after..] {
+            if d.message.contains(": unknown node type `") {
+                d.notes
+                    .push("a plugin in [plugins] failed to load (see above)".into());
+            }
+        }
+    }
     if let Some(g) = &graph
         && !diagnostics.has_errors()
     {
