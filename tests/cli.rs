@@ -65,13 +65,15 @@ fn nodes_lists_every_type_as_text_and_json() {
         "io.depth_png",
         "io.ply_writer",
         "fusion.backproject",
+        "fusion.multires",
     ] {
         assert!(text.contains(name), "{name} missing from `mvsflow nodes`");
     }
     let o = mvsflow(&["nodes", "--json"]);
     let json: serde_json::Value = serde_json::from_slice(&o.stdout).expect("valid JSON");
     let arr = json.as_array().unwrap();
-    assert_eq!(arr.len(), 12);
+    // Every registered type, whatever other branches add.
+    assert_eq!(arr.len(), mvsflow_nodes::builtin_registry().names().count());
     let scene = arr
         .iter()
         .find(|n| n["name"] == "io.synthetic_scene")

@@ -26,6 +26,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(net::epipolar_volume::Factory));
     registry.register(Arc::new(net::gru_iterator::Factory));
     registry.register(Arc::new(fusion::backproject::Factory));
+    registry.register(Arc::new(fusion::multires::Factory));
 }
 
 /// A registry holding the built-in nodes.
