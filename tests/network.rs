@@ -137,6 +137,15 @@ fn parity_tool_reports_every_tensor_within_tolerance() {
         "iter0.net",
         "iter.disp",
         "output.disp",
+        "multires.out",
+        "multires.mask",
+        "fusion.bisection.step0.kept_fraction",
+        "fusion.bisection.step9.kept_fraction",
+        "fusion.final_exponent",
+        "fusion.mask_final",
+        "fusion.depth_avg_final",
+        "fusion.points_all",
+        "fusion.colors_all",
     ] {
         assert!(names.contains(&n), "{n} missing: {names:?}");
     }
@@ -152,8 +161,42 @@ fn parity_tool_reports_every_tensor_within_tolerance() {
         .unwrap();
     assert!(!o.status.success());
     assert!(
-        stderr(&o).contains("no weights.safetensors or weights.pth"),
+        stderr(&o).contains("no test_*.safetensors or fusion.safetensors vector files"),
         "{}",
         stderr(&o)
     );
+
+    // Fusion vectors alone need no weights; a wrong bisection path fails.
+    let only = tempfile::tempdir().unwrap();
+    std::fs::copy(
+        dir.join("fusion.safetensors"),
+        only.path().join("fusion.safetensors"),
+    )
+    .unwrap();
+    let mut meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap();
+    let write_meta = |m: &serde_json::Value| {
+        std::fs::write(only.path().join("meta.json"), m.to_string()).unwrap()
+    };
+    write_meta(&meta);
+    let tool = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_mvsflow-parity"))
+            .arg(only.path())
+            .output()
+            .unwrap()
+    };
+    let o = tool();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!String::from_utf8_lossy(&o.stdout).contains("fnet.out"));
+    meta["fusion"]["info"]["bisection"][3]["mean_ge_glb"] = serde_json::Value::Bool(false);
+    write_meta(&meta);
+    let o = tool();
+    assert!(!o.status.success());
+    let bad: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|l: &serde_json::Value| l["ok"] == false)
+        .collect();
+    assert_eq!(bad.len(), 1, "{bad:?}");
+    assert_eq!(bad[0]["name"], "fusion.bisection.step3.kept_fraction");
 }

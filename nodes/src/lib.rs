@@ -27,6 +27,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(net::gru_iterator::Factory));
     registry.register(Arc::new(fusion::backproject::Factory));
     registry.register(Arc::new(fusion::multires::Factory));
+    registry.register(Arc::new(fusion::dcc_stitch::Factory));
 }
 
 /// A registry holding the built-in nodes.

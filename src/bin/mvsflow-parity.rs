@@ -3,12 +3,17 @@
 //! (`weights.safetensors` or `weights.pth`, `test_scale*.safetensors`) and
 //! prints one JSON line per recorded tensor: name, max_abs_err, max_rel_err
 //! (relative to the reference's largest magnitude, as the parity README
-//! defines it), tol and ok. Exits 1 when any tensor is outside tolerance.
+//! defines it), tol and ok. When the directory has `fusion.safetensors`
+//! (with `meta.json`), the fusion nodes are checked on it too: multires, the
+//! kept fraction and decision of every bisection step, the final exponent,
+//! the keep mask, the fused depth, points and colours, one line each. Exits
+//! 1 when any line is outside tolerance.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use burn::tensor::{Device, Tensor, TensorData};
+use mvsflow_nodes::fusion::parity::check_fusion;
 use mvsflow_nodes::net::encoder::normalize_images;
 use mvsflow_nodes::net::forward::{ForwardOutput, NetConfig, forward};
 use mvsflow_nodes::net::parity::{Recorded, Vectors, compare};
@@ -142,17 +147,6 @@ fn main() -> ExitCode {
         .map(PathBuf::from)
         .or_else(|| std::env::var_os("MVSFLOW_PARITY_DIR").map(PathBuf::from))
         .unwrap_or_else(|| PathBuf::from("../shared/parity/public"));
-    let weights = ["weights.safetensors", "weights.pth"]
-        .iter()
-        .map(|w| dir.join(w))
-        .find(|p| p.is_file());
-    let Some(weights) = weights else {
-        eprintln!(
-            "error: {}: no weights.safetensors or weights.pth (usage: mvsflow-parity <vectors-dir>)",
-            dir.display()
-        );
-        return ExitCode::FAILURE;
-    };
     let mut files: Vec<PathBuf> = match std::fs::read_dir(&dir) {
         Ok(entries) => entries
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -169,19 +163,55 @@ fn main() -> ExitCode {
         }
     };
     files.sort();
-    if files.is_empty() {
+    let fusion = dir.join("fusion.safetensors").is_file();
+    if files.is_empty() && !fusion {
         eprintln!(
-            "error: {}: no test_*.safetensors vector files",
+            "error: {}: no test_*.safetensors or fusion.safetensors vector files \
+             (usage: mvsflow-parity <vectors-dir>)",
             dir.display()
         );
         return ExitCode::FAILURE;
     }
-    let device = Device::flex();
     let mut report = Report { failed: false };
-    for f in &files {
-        if let Err(e) = run_file(f, &weights, &device, &mut report) {
-            eprintln!("error: {e}");
+    if !files.is_empty() {
+        let weights = ["weights.safetensors", "weights.pth"]
+            .iter()
+            .map(|w| dir.join(w))
+            .find(|p| p.is_file());
+        let Some(weights) = weights else {
+            eprintln!(
+                "error: {}: no weights.safetensors or weights.pth (usage: mvsflow-parity <vectors-dir>)",
+                dir.display()
+            );
             return ExitCode::FAILURE;
+        };
+        let device = Device::flex();
+        for f in &files {
+            if let Err(e) = run_file(f, &weights, &device, &mut report) {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+    }
+    if fusion {
+        match check_fusion(&dir) {
+            Ok(lines) => {
+                for l in lines {
+                    report.failed |= !l.ok;
+                    let json = serde_json::json!({
+                        "file": "fusion", "name": l.name, "max_abs_err": l.max_abs_err,
+                        "max_rel_err": l.max_rel_err, "tol": l.tol, "ok": l.ok,
+                    });
+                    println!("{json}");
+                    if !l.ok {
+                        eprintln!("{}: {}", l.name, l.detail);
+                    }
+                }
+            }
+            Err(e) => {
+                eprintln!("error: fusion: {e}");
+                return ExitCode::FAILURE;
+            }
         }
     }
     if report.failed {

@@ -7,8 +7,9 @@ use std::borrow::Cow;
 use crate::scene::DepthMap;
 
 pub mod backproject;
-
+pub mod dcc_stitch;
 pub mod multires;
+pub mod parity;
 pub mod resample;
 
 /// `depth` with every value that is not a depth (NaN, ±inf, negative) set
