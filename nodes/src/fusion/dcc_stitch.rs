@@ -325,11 +325,14 @@ fn kept(reprojections: &[Reprojection], t: &Thresholds) -> bool {
     }
     let mut first_pass = [0u32; LEVELS];
     for r in reprojections {
-        for l in 0..top - 1 {
-            if t.passes(l, r.dist, r.rel) {
-                first_pass[l] += 1;
-                break;
-            }
+        // The first level whose distance threshold exceeds `dist`, and the
+        // same for `rel`: both threshold lists grow with the level, so the
+        // first level passed is the later of the two (NaN passes none).
+        let by_dist = t.dist.partition_point(|&x| !(r.dist < x));
+        let by_rel = t.rel.partition_point(|&x| !(r.rel < x));
+        let l = by_dist.max(by_rel);
+        if l < top - 1 {
+            first_pass[l] += 1;
         }
     }
     let mut passing = 0;
