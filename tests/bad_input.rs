@@ -202,3 +202,31 @@ fn output_dir_not_writable() {
         "{err}"
     );
 }
+
+/// No point passes the check (every view has one source, the check needs
+/// two): a warning with the kept fractions, an empty cloud, exit 0.
+#[test]
+fn stitch_with_no_consistent_point_writes_an_empty_cloud() {
+    let dir = tempfile::tempdir().unwrap();
+    write_graph(
+        dir.path(),
+        "g.toml",
+        "[nodes.scene]\ntype = \"io.synthetic_scene\"\nwidth = 32\nheight = 24\nviews = 3\nneighbours = 1\n\
+         [nodes.stitch]\ntype = \"fusion.dcc_stitch\"\ninputs = { depth = \"scene.depth\", views = \"scene.views\" }\n\
+         [nodes.ply]\ntype = \"io.ply_writer\"\ninputs = { points = \"stitch.points\" }\n",
+    );
+    let o = mvsflow_in(
+        dir.path(),
+        &["run", "g.toml", "--out", "out", "--no-progress"],
+    );
+    let err = crate::common::stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("stitch: no point passed the consistency check")
+            && err.contains("kept fractions: 00000000 0.0000"),
+        "{err}"
+    );
+    assert!(err.contains("view `00000001` has one source view"), "{err}");
+    let cloud = mvsflow_nodes::io::ply::read_ply(dir.path().join("out/points.ply")).unwrap();
+    assert!(cloud.is_empty());
+}

@@ -2,7 +2,9 @@
 
 use mvsflow_nodes::io::{pfm, ply};
 
-use crate::common::{mvsflow, project_root, stderr, stdout};
+use crate::common::{
+    mvsflow, mvsflow_in, project_root, small_scene, stderr, stdout, write_graph, write_mvsnet,
+};
 
 fn graph_files() -> Vec<std::path::PathBuf> {
     let mut v: Vec<_> = walk(&project_root().join("graphs"));
@@ -61,9 +63,9 @@ fn demo_runs_end_to_end() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
-    assert!(text.contains("3 views; wrote 10 files"), "{text}");
+    assert!(text.contains("3 views; wrote 11 files"), "{text}");
     assert!(
-        text.contains("points.ply"),
+        text.contains("2 files (.ply)"),
         "the run ends by saying what it wrote: {text}"
     );
 
@@ -86,4 +88,82 @@ fn demo_runs_end_to_end() {
         cloud.colors.iter().any(|c| c != &cloud.colors[0]),
         "the cloud is coloured"
     );
+    // The network's depth through the stitch (random weights: any number of
+    // points, at most every pixel of the 32x24 stitching resolution).
+    let fused = ply::read_ply(out.path().join("fused.ply")).unwrap();
+    assert!(fused.len() <= 3 * 32 * 24, "{}", fused.len());
+    assert!(fused.positions.iter().flatten().all(|x| x.is_finite()));
+}
+
+/// The paper pipelines (two network resolutions, multires, stitch) run end
+/// to end on a tiny MVSNet folder with random weights.
+#[test]
+fn paper_pipelines_run_on_a_tiny_mvsnet_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("scene");
+    write_mvsnet(&scene, &small_scene(3));
+    for graph in ["cer-mvs-dtu", "cer-mvs-tnt"] {
+        let out = dir.path().join(graph);
+        let file = project_root().join(format!("graphs/{graph}.toml"));
+        let o = mvsflow(&[
+            "run",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--set",
+            &format!("scene={}", scene.display()),
+            "--no-progress",
+        ]);
+        assert!(o.status.success(), "{graph}: {}", stderr(&o));
+        // Multires output at 1/2 of 64x48 for every view.
+        for i in 0..3 {
+            let d = pfm::read_pfm(out.join(format!("depth/{i:08}.pfm"))).unwrap();
+            assert_eq!((d.width, d.height), (32, 24), "{graph}");
+        }
+        let cloud = ply::read_ply(out.join("points.ply")).unwrap();
+        // DTU stitches at native (64x48), T&T at half native (32x24).
+        let pixels = if graph == "cer-mvs-dtu" {
+            64 * 48
+        } else {
+            32 * 24
+        };
+        assert!(cloud.len() <= 3 * pixels, "{graph}: {}", cloud.len());
+    }
+}
+
+/// The stitch on exact depth through a graph: about p = 25 % of the pixels
+/// survive the bisection, written as a PLY.
+#[test]
+fn stitch_of_exact_depth_keeps_about_a_quarter() {
+    let dir = tempfile::tempdir().unwrap();
+    write_graph(
+        dir.path(),
+        "g.toml",
+        r#"
+[nodes.scene]
+type = "io.synthetic_scene"
+width = 64
+height = 48
+views = 4
+neighbours = 3
+
+[nodes.stitch]
+type = "fusion.dcc_stitch"
+inputs = { depth = "scene.depth", views = "scene.views" }
+
+[nodes.ply]
+type = "io.ply_writer"
+inputs = { points = "stitch.points" }
+file = "fused.ply"
+"#,
+    );
+    let o = mvsflow_in(
+        dir.path(),
+        &["run", "g.toml", "--out", "out", "--no-progress"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("WARN"), "{}", stderr(&o));
+    let cloud = ply::read_ply(dir.path().join("out/fused.ply")).unwrap();
+    let share = cloud.len() as f64 / (4.0 * 64.0 * 48.0);
+    assert!((share - 0.25).abs() < 0.05, "{share}");
 }
