@@ -160,6 +160,23 @@ mod tests {
     }
 
     #[test]
+    fn bad_values_become_no_depth_before_fusion() {
+        let low = map(2, 1, vec![f32::NAN, 100.0]);
+        let high = map(
+            4,
+            2,
+            vec![100.0, f32::INFINITY, -5.0, 100.5, 100.0, 1.0, 2.0, 100.5],
+        );
+        let (low, bad_low) = invalid_to_zero(&low);
+        let (high, bad_high) = invalid_to_zero(&high);
+        assert_eq!((bad_low, bad_high), (1, 2));
+        let out = multires(&low, &high, 0.02).unwrap();
+        assert!(out.depth.data.iter().all(|d| d.is_finite() && *d >= 0.0));
+        // The clean pixel far from the NaN takes the agreeing high depth.
+        assert_eq!(out.depth.data[3], 100.5);
+    }
+
+    #[test]
     fn mismatched_maps_are_an_error() {
         let err = multires(&map(4, 3, vec![1.0; 12]), &map(8, 3, vec![1.0; 24]), 0.02)
             .unwrap_err()
