@@ -328,7 +328,9 @@ fn kept(reprojections: &[Reprojection], t: &Thresholds) -> bool {
         // The first level whose distance threshold exceeds `dist`, and the
         // same for `rel`: both threshold lists grow with the level, so the
         // first level passed is the later of the two (NaN passes none).
+        #[allow(clippy::neg_cmp_op_on_partial_ord)] // NaN must fail every level
         let by_dist = t.dist.partition_point(|&x| !(r.dist < x));
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         let by_rel = t.rel.partition_point(|&x| !(r.rel < x));
         let l = by_dist.max(by_rel);
         if l < top - 1 {
@@ -739,6 +741,7 @@ fn assemble(
 /// recomputes every view's reprojections step by step (inverse intrinsics,
 /// relative poses, projections), builds the nine level masks, counts and
 /// averages. Slow; the tests compare [`dcc_stitch`] with it.
+#[allow(clippy::needless_range_loop)] // indexed like the reference's tensors
 pub fn dcc_stitch_reference(
     inputs: &[StitchInput],
     params: &StitchParams,

@@ -320,6 +320,7 @@ pub fn check_fusion(dir: &Path) -> Result<Vec<Line>, String> {
             .iter()
             .map(|f| f.unwrap_or(f64::NAN))
             .collect();
+        #[allow(clippy::neg_cmp_op_on_partial_ord)] // NaN counts as the worst
         let worst = got
             .iter()
             .zip(fractions)
