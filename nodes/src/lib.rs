@@ -36,6 +36,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(eval::depth::Factory));
     registry.register(Arc::new(eval::depth_summary::Factory));
     registry.register(Arc::new(eval::pointcloud::Factory));
+    registry.register(Arc::new(fusion::multires::Factory));
+    registry.register(Arc::new(fusion::dcc_stitch::Factory));
 }
 
 /// A registry holding the built-in nodes.

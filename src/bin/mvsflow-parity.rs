@@ -3,15 +3,21 @@
 //! (`weights.safetensors` or `weights.pth`, `test_scale*.safetensors`) and
 //! prints one JSON line per recorded tensor: name, max_abs_err, max_rel_err
 //! (relative to the reference's largest magnitude, as the parity README
-//! defines it), tol, ok, and the device. Runs on the CPU (burn flex) and on
-//! the GPU (burn wgpu) when an adapter exists; `--device cpu|gpu|all`
-//! chooses (default all; `gpu` without an adapter is an error, `all`
-//! notes the skip on stderr). Exits 1 when any tensor is outside tolerance.
+//! defines it), tol, ok, and the device. The network runs on the CPU (burn
+//! flex) and on the GPU (burn wgpu) when an adapter exists; `--device
+//! cpu|gpu|all` chooses (default all; `gpu` without an adapter is an error,
+//! `all` notes the skip on stderr). When the directory has
+//! `fusion.safetensors` (with `meta.json`), the fusion nodes (CPU) are
+//! checked on it too: multires, the kept fraction and decision of every
+//! bisection step, the final exponent, the keep mask, the fused depth,
+//! points and colours, one line each. Exits 1 when any line is outside
+//! tolerance.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use burn::tensor::{Device, Tensor};
+use mvsflow_nodes::fusion::parity::check_fusion;
 use mvsflow_nodes::net::encoder::normalize_images;
 use mvsflow_nodes::net::forward::{ForwardOutput, NetConfig, forward};
 use mvsflow_nodes::net::parity::{Recorded, Vectors, compare, host_f32};
@@ -221,17 +227,6 @@ fn main() -> ExitCode {
     let dir = dir
         .or_else(|| std::env::var_os("MVSFLOW_PARITY_DIR").map(PathBuf::from))
         .unwrap_or_else(|| PathBuf::from("../shared/parity/public"));
-    let weights = ["weights.safetensors", "weights.pth"]
-        .iter()
-        .map(|w| dir.join(w))
-        .find(|p| p.is_file());
-    let Some(weights) = weights else {
-        eprintln!(
-            "error: {}: no weights.safetensors or weights.pth (usage: mvsflow-parity <vectors-dir>)",
-            dir.display()
-        );
-        return ExitCode::FAILURE;
-    };
     let mut files: Vec<PathBuf> = match std::fs::read_dir(&dir) {
         Ok(entries) => entries
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -248,33 +243,69 @@ fn main() -> ExitCode {
         }
     };
     files.sort();
-    if files.is_empty() {
+    let fusion = dir.join("fusion.safetensors").is_file();
+    if files.is_empty() && !fusion {
         eprintln!(
-            "error: {}: no test_*.safetensors vector files",
+            "error: {}: no test_*.safetensors or fusion.safetensors vector files \
+             (usage: mvsflow-parity <vectors-dir>)",
             dir.display()
         );
         return ExitCode::FAILURE;
     }
-    let devices = match devices(&device_choice) {
-        Ok(d) => d,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::FAILURE;
-        }
-    };
     let mut failed = false;
-    for (name, device) in &devices {
-        let mut report = Report {
-            failed: false,
-            device: name,
+    if !files.is_empty() {
+        let weights = ["weights.safetensors", "weights.pth"]
+            .iter()
+            .map(|w| dir.join(w))
+            .find(|p| p.is_file());
+        let Some(weights) = weights else {
+            eprintln!(
+                "error: {}: no weights.safetensors or weights.pth (usage: mvsflow-parity <vectors-dir>)",
+                dir.display()
+            );
+            return ExitCode::FAILURE;
         };
-        for f in &files {
-            if let Err(e) = run_file(f, &weights, device, &mut report) {
-                eprintln!("error ({name}): {e}");
+        let devices = match devices(&device_choice) {
+            Ok(d) => d,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        };
+        for (name, device) in &devices {
+            let mut report = Report {
+                failed: false,
+                device: name,
+            };
+            for f in &files {
+                if let Err(e) = run_file(f, &weights, device, &mut report) {
+                    eprintln!("error ({name}): {e}");
+                    return ExitCode::FAILURE;
+                }
+            }
+            failed |= report.failed;
+        }
+    }
+    if fusion {
+        match check_fusion(&dir) {
+            Ok(lines) => {
+                for l in lines {
+                    failed |= !l.ok;
+                    let json = serde_json::json!({
+                        "file": "fusion", "name": l.name, "max_abs_err": l.max_abs_err,
+                        "max_rel_err": l.max_rel_err, "tol": l.tol, "ok": l.ok, "device": "cpu",
+                    });
+                    println!("{json}");
+                    if !l.ok {
+                        eprintln!("{}: {}", l.name, l.detail);
+                    }
+                }
+            }
+            Err(e) => {
+                eprintln!("error: fusion: {e}");
                 return ExitCode::FAILURE;
             }
         }
-        failed |= report.failed;
     }
     if failed {
         ExitCode::FAILURE
