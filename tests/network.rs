@@ -152,8 +152,14 @@ fn parity_tool_reports_every_tensor_within_tolerance() {
     assert!(lines.iter().all(
         |l| l["ok"] == true && l["max_rel_err"].as_f64().unwrap() <= l["tol"].as_f64().unwrap()
     ));
-    // CPU always; wgpu whenever an adapter exists (Mesa's lavapipe on CI).
-    let on = |d: &str| lines.iter().filter(|l| l["device"] == d).count();
+    // The network on the CPU always and on wgpu whenever an adapter exists
+    // (Mesa's lavapipe on CI); the fusion checks run on the CPU.
+    let on = |d: &str| {
+        lines
+            .iter()
+            .filter(|l| l["device"] == d && l["file"] != "fusion")
+            .count()
+    };
     assert!(on("cpu") >= 6);
     if !stderr(&o).contains("note: no GPU run") {
         assert_eq!(on("gpu"), on("cpu"), "the GPU run checks the same tensors");
