@@ -213,10 +213,14 @@ fn colmap_graph_runs_on_a_colmap_workspace() {
     // 64x48 images: the network's depth is 16x12, back-projected in full
     // (random weights: how many of its depths are valid means nothing).
     let cloud = ply::read_ply(out.path().join("points.ply")).unwrap();
-    assert!(cloud.len() <= 3 * 16 * 12, "{}", cloud.len());
+    assert!(cloud.len() <= 3 * 32 * 24, "{}", cloud.len());
     for name in ["view_0", "view_1", "view_2"] {
         let d = pfm::read_pfm(out.path().join(format!("depth/{name}.pfm"))).unwrap();
-        assert_eq!((d.width, d.height), (16, 12));
+        assert_eq!(
+            (d.width, d.height),
+            (32, 24),
+            "multires depth: half the image"
+        );
         assert!(
             out.path()
                 .join(format!("colmap/stereo/depth_maps/{name}.png.geometric.bin"))
@@ -226,7 +230,7 @@ fn colmap_graph_runs_on_a_colmap_workspace() {
     let model =
         mvsflow_nodes::io::colmap_model::ColmapModel::read(&out.path().join("colmap/sparse"))
             .unwrap();
-    assert_eq!(model.cameras.values().next().unwrap().width, 16);
+    assert_eq!(model.cameras.values().next().unwrap().width, 32);
 }
 
 #[test]
