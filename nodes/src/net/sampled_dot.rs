@@ -354,8 +354,21 @@ struct RowWeights {
 }
 
 impl RowWeights {
-    fn clear(&mut self) {
+    /// The neighbour rows pixel `p` of batch `b` samples over all
+    /// hypotheses, each with its summed `grad * bilinear weight`.
+    #[inline(always)]
+    fn collect(&mut self, d: &Dims, x: &[f32], y: &[f32], grad: &[f32], b: usize, p: usize) {
         self.entries.clear();
+        for k in 0..d.hypotheses {
+            let at = d.bkp(b, k, p);
+            let g = grad[at];
+            if g == 0.0 {
+                continue;
+            }
+            for (row, w) in corners(x[at], y[at], d).into_iter().flatten() {
+                self.add(row, g * w);
+            }
+        }
     }
 
     #[inline(always)]
@@ -507,17 +520,7 @@ fn grad_reference_block(
         let q = q0 + i;
         let (b, p) = (q / d.pixels, q % d.pixels);
         let nbr = &neighbour[b * d.height * d.width * c..][..d.height * d.width * c];
-        weights.clear();
-        for k in 0..d.hypotheses {
-            let at = d.bkp(b, k, p);
-            let g = grad[at];
-            if g == 0.0 {
-                continue;
-            }
-            for (row, w) in corners(x[at], y[at], d).into_iter().flatten() {
-                weights.add(row, g * w);
-            }
-        }
+        weights.collect(d, x, y, grad, b, p);
         acc.fill(0.0);
         for &(row, w) in &weights.entries {
             axpy_portable(acc, w, &nbr[row * c..][..c]);
@@ -549,17 +552,7 @@ fn grad_neighbour_range(
     for q in q0..q1 {
         let (b, p) = (q / d.pixels, q % d.pixels);
         let r = &reference[q * c..][..c];
-        weights.clear();
-        for k in 0..d.hypotheses {
-            let at = d.bkp(b, k, p);
-            let g = grad[at];
-            if g == 0.0 {
-                continue;
-            }
-            for (row, w) in corners(x[at], y[at], d).into_iter().flatten() {
-                weights.add(row, g * w);
-            }
-        }
+        weights.collect(d, x, y, grad, b, p);
         let base = b * d.height * d.width;
         for &(row, w) in &weights.entries {
             axpy_portable(&mut acc[(base + row) * c..][..c], w, r);
