@@ -170,6 +170,27 @@ impl ParamSpec {
     }
 }
 
+/// A parameter range for people: `[0, 1e12]`, `>= 0` when there is no
+/// upper bound worth printing (f64::MAX, inf), `<= 1` likewise below.
+pub fn describe_range(lo: f64, hi: f64) -> String {
+    let open = |x: f64| x.abs() >= 1e300;
+    match (open(lo), open(hi)) {
+        (false, true) => format!(">= {}", compact_number(lo)),
+        (true, false) => format!("<= {}", compact_number(hi)),
+        (true, true) => "any".into(),
+        (false, false) => format!("[{}, {}]", compact_number(lo), compact_number(hi)),
+    }
+}
+
+/// `1e12` rather than thirteen digits; plain below a million.
+pub fn compact_number(x: f64) -> String {
+    if x != 0.0 && (x.abs() >= 1e6 || x.abs() < 1e-4) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
+}
+
 /// Everything a node type declares about itself. `mvsflow nodes`, the
 /// README tables and validation all read this.
 #[derive(Clone, Debug, Serialize)]

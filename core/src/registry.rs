@@ -129,7 +129,7 @@ impl Registry {
                             .map(|v| format!("`{v}`"))
                             .unwrap_or_else(|| "required".into()),
                         p.range
-                            .map(|(lo, hi)| format!("{lo} – {hi}"))
+                            .map(|(lo, hi)| crate::node::describe_range(lo, hi))
                             .unwrap_or_default(),
                         p.doc
                     ));
@@ -171,7 +171,14 @@ pub fn render_node_text(d: &NodeDescriptor) -> String {
                     p.name.clone(),
                     p.ty.to_string(),
                     match (&p.default, p.range) {
-                        (Some(v), Some((lo, hi))) => format!("= {v}  in [{lo}, {hi}]"),
+                        (Some(v), Some((lo, hi))) => {
+                            let r = crate::node::describe_range(lo, hi);
+                            if r.starts_with('[') {
+                                format!("= {v}  in {r}")
+                            } else {
+                                format!("= {v}  ({r})")
+                            }
+                        }
                         (Some(v), None) => format!("= {v}"),
                         (None, _) => "required".into(),
                     },

@@ -345,7 +345,8 @@ fn convert(
             Some((lo, hi)) if !(lo..=hi).contains(&x) => {
                 diags.push(
                     Diagnostic::error(format!(
-                        "node `{node}`: parameter `{name}` = {x} is out of range [{lo}, {hi}]",
+                        "node `{node}`: parameter `{name}` = {x} is out of range {}",
+                        crate::node::describe_range(lo, hi)
                     ))
                     .at_opt(v.loc.pair())
                     .note(format!("`{name}`: {}", spec.doc)),
