@@ -72,7 +72,7 @@ fn demo_runs_end_to_end() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
-    assert!(text.contains("3 views; wrote 16 files"), "{text}");
+    assert!(text.contains("3 views; wrote 17 files"), "{text}");
     assert!(
         text.contains("depth evaluation (3 views)") && text.contains("completeness"),
         "the run prints the evaluation summary: {text}"
