@@ -16,20 +16,12 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use mvsflow_nodes::fusion::parity::check_fusion;
 use mvsflow_nodes::net::encoder::normalize_images;
 use mvsflow_nodes::net::forward::{ForwardOutput, NetConfig, forward};
 use mvsflow_nodes::net::parity::{Recorded, Vectors, compare, host_f32};
 use mvsflow_nodes::net::weights::load_cer_mvs;
-
-fn tensor<const D: usize>(r: &Recorded, device: &Device) -> Result<Tensor<D>, String> {
-    r.try_tensor(device)
-}
-
-fn values<const D: usize>(t: &Tensor<D>) -> Result<Vec<f32>, String> {
-    host_f32(t.clone())
-}
 
 struct Report {
     failed: bool,
@@ -88,23 +80,23 @@ fn run_file(
             .ok_or_else(|| format!("{}: no tensor `{name}`", path.display()))
     };
     let model = load_cer_mvs(weights, device, 1).map_err(|e| e.to_string())?;
-    let images = normalize_images(tensor::<5>(need("input.images_u8")?, device)?);
-    let poses = tensor::<4>(need("internal.poses_scaled")?, device)?;
-    let ks = tensor::<4>(need("internal.intrinsics_quarter")?, device)?;
+    let images = normalize_images(need("input.images_u8")?.try_tensor::<5>(device)?);
+    let poses = need("internal.poses_scaled")?.try_tensor::<4>(device)?;
+    let ks = need("internal.intrinsics_quarter")?.try_tensor::<4>(device)?;
     let out: ForwardOutput =
         forward(&model, &NetConfig::default(), images, poses, ks).map_err(|e| e.to_string())?;
     let get = |n: &str| vec.tensors.get(n);
     report.line(
         &file,
         "fnet.out",
-        &values(&out.features)?,
+        &host_f32(out.features.clone())?,
         get("fnet.out"),
         1e-5,
     );
     report.line(
         &file,
         "cnet.out",
-        &values(&out.context)?,
+        &host_f32(out.context.clone())?,
         get("cnet.out"),
         1e-5,
     );
@@ -123,7 +115,7 @@ fn run_file(
         report.line_with_note(
             &file,
             &name,
-            &values(&volume.clone().permute([0, 1, 3, 4, 2]))?,
+            &host_f32(volume.clone().permute([0, 1, 3, 4, 2]))?,
             expected.as_ref(),
             1e-4,
             reduced.then_some("mean over neighbours"),
@@ -131,19 +123,25 @@ fn run_file(
     }
     for (stage, origin) in out.origins.iter().enumerate() {
         let name = format!("stage{stage}.disps_origin");
-        report.line(&file, &name, &values(origin)?, get(&name), 1e-5);
+        report.line(&file, &name, &host_f32(origin.clone())?, get(&name), 1e-5);
     }
     if let Some(state) = &out.first_state {
-        report.line(&file, "iter0.net", &values(state)?, get("iter0.net"), 1e-5);
+        report.line(
+            &file,
+            "iter0.net",
+            &host_f32(state.clone())?,
+            get("iter0.net"),
+            1e-5,
+        );
     }
     let mut deltas = Vec::new();
     for d in &out.deltas {
-        deltas.extend(values(d)?);
+        deltas.extend(host_f32(d.clone())?);
     }
     report.line(&file, "iter.delta", &deltas, get("iter.delta"), 1e-5);
     let mut disps = Vec::new();
     for d in &out.predictions {
-        disps.extend(values(d)?);
+        disps.extend(host_f32(d.clone())?);
     }
     report.line(&file, "iter.disp", &disps, get("iter.disp"), 1e-5);
     let scale = need("input.scale")?
@@ -155,7 +153,7 @@ fn run_file(
         .predictions
         .last()
         .ok_or("the network produced no prediction")?;
-    let output: Vec<f32> = values(last)?
+    let output: Vec<f32> = host_f32(last.clone())?
         .iter()
         .map(|&d| (d as f64 * scale) as f32)
         .collect();

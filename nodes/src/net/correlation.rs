@@ -772,6 +772,42 @@ mod tests {
         .expect("invertible reference camera")
     }
 
+    /// The stage-0 pyramid of the recorded scene (features from `fnet.out`).
+    fn stage0_pyramid(v: &Vectors, dev: &Device, neighbours: Neighbours) -> CorrelationPyramid {
+        let hyp = Hypotheses::first_stage(
+            dev,
+            1,
+            24,
+            32,
+            FIRST_STAGE_HYPOTHESIS_COUNT,
+            FIRST_STAGE_INCREMENT,
+        );
+        CorrelationPyramid::build(
+            tensor(v.get("fnet.out"), dev),
+            &scene_projections(v, dev),
+            hyp,
+            PYRAMID_LEVELS,
+            LOOKUP_RADIUS,
+            neighbours,
+        )
+        .expect("consistent shapes")
+    }
+
+    /// The wgpu device, or `None` (with a SKIPPED message) without an adapter.
+    #[cfg(feature = "gpu")]
+    fn wgpu_device() -> Option<Device> {
+        match Device::wgpu_options()
+            .device_kind(burn::tensor::DeviceKind::DefaultDevice)
+            .init()
+        {
+            Ok(d) => Some(d),
+            Err(e) => {
+                eprintln!("SKIPPED wgpu: {e:?}");
+                None
+            }
+        }
+    }
+
     /// Level 0 (B=1, N, D, h, w) in the recorded (N, h, w, D) order.
     fn recorded_order(level: Tensor<5>) -> Vec<f32> {
         host(level.permute([0, 1, 3, 4, 2]))
@@ -882,23 +918,7 @@ mod tests {
             return;
         };
         let dev = Device::flex();
-        let hyp = Hypotheses::first_stage(
-            &dev,
-            1,
-            24,
-            32,
-            FIRST_STAGE_HYPOTHESIS_COUNT,
-            FIRST_STAGE_INCREMENT,
-        );
-        let pyramid = CorrelationPyramid::build(
-            tensor(v.get("fnet.out"), &dev),
-            &scene_projections(&v, &dev),
-            hyp,
-            PYRAMID_LEVELS,
-            LOOKUP_RADIUS,
-            Neighbours::Each,
-        )
-        .expect("consistent shapes");
+        let pyramid = stage0_pyramid(&v, &dev, Neighbours::Each);
         let sizes: Vec<usize> = pyramid.levels.iter().map(|l| l.dims()[2]).collect();
         assert_eq!(sizes, [64, 32, 16]);
         check(
@@ -967,26 +987,10 @@ mod tests {
             return;
         };
         let dev = Device::flex();
-        let build = |neighbours| {
-            let hyp = Hypotheses::first_stage(
-                &dev,
-                1,
-                24,
-                32,
-                FIRST_STAGE_HYPOTHESIS_COUNT,
-                FIRST_STAGE_INCREMENT,
-            );
-            CorrelationPyramid::build(
-                tensor(v.get("fnet.out"), &dev),
-                &scene_projections(&v, &dev),
-                hyp,
-                PYRAMID_LEVELS,
-                LOOKUP_RADIUS,
-                neighbours,
-            )
-            .expect("consistent shapes")
-        };
-        let (each, mean) = (build(Neighbours::Each), build(Neighbours::Mean));
+        let (each, mean) = (
+            stage0_pyramid(&v, &dev, Neighbours::Each),
+            stage0_pyramid(&v, &dev, Neighbours::Mean),
+        );
         assert_eq!(mean.levels[0].dims(), [1, 1, 64, 24, 32]);
         check(
             "stage0.corr_pyramid0 (mean over neighbours)",
@@ -1372,12 +1376,8 @@ mod tests {
     #[cfg(feature = "gpu")]
     #[test]
     fn gpu_kernel_matches_composed() {
-        let dev = match Device::wgpu_options().init() {
-            Ok(d) => d,
-            Err(e) => {
-                eprintln!("SKIPPED wgpu: {e:?}");
-                return;
-            }
+        let Some(dev) = wgpu_device() else {
+            return;
         };
         assert!(sampled_dot::fused_available(&dev, burn::tensor::DType::F32));
         let (fref, fnbr, projection, hyp) = synthetic_pair(&dev);
@@ -1401,33 +1401,10 @@ mod tests {
         let Some(v) = Vectors::load("test_scale1") else {
             return;
         };
-        let dev = match Device::wgpu_options()
-            .device_kind(burn::tensor::DeviceKind::DefaultDevice)
-            .init()
-        {
-            Ok(d) => d,
-            Err(e) => {
-                eprintln!("SKIPPED wgpu: {e:?}");
-                return;
-            }
+        let Some(dev) = wgpu_device() else {
+            return;
         };
-        let hyp = Hypotheses::first_stage(
-            &dev,
-            1,
-            24,
-            32,
-            FIRST_STAGE_HYPOTHESIS_COUNT,
-            FIRST_STAGE_INCREMENT,
-        );
-        let pyramid = CorrelationPyramid::build(
-            tensor(v.get("fnet.out"), &dev),
-            &scene_projections(&v, &dev),
-            hyp,
-            PYRAMID_LEVELS,
-            LOOKUP_RADIUS,
-            Neighbours::Each,
-        )
-        .expect("consistent shapes");
+        let pyramid = stage0_pyramid(&v, &dev, Neighbours::Each);
         check(
             "wgpu stage0.corr_pyramid0",
             &recorded_order(pyramid.levels[0].clone()),
