@@ -109,8 +109,7 @@ struct DepthPng {
 }
 
 fn rel_path(dir: &Path, ctx: &RunCtx) -> PathBuf {
-    let stem = ctx.item.map_or("depth", |k| k.name.as_str());
-    dir.join(format!("{stem}.png"))
+    super::item_file(dir, ctx, "depth", "png")
 }
 
 impl MapNode for DepthPng {

@@ -107,8 +107,7 @@ struct ErrorPng {
 }
 
 fn rel_path(dir: &Path, ctx: &RunCtx) -> PathBuf {
-    let stem = ctx.item.map_or("error", |k| k.name.as_str());
-    dir.join(format!("{stem}.png"))
+    super::item_file(dir, ctx, "error", "png")
 }
 
 impl MapNode for ErrorPng {

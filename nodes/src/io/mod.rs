@@ -15,3 +15,15 @@ pub mod ply;
 pub mod ply_writer;
 pub mod synthetic_scene;
 pub mod view_select;
+
+/// Where a per-item writer puts an item's file: `dir/<item name>.<ext>`, or
+/// `dir/<fallback>.<ext>` when the node runs once (no item).
+pub fn item_file(
+    dir: &std::path::Path,
+    ctx: &mvsflow_core::RunCtx,
+    fallback: &str,
+    ext: &str,
+) -> std::path::PathBuf {
+    let stem = ctx.item.map_or(fallback, |k| k.name.as_str());
+    dir.join(format!("{stem}.{ext}"))
+}

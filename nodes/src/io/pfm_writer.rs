@@ -41,8 +41,7 @@ struct PfmWriter {
 
 /// `{dir}/{item}.pfm`, relative to the run's output directory.
 fn rel_path(dir: &Path, ctx: &RunCtx) -> PathBuf {
-    let stem = ctx.item.map_or("depth", |k| k.name.as_str());
-    dir.join(format!("{stem}.pfm"))
+    super::item_file(dir, ctx, "depth", "pfm")
 }
 
 impl MapNode for PfmWriter {
