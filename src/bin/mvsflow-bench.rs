@@ -91,13 +91,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn device_for(name: &str) -> Result<Device, String> {
     match name {
         "cpu" => Ok(Device::flex()),
-        "gpu" => {
-            mvsflow_nodes::net::device::install();
-            let ctx = mvsflow_core::device::gpu()?;
-            Ok(mvsflow_nodes::net::device::burn_device(
-                &mvsflow_core::Placement::Gpu(ctx),
-            ))
-        }
+        "gpu" => mvsflow_nodes::net::device::gpu_burn_device(),
         other => Err(format!("unknown device `{other}`: expected cpu or gpu")),
     }
 }

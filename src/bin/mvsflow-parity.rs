@@ -191,27 +191,13 @@ fn devices(choice: &str) -> Result<Vec<(&'static str, Device)>, String> {
         out.push(("cpu", Device::flex()));
     }
     if choice != "cpu" {
-        match gpu_device() {
+        match mvsflow_nodes::net::device::gpu_burn_device() {
             Ok(d) => out.push(("gpu", d)),
             Err(e) if choice == "all" => eprintln!("note: no GPU run: {e}"),
             Err(e) => return Err(e),
         }
     }
     Ok(out)
-}
-
-#[cfg(feature = "gpu")]
-fn gpu_device() -> Result<Device, String> {
-    mvsflow_nodes::net::device::install();
-    let ctx = mvsflow_core::device::gpu()?;
-    Ok(mvsflow_nodes::net::device::burn_device(
-        &mvsflow_core::Placement::Gpu(ctx),
-    ))
-}
-
-#[cfg(not(feature = "gpu"))]
-fn gpu_device() -> Result<Device, String> {
-    Err("this build has no GPU support (feature `gpu` off)".into())
 }
 
 fn main() -> ExitCode {

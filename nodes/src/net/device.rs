@@ -50,6 +50,21 @@ pub fn burn_device(placement: &Placement) -> Device {
     }
 }
 
+/// The process GPU as a burn device (created on first use), or why there is
+/// none. For tools that pick a device themselves (parity, benchmark).
+pub fn gpu_burn_device() -> Result<Device, String> {
+    #[cfg(feature = "gpu")]
+    {
+        install();
+        let ctx = mvsflow_core::device::gpu()?;
+        Ok(burn_device(&Placement::Gpu(ctx)))
+    }
+    #[cfg(not(feature = "gpu"))]
+    {
+        Err("this build has no GPU support (feature `gpu` off)".into())
+    }
+}
+
 /// Tensor to host f32 values, as a node error on failure.
 pub fn host_values<const D: usize>(
     t: burn::tensor::Tensor<D>,
