@@ -52,6 +52,14 @@ enum Command {
         /// Never draw progress bars.
         #[arg(long)]
         no_progress: bool,
+        /// Run shard I of N (0-based, 0 <= I < N): the views at positions
+        /// k % N == I up to the gather nodes; their inputs go to OUT/shards/.
+        #[arg(long, value_name = "I/N", value_parser = parse_shard, conflicts_with = "gather")]
+        shard: Option<mvsflow_core::Shard>,
+        /// Run only the gather nodes (and what follows them) on every
+        /// shard's stored inputs in OUT/shards/.
+        #[arg(long)]
+        gather: bool,
     },
     /// Check a graph and print every problem with its location.
     Validate {
@@ -106,6 +114,10 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
     },
+}
+
+fn parse_shard(s: &str) -> Result<mvsflow_core::Shard, String> {
+    s.parse()
 }
 
 fn parse_set(s: &str) -> Result<(String, String), String> {
@@ -262,8 +274,11 @@ fn main() -> ExitCode {
             max_in_flight,
             threads,
             no_progress,
+            shard,
+            gather,
         } => {
-            let Some(g) = load(&graph, &sets, &registry()) else {
+            let reg = registry();
+            let Some(g) = load(&graph, &sets, &reg) else {
                 return ExitCode::FAILURE;
             };
             let out_dir = out.unwrap_or_else(|| Path::new("out").join(&g.name));
@@ -275,16 +290,25 @@ fn main() -> ExitCode {
                 resume,
                 progress: !no_progress,
             };
-            match executor::run(&g, &opts) {
+            let result = match (shard, gather) {
+                (Some(s), _) => executor::run_shard(&g, &opts, s, &reg),
+                (None, true) => executor::run_gather(&g, &opts, &reg),
+                (None, false) => executor::run(&g, &opts),
+            };
+            match result {
                 Ok(report) => {
                     let skipped = if report.items_skipped > 0 {
                         format!(", {} skipped by --resume", report.items_skipped)
                     } else {
                         String::new()
                     };
+                    let what = match (shard, gather) {
+                        (Some(s), _) => format!("{} shard {s}", g.name),
+                        (None, true) => format!("{} gather", g.name),
+                        (None, false) => g.name.clone(),
+                    };
                     println!(
-                        "{}: {} view{}{skipped}; wrote {} file{} to {}/",
-                        g.name,
+                        "{what}: {} view{}{skipped}; wrote {} file{} to {}/",
                         report.items,
                         if report.items == 1 { "" } else { "s" },
                         report.files.len(),

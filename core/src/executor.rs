@@ -19,6 +19,8 @@ use crate::node::{
     BuildCtx, GatherInputs, Inputs, ItemKey, NodeError, NodeImpl, NodeKind, Outputs, RunCtx,
 };
 use crate::output::OutputLog;
+use crate::registry::Registry;
+use crate::shard::{self, Shard, ShardWriter};
 use crate::value::Value;
 
 #[derive(Clone, Debug)]
@@ -123,6 +125,14 @@ type Job = Box<dyn FnOnce() + Send>;
 
 /// Run a validated graph.
 pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailure>> {
+    run_with(graph, opts, ScaleOut::Whole)
+}
+
+fn run_with(
+    graph: &Graph,
+    opts: &ExecOptions,
+    scale: ScaleOut,
+) -> Result<RunReport, Box<RunFailure>> {
     let log = Arc::new(OutputLog::default());
     let mut report = RunReport {
         out_dir: opts.out_dir.clone(),
@@ -141,8 +151,13 @@ pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailur
         return Err(fail(e, report, &log));
     }
     let placements = place(graph);
+    let in_run = scale.nodes_in_run(graph);
     let mut built = Vec::with_capacity(graph.nodes.len());
     for (i, n) in graph.nodes.iter().enumerate() {
+        if !in_run[i] {
+            built.push(Arc::new(not_in_this_run()));
+            continue;
+        }
         let ctx = BuildCtx {
             node_id: &n.id,
             weights: n.weights.as_ref(),
@@ -168,8 +183,23 @@ pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailur
         Err(e) => return Err(fail(e, report, &log)),
     };
     report.items = items.len();
+    let prepared = match scale.prepare(graph, opts, items, &log) {
+        Ok(p) => p,
+        Err(e) => return Err(fail(e, report, &log)),
+    };
+    let run_items = report.items;
+    let items = prepared.items;
+    if matches!(scale, ScaleOut::Shard(..)) {
+        report.items = items.len();
+    }
     let mut sched = Scheduler::new(graph, opts, built, placements, items, log.clone());
-    let result = sched.run();
+    sched.once_nodes.retain(|&i| in_run[i]);
+    sched.gathered = prepared.gathered;
+    sched.shard_writer = prepared.writer;
+    let mut result = sched.run();
+    if let (Ok(()), Some(writer)) = (&result, sched.shard_writer.take()) {
+        result = writer.finish(run_items).map(|_| ());
+    }
     report.items_skipped = sched.items_skipped;
     report.max_items_in_flight = sched.max_in_flight_seen;
     report.node_stats = graph
@@ -282,6 +312,8 @@ struct Scheduler<'g> {
     tx: Sender<Done>,
     rx: Receiver<Done>,
     gpu_tx: Option<Sender<Job>>,
+    /// `--shard`: where retired items' gather inputs go instead of `gathered`.
+    shard_writer: Option<ShardWriter>,
 }
 
 impl<'g> Scheduler<'g> {
@@ -344,6 +376,7 @@ impl<'g> Scheduler<'g> {
             tx,
             rx,
             gpu_tx: None,
+            shard_writer: None,
         }
     }
 
@@ -424,7 +457,16 @@ impl<'g> Scheduler<'g> {
                         failure = Some(e);
                     }
                 }
-                Ok(outputs) => self.complete(done.node, done.item, outputs),
+                Ok(outputs) => {
+                    self.complete(done.node, done.item, outputs);
+                    if let Err(e) = self.flush_to_shard_store() {
+                        tracing::error!(
+                            "{e}; waiting for {} running task(s) to finish",
+                            self.in_flight
+                        );
+                        failure.get_or_insert(e);
+                    }
+                }
             }
         }
         match failure {
@@ -710,7 +752,8 @@ impl<'g> Scheduler<'g> {
             self.items.len(),
             self.active.len()
         );
-        for &g in &self.once_nodes {
+        // Every gather, also those a `--shard` run leaves out of `once_nodes`.
+        for g in 0..self.graph.nodes.len() {
             if self.graph.nodes[g].descriptor.kind != NodeKind::Gather {
                 continue;
             }
@@ -772,4 +815,151 @@ fn progress_bars(graph: &Graph, opts: &ExecOptions, items: usize) -> Vec<Option<
             Some(bar)
         })
         .collect()
+}
+
+// ---------------------------------------------------------------------------
+// Scale-out: `--shard i/n` runs every n-th item up to the gather nodes and
+// stores what they would receive; `--gather` loads every shard's store and
+// runs the scene-level nodes only. The store format lives in `shard.rs`.
+
+/// Run shard `shard` of a graph: the per-item nodes (and the scene-level
+/// nodes before any gather) for the items at positions `k % n == i`, their
+/// per-view outputs, and the gather nodes' inputs into
+/// `OUT/shards/shard-I-of-N/` (manifest written last). `registry` holds
+/// the codecs of the stored port types.
+pub fn run_shard(
+    graph: &Graph,
+    opts: &ExecOptions,
+    shard: Shard,
+    registry: &Registry,
+) -> Result<RunReport, Box<RunFailure>> {
+    run_with(graph, opts, ScaleOut::Shard(shard, registry))
+}
+
+/// Run the gather nodes (and everything after them) of a graph on the
+/// inputs every shard stored; a missing shard or item, or a shard of
+/// another graph, is an error before anything runs.
+pub fn run_gather(
+    graph: &Graph,
+    opts: &ExecOptions,
+    registry: &Registry,
+) -> Result<RunReport, Box<RunFailure>> {
+    run_with(graph, opts, ScaleOut::Gather(registry))
+}
+
+enum ScaleOut<'r> {
+    Whole,
+    Shard(Shard, &'r Registry),
+    Gather(&'r Registry),
+}
+
+/// What a scale-out mode gives the scheduler.
+struct Prepared {
+    /// The items to stream (a shard's; none for a gather run).
+    items: Vec<ItemKey>,
+    /// Gather inputs loaded from the store.
+    gathered: HashMap<usize, Vec<(ItemKey, Inputs)>>,
+    writer: Option<ShardWriter>,
+}
+
+impl ScaleOut<'_> {
+    fn nodes_in_run(&self, graph: &Graph) -> Vec<bool> {
+        match self {
+            ScaleOut::Whole => vec![true; graph.nodes.len()],
+            ScaleOut::Shard(..) => shard::nodes_in_shard_run(graph),
+            ScaleOut::Gather(_) => shard::nodes_in_gather_run(graph),
+        }
+    }
+
+    fn prepare(
+        &self,
+        graph: &Graph,
+        opts: &ExecOptions,
+        items: Vec<ItemKey>,
+        log: &Arc<OutputLog>,
+    ) -> Result<Prepared, ExecError> {
+        match self {
+            ScaleOut::Whole => Ok(Prepared {
+                items,
+                gathered: HashMap::new(),
+                writer: None,
+            }),
+            ScaleOut::Shard(s, registry) => {
+                let writer = ShardWriter::new(graph, &opts.out_dir, *s, registry, log.clone())?;
+                let total = items.len();
+                let mine: Vec<ItemKey> = items
+                    .into_iter()
+                    .enumerate()
+                    .filter(|(k, _)| s.owns(*k))
+                    .map(|(_, it)| it)
+                    .collect();
+                if mine.is_empty() {
+                    tracing::warn!(
+                        "shard {s}: the run has {total} items, none of them in this shard"
+                    );
+                } else {
+                    tracing::info!("shard {s}: {} of {total} items", mine.len());
+                }
+                Ok(Prepared {
+                    items: mine,
+                    gathered: HashMap::new(),
+                    writer: Some(writer),
+                })
+            }
+            ScaleOut::Gather(registry) => {
+                let loaded = shard::load_store(graph, &opts.out_dir, &items, registry)?;
+                tracing::info!(
+                    "gather: {} items from {} shards",
+                    items.len(),
+                    loaded.shards
+                );
+                Ok(Prepared {
+                    items: Vec::new(),
+                    gathered: loaded.gathered,
+                    writer: None,
+                })
+            }
+        }
+    }
+}
+
+/// A node a scale-out run leaves out (never scheduled).
+fn not_in_this_run() -> NodeImpl {
+    struct NotInRun;
+    impl crate::node::MapNode for NotInRun {
+        fn run(&self, ctx: &RunCtx, _inputs: &Inputs) -> Result<Outputs, NodeError> {
+            Err(NodeError::msg(format!(
+                "node `{}` is not part of this --shard/--gather run (internal error)",
+                ctx.node_id
+            )))
+        }
+    }
+    NodeImpl::Map(Box::new(NotInRun))
+}
+
+impl Scheduler<'_> {
+    /// `--shard`: move the gather inputs of retired items to the store,
+    /// one file per item, so memory holds only the items in flight.
+    fn flush_to_shard_store(&mut self) -> Result<(), ExecError> {
+        let Some(writer) = self.shard_writer.as_mut() else {
+            return Ok(());
+        };
+        if self.gathered.is_empty() {
+            return Ok(());
+        }
+        let mut by_item: BTreeMap<ItemKey, Vec<(String, String, Value)>> = BTreeMap::new();
+        for (g, list) in self.gathered.drain() {
+            for (key, inputs) in list {
+                let entries = by_item.entry(key).or_default();
+                for (port, v) in inputs.iter() {
+                    entries.push((self.graph.nodes[g].id.clone(), port.clone(), v.clone()));
+                }
+            }
+        }
+        for (key, mut entries) in by_item {
+            entries.sort_by(|a, b| (&a.0, &a.1).cmp(&(&b.0, &b.1)));
+            writer.write_item(&key, &entries)?;
+        }
+        Ok(())
+    }
 }

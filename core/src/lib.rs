@@ -2,6 +2,7 @@
 //! contract, the registry and the executor. Nothing here knows about
 //! multi-view stereo; every MVS concept lives in `mvsflow-nodes`.
 
+pub mod codec;
 pub mod device;
 pub mod diag;
 pub mod executor;
@@ -11,12 +12,14 @@ pub mod output;
 pub mod param;
 pub mod plugin;
 pub mod registry;
+pub mod shard;
 pub mod value;
 
 pub use device::{DeviceChoice, GpuContext, Placement};
 pub use diag::{Diagnostic, Diagnostics, SourceMap};
 pub use executor::{ExecError, ExecOptions, RunFailure, RunReport};
 pub use graph::{Graph, Loaded, WeightsRef};
+pub use shard::Shard;
 
 pub use node::{
     BuildCtx, GatherInputs, GatherNode, Inputs, ItemKey, MapNode, NodeDescriptor, NodeError,

@@ -4,6 +4,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+use crate::codec::PortCodec;
 use crate::node::{NodeDescriptor, NodeFactory};
 use crate::plugin::TensorPort;
 
@@ -19,6 +20,7 @@ pub struct RegisteredNode {
 pub struct Registry {
     nodes: BTreeMap<String, RegisteredNode>,
     tensor_ports: BTreeMap<&'static str, Arc<dyn TensorPort>>,
+    codecs: BTreeMap<&'static str, Arc<dyn PortCodec>>,
 }
 
 impl Registry {
@@ -67,6 +69,30 @@ impl Registry {
     /// Port types plugins may use, sorted.
     pub fn tensor_port_names(&self) -> impl Iterator<Item = &str> {
         self.tensor_ports.keys().copied()
+    }
+
+    /// Let values of this port type be stored on disk (the shard store of
+    /// `--shard`/`--gather`).
+    pub fn register_codec(&mut self, codec: Arc<dyn PortCodec>) {
+        self.codecs.insert(codec.port_type().0, codec);
+    }
+
+    pub fn codec(&self, port_type: &str) -> Option<Arc<dyn PortCodec>> {
+        self.codecs.get(port_type).cloned()
+    }
+
+    /// Port types that can be stored on disk (registered codecs and tensor
+    /// ports), sorted.
+    pub fn storable_port_names(&self) -> Vec<&str> {
+        let mut v: Vec<&str> = self
+            .codecs
+            .keys()
+            .chain(self.tensor_ports.keys())
+            .copied()
+            .collect();
+        v.sort();
+        v.dedup();
+        v
     }
 }
 

@@ -57,6 +57,11 @@ impl Value {
         self.0.bytes()
     }
 
+    /// Whether both hold the very same value (one allocation).
+    pub fn ptr_eq(&self, other: &Value) -> bool {
+        Arc::ptr_eq(&self.0, &other.0)
+    }
+
     /// Borrow the value as `T`, or `None` if it holds another type.
     pub fn downcast_ref<T: PortValue>(&self) -> Option<&T> {
         let any: &dyn Any = self.0.as_ref();

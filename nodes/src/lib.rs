@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use mvsflow_core::Registry;
 
+pub mod codecs;
 pub mod eval;
 pub mod fusion;
 pub mod io;
@@ -18,6 +19,7 @@ pub mod train;
 pub fn register_builtin(registry: &mut Registry) {
     net::device::install();
     tensor_ports::register(registry);
+    codecs::register(registry);
     registry.register(Arc::new(io::synthetic_scene::Factory));
     registry.register(Arc::new(io::mvsnet_scene::Factory));
     registry.register(Arc::new(io::colmap_scene::Factory));
