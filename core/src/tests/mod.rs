@@ -4,3 +4,4 @@
 mod executor;
 mod graph;
 pub(crate) mod kit;
+mod shard;
