@@ -230,3 +230,94 @@ fn a_gather_refuses_foreign_or_lacking_shards() {
     ok(&run(dir.path(), &["--out", "o", "--gather"]));
     assert!(dir.path().join("o/fused.ply").exists());
 }
+
+#[test]
+fn the_slurm_scripts_run_shards_then_the_gather() {
+    let dir = tempfile::tempdir().unwrap();
+    write_graph(dir.path(), "g.toml", GRAPH);
+    let root = crate::common::project_root();
+    let sbatch = root.join("scripts/slurm/mvsflow.sbatch");
+    // The job array's tasks, as Slurm would start them, then the gather.
+    let job = |args: &[&str], task: Option<&str>| {
+        let mut c = std::process::Command::new("bash");
+        c.arg(&sbatch)
+            .args(args)
+            .current_dir(dir.path())
+            .env("MVSFLOW", crate::common::mvsflow_bin())
+            .env("SLURM_CPUS_PER_TASK", "2")
+            .env_remove("SLURM_ARRAY_TASK_ID")
+            .env_remove("RUST_LOG");
+        if let Some(t) = task {
+            c.env("SLURM_ARRAY_TASK_ID", t).env("MVSFLOW_SHARDS", "2");
+        }
+        c.output().unwrap()
+    };
+    let o = job(&["shard", "g.toml", "out"], None);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("not a job array task"),
+        "{}",
+        stderr(&o)
+    );
+    for t in ["0", "1"] {
+        ok(&job(
+            &["shard", "g.toml", "out", "--set", "views=4"],
+            Some(t),
+        ));
+    }
+    ok(&job(&["gather", "g.toml", "out", "--set", "views=4"], None));
+    assert!(dir.path().join("out/fused.ply").exists());
+
+    // submit.sh: the array, then the gather after it (a stand-in sbatch
+    // records its arguments and answers job ids).
+    let bin = dir.path().join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let fake = bin.join("sbatch");
+    std::fs::write(
+        &fake,
+        "#!/bin/bash\necho \"$*\" >> \"$SBATCH_LOG\"\necho \"$((40 + $(wc -l < \"$SBATCH_LOG\")));cluster\"\n",
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let log = dir.path().join("sbatch.log");
+    let path = format!(
+        "{}:{}",
+        bin.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let o = std::process::Command::new("bash")
+        .arg(root.join("scripts/slurm/submit.sh"))
+        .args(["3", "g.toml", "out", "--set", "views=4"])
+        .current_dir(dir.path())
+        .env("PATH", path)
+        .env("SBATCH_LOG", &log)
+        .output()
+        .unwrap();
+    ok(&o);
+    let calls = std::fs::read_to_string(&log).unwrap();
+    let calls: Vec<&str> = calls.lines().collect();
+    assert_eq!(calls.len(), 2, "{calls:?}");
+    assert!(calls[0].contains("--array=0-2"), "{}", calls[0]);
+    assert!(calls[0].contains("MVSFLOW_SHARDS=3"), "{}", calls[0]);
+    assert!(
+        calls[0].ends_with("mvsflow.sbatch shard g.toml out --set views=4"),
+        "{}",
+        calls[0]
+    );
+    assert!(
+        calls[1].contains("--dependency=afterok:41 "),
+        "{}",
+        calls[1]
+    );
+    assert!(
+        calls[1].ends_with("mvsflow.sbatch gather g.toml out --set views=4"),
+        "{}",
+        calls[1]
+    );
+    assert!(
+        stdout(&o).contains("job array 41 (0-2); gather: job 42"),
+        "{}",
+        stdout(&o)
+    );
+}
