@@ -12,6 +12,20 @@
 //! cargo run --release --bin mvsflow-bench -- [--sizes 96x128,384x512]
 //!     [--neighbours 4] [--devices cpu,gpu] [--repeats 3] [--threads 2]
 //! ```
+//!
+//! With `--stitch`, the point-cloud stitch (`fusion.dcc_stitch`) instead:
+//! on the public fusion vectors (`$MVSFLOW_PARITY_DIR`, default
+//! `../shared/parity/public`) and on a synthetic scene (20 views at
+//! 600x800, exact depth with 0.2 % noise, 10 sources), ours (two geometry
+//! passes) and the plain ten-pass transcription, and COLMAP's
+//! `stereo_fusion` (when `colmap` is on PATH) on the same depth maps
+//! exported as a dense workspace (`io.colmap_workspace`), each in its own
+//! process for its peak memory:
+//!
+//! ```text
+//! cargo run --bin mvsflow-bench -- --stitch [--stitch-cases public,synthetic]
+//!     [--threads 2] [--repeats 3]
+//! ```
 
 use std::process::{Command, ExitCode};
 use std::time::Instant;
@@ -47,9 +61,23 @@ struct Args {
     /// CPU threads (RAYON_NUM_THREADS of the child process).
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Benchmark the point-cloud stitch instead of the network.
+    #[arg(long)]
+    stitch: bool,
+    /// Stitch cases: `public` (the fusion parity vectors) and/or
+    /// `synthetic` (20 views at 600x800).
+    #[arg(long, value_delimiter = ',', default_value = "public,synthetic")]
+    stitch_cases: Vec<String>,
+    /// Stitch implementations: `ours`, `plain` (ten-pass reference
+    /// transcription), `colmap` (COLMAP stereo_fusion, skipped without colmap).
+    #[arg(long, value_delimiter = ',', default_value = "ours,plain,colmap")]
+    stitch_impls: Vec<String>,
     /// Internal: run one configuration in this process.
     #[arg(long, hide = true)]
     single: Option<String>,
+    /// Internal: run one stitch configuration (`impl:case`) in this process.
+    #[arg(long, hide = true)]
+    single_stitch: Option<String>,
 }
 
 /// The published PyTorch implementation on this machine type, 2 threads
@@ -259,6 +287,21 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    if let Some(spec) = &args.single_stitch {
+        return match stitch_bench::run_single(spec, args.repeats, args.threads) {
+            Ok(json) => {
+                println!("{json}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::FAILURE
+            }
+        };
+    }
+    if args.stitch {
+        return stitch_bench::run_all(&args);
+    }
     if let Some(spec) = &args.single {
         return match run_single(spec, args.repeats) {
             Ok(json) => {
@@ -313,5 +356,323 @@ fn main() -> ExitCode {
         ExitCode::FAILURE
     } else {
         ExitCode::SUCCESS
+    }
+}
+
+/// The stitch benchmark (`--stitch`).
+mod stitch_bench {
+    use std::path::{Path, PathBuf};
+    use std::process::{Command, ExitCode};
+    use std::time::Instant;
+
+    use mvsflow_nodes::fusion::dcc_stitch::{
+        StitchInput, StitchParams, dcc_stitch, dcc_stitch_reference,
+    };
+    use mvsflow_nodes::fusion::parity::stitch_case;
+    use mvsflow_nodes::fusion::resample::resize_linear;
+    use mvsflow_nodes::io::colmap_workspace::{export_view, write_workspace};
+    use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
+    use mvsflow_nodes::scene::{DepthMap, View};
+
+    use super::{Args, median, peak_rss_bytes};
+
+    /// The published Python fusion on this machine type (issue 4): seconds
+    /// for the 5-view public set, i.e. 0.029 s per 96x128 view.
+    const REFERENCE_PUBLIC_SECONDS: f64 = 0.145;
+    const REFERENCE_SECONDS_PER_VIEW: f64 = 0.029;
+    const REFERENCE_PIXELS_PER_VIEW: f64 = 96.0 * 128.0;
+
+    struct Case {
+        name: &'static str,
+        views: Vec<View>,
+        depths: Vec<DepthMap>,
+        pairs: Vec<Vec<usize>>,
+        params: StitchParams,
+    }
+
+    fn parity_dir() -> PathBuf {
+        std::env::var_os("MVSFLOW_PARITY_DIR")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| {
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/parity/public")
+            })
+    }
+
+    /// A hash of (view, pixel) to [-1, 1): deterministic depth noise.
+    fn noise(view: usize, pixel: usize) -> f32 {
+        let mut h = (view as u64) << 32 ^ pixel as u64;
+        h = (h ^ (h >> 33)).wrapping_mul(0xff51_afd7_ed55_8ccd);
+        h = (h ^ (h >> 33)).wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+        h ^= h >> 33;
+        (h >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    }
+
+    fn load(case: &str) -> Result<Case, String> {
+        match case {
+            "public" => {
+                let c = stitch_case(&parity_dir())?;
+                Ok(Case {
+                    name: "public",
+                    views: c.views,
+                    depths: c.depths,
+                    pairs: c.pairs,
+                    params: c.params,
+                })
+            }
+            "synthetic" => {
+                let (views, width, height, sources) = (20, 800, 600, 10);
+                let scene = SyntheticScene::new(SceneParams {
+                    width,
+                    height,
+                    views,
+                    neighbours: sources,
+                    seed: 1,
+                    ..SceneParams::default()
+                });
+                let mut vs = Vec::new();
+                let mut depths = Vec::new();
+                for i in 0..views {
+                    let mut v = scene
+                        .render(i)
+                        .ok_or_else(|| format!("synthetic view {i} did not render"))?;
+                    let gt = v.gt_depth.take().ok_or("the synthetic scene has depth")?;
+                    let mut d = (*gt).clone();
+                    for (p, x) in d.data.iter_mut().enumerate() {
+                        *x *= 1.0 + 0.002 * noise(i, p);
+                    }
+                    depths.push(d);
+                    vs.push(v);
+                }
+                Ok(Case {
+                    name: "synthetic",
+                    views: vs,
+                    depths,
+                    pairs: scene.neighbours.clone(),
+                    params: StitchParams::default(),
+                })
+            }
+            other => Err(format!(
+                "unknown stitch case `{other}`: expected public or synthetic"
+            )),
+        }
+    }
+
+    fn inputs(c: &Case) -> Vec<StitchInput<'_>> {
+        c.views
+            .iter()
+            .zip(&c.depths)
+            .zip(&c.pairs)
+            .map(|((view, depth), sources)| StitchInput {
+                view,
+                depth,
+                sources: sources.clone(),
+            })
+            .collect()
+    }
+
+    pub fn run_single(
+        spec: &str,
+        repeats: usize,
+        threads: usize,
+    ) -> Result<serde_json::Value, String> {
+        let (which, case) = spec
+            .split_once(':')
+            .ok_or_else(|| format!("bad --single-stitch `{spec}`"))?;
+        let c = load(case)?;
+        let (w, h) = (c.depths[0].width, c.depths[0].height);
+        let (sw, sh) = (
+            (w as f64 * c.params.rescale).round() as usize,
+            (h as f64 * c.params.rescale).round() as usize,
+        );
+        let mut json = serde_json::json!({
+            "bench": "fusion.dcc_stitch",
+            "case": c.name,
+            "impl": which,
+            "views": c.views.len(),
+            "sources": c.pairs.iter().map(Vec::len).max(),
+            "depth_size": format!("{h}x{w}"),
+            "stitch_size": format!("{sh}x{sw}"),
+            "threads": threads,
+        });
+        match which {
+            "ours" | "plain" => {
+                let ins = inputs(&c);
+                let run = || -> Result<(f64, usize, f64), String> {
+                    let t = Instant::now();
+                    let out = if which == "ours" {
+                        dcc_stitch(&ins, &c.params)?
+                    } else {
+                        dcc_stitch_reference(&ins, &c.params)?
+                    };
+                    Ok((t.elapsed().as_secs_f64(), out.cloud.len(), out.exponent))
+                };
+                let (_, points, exponent) = run()?; // warm-up
+                let times = (0..repeats.max(1))
+                    .map(|_| run().map(|r| r.0))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let seconds = median(times.clone());
+                json["seconds"] = seconds.into();
+                json["seconds_per_view"] = (seconds / c.views.len() as f64).into();
+                json["runs"] = times.into();
+                json["points"] = points.into();
+                json["exponent"] = exponent.into();
+                json["peak_rss_bytes"] = peak_rss_bytes().into();
+            }
+            "colmap" => colmap(&c, sw, sh, threads, &mut json)?,
+            other => return Err(format!("unknown stitch implementation `{other}`")),
+        }
+        let pixels = (sw * sh) as f64;
+        let reference = if c.name == "public" {
+            json["reference_seconds_measured"] = true.into();
+            REFERENCE_PUBLIC_SECONDS
+        } else {
+            // Not measured: the per-view time of the public set scaled by
+            // the pixel count (the Python fusion is linear in pixels).
+            json["reference_seconds_measured"] = false.into();
+            REFERENCE_SECONDS_PER_VIEW * pixels / REFERENCE_PIXELS_PER_VIEW * c.views.len() as f64
+        };
+        json["reference_seconds"] = reference.into();
+        if let Some(s) = json["seconds"].as_f64() {
+            json["speedup_vs_reference"] = (reference / s).into();
+        }
+        Ok(json)
+    }
+
+    /// Export the case's depth maps at stitching resolution (as our stitch
+    /// sees them) to a COLMAP workspace and time `colmap stereo_fusion`.
+    fn colmap(
+        c: &Case,
+        sw: usize,
+        sh: usize,
+        threads: usize,
+        json: &mut serde_json::Value,
+    ) -> Result<(), String> {
+        let ws = std::env::temp_dir().join(format!("mvsflow-bench-colmap-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&ws);
+        let resized: Vec<DepthMap> = c
+            .depths
+            .iter()
+            .map(|d| DepthMap {
+                width: sw as u32,
+                height: sh as u32,
+                data: resize_linear(&d.data, d.width as usize, d.height as usize, sw, sh),
+            })
+            .collect();
+        let exported = resized
+            .iter()
+            .zip(&c.views)
+            .map(|(d, v)| export_view(d, v))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| e.to_string())?;
+        let sink =
+            |rel: &Path, write: &mut dyn FnMut(&mut dyn std::io::Write) -> std::io::Result<()>| {
+                let path = ws.join(rel);
+                mvsflow_core::output::write_atomic(&path, |w| write(w))
+                    .map_err(|e| mvsflow_core::NodeError::io(&path, e))
+            };
+        write_workspace(&exported, 16, &sink).map_err(|e| e.to_string())?;
+        let fused = ws.join("fused.ply");
+        let t = Instant::now();
+        let out = Command::new("/usr/bin/time")
+            .args([
+                "-f",
+                "MAXRSS_KIB %M",
+                "colmap",
+                "stereo_fusion",
+                "--workspace_path",
+            ])
+            .arg(&ws)
+            .args([
+                "--workspace_format",
+                "COLMAP",
+                "--input_type",
+                "geometric",
+                "--output_type",
+                "PLY",
+                "--StereoFusion.num_threads",
+                &threads.to_string(),
+                "--output_path",
+            ])
+            .arg(&fused)
+            .output()
+            .map_err(|e| format!("cannot run /usr/bin/time colmap: {e}"))?;
+        let seconds = t.elapsed().as_secs_f64();
+        let err = String::from_utf8_lossy(&out.stderr);
+        if !out.status.success() {
+            let _ = std::fs::remove_dir_all(&ws);
+            return Err(format!(
+                "colmap stereo_fusion failed (is colmap installed?): {}",
+                err.lines().last().unwrap_or("")
+            ));
+        }
+        let kib = err
+            .lines()
+            .find_map(|l| l.strip_prefix("MAXRSS_KIB "))
+            .and_then(|k| k.trim().parse::<u64>().ok());
+        let points = mvsflow_nodes::io::ply::read_ply(&fused)
+            .map(|p| p.len())
+            .map_err(|e| e.to_string())?;
+        let _ = std::fs::remove_dir_all(&ws);
+        json["seconds"] = seconds.into();
+        json["seconds_per_view"] = (seconds / c.views.len() as f64).into();
+        json["seconds_include"] = "process start, reading the workspace, writing the PLY".into();
+        json["points"] = points.into();
+        json["peak_rss_bytes"] = kib.map(|k| k * 1024).into();
+        Ok(())
+    }
+
+    pub fn run_all(args: &Args) -> ExitCode {
+        let Ok(exe) = std::env::current_exe() else {
+            eprintln!("error: cannot find this executable to run the configurations");
+            return ExitCode::FAILURE;
+        };
+        let have_colmap = Command::new("colmap")
+            .arg("help")
+            .output()
+            .is_ok_and(|o| o.status.success());
+        let mut failed = false;
+        for case in &args.stitch_cases {
+            for which in &args.stitch_impls {
+                let spec = format!("{which}:{case}");
+                if which == "colmap" && !have_colmap {
+                    eprintln!("skipped {spec}: `colmap` is not on PATH");
+                    continue;
+                }
+                eprintln!("running stitch {spec} ...");
+                let out = Command::new(&exe)
+                    .args([
+                        "--single-stitch",
+                        &spec,
+                        "--repeats",
+                        &args.repeats.to_string(),
+                        "--threads",
+                        &args.threads.to_string(),
+                    ])
+                    .env("RAYON_NUM_THREADS", args.threads.to_string())
+                    .output();
+                match out {
+                    Ok(o) if o.status.success() => {
+                        print!("{}", String::from_utf8_lossy(&o.stdout))
+                    }
+                    Ok(o) => {
+                        let err = String::from_utf8_lossy(&o.stderr);
+                        eprintln!(
+                            "failed {spec}: {}",
+                            err.lines().last().unwrap_or("no output")
+                        );
+                        failed = true;
+                    }
+                    Err(e) => {
+                        eprintln!("failed {spec}: {e}");
+                        failed = true;
+                    }
+                }
+            }
+        }
+        if failed {
+            ExitCode::FAILURE
+        } else {
+            ExitCode::SUCCESS
+        }
     }
 }

@@ -360,6 +360,62 @@ fn fused_depth(depth: f64, reprojections: &[Reprojection], t: &Thresholds) -> f3
     ((sum + depth) / (n + 1.0)) as f32
 }
 
+/// The first grid index in `1..grid` at which a pixel with these
+/// reprojections is no longer kept (`grid` when kept everywhere): what a
+/// binary search with [`kept`] over `tables` finds, in two or three calls
+/// of [`kept`] instead of `log2(grid)`.
+///
+/// Source s passes level i at m = 10^e exactly when `m · u_s < i` with
+/// `u_s = max(4·dist, 1300·rel)` (up to the rounding of the reference's
+/// thresholds), so with the `u` sorted ascending, the pixel is kept while
+/// `m < max_i i / u_(i)`. That bound gives the index up to rounding; the
+/// exact comparisons of [`kept`] at the guess and its neighbour settle it.
+/// `u` is a scratch buffer.
+fn first_failing(
+    reprojections: &[Reprojection],
+    tables: &[Thresholds],
+    grid: usize,
+    u: &mut Vec<f64>,
+) -> usize {
+    let top = reprojections.len().min(LEVELS + 1);
+    if top < 2 {
+        return 1;
+    }
+    u.clear();
+    u.extend(reprojections.iter().map(|r| {
+        let v = (DIST_SCALE * r.dist).max(REL_SCALE * r.rel);
+        // NaN fails every level.
+        if r.dist.is_nan() || r.rel.is_nan() {
+            f64::INFINITY
+        } else {
+            v
+        }
+    }));
+    u.sort_unstable_by(f64::total_cmp);
+    let bound = (2..=top)
+        .map(|i| i as f64 / u[i - 1])
+        .fold(0.0f64, f64::max);
+    let span = EXPONENT_HIGH - EXPONENT_LOW;
+    let guess = if bound.is_nan() || bound <= 0.0 {
+        1.0
+    } else {
+        ((bound.log10() - EXPONENT_LOW) / span * grid as f64).ceil()
+    };
+    let mut c = if guess.is_nan() {
+        1
+    } else {
+        guess.clamp(1.0, grid as f64) as usize
+    };
+    // Invariant wanted: kept below c (from index 1), not kept at c.
+    while c > 1 && !kept(reprojections, &tables[c - 1]) {
+        c -= 1;
+    }
+    while c < grid && kept(reprojections, &tables[c]) {
+        c += 1;
+    }
+    c
+}
+
 /// A (reference, source) pair with its projections folded into two
 /// homographies and offsets: source pixel `p = d·A[x y 1] + a`, reprojected
 /// reference pixel `q = ds·B[xs ys 1] + b`, reprojected depth
@@ -488,8 +544,10 @@ impl Prepared<'_> {
 
     /// Per view, a histogram over the bisection grid `-2 + 4j/grid`
     /// (j = 1..grid-1): `hist[c]` counts the pixels kept exactly at the grid
-    /// exponents j < c.
-    fn grid_histograms(&self, grid: usize) -> Result<Vec<Vec<u64>>, String> {
+    /// exponents j < c; and per pixel `c - 1` (u16: half a depth map per
+    /// view), so the final pass knows which pixels are kept without
+    /// checking them again.
+    fn grid_histograms(&self, grid: usize) -> Result<Vec<(Vec<u64>, Vec<u16>)>, String> {
         let tables: Vec<Thresholds> = (0..grid)
             .map(|j| Thresholds::at(grid_exponent(j, grid)))
             .collect();
@@ -498,11 +556,13 @@ impl Prepared<'_> {
             .map(|r| {
                 let mut hist = vec![0u64; grid + 1];
                 if self.inputs[r].sources.is_empty() {
-                    return Ok(hist);
+                    return Ok((hist, Vec::new()));
                 }
                 self.with_pairs(r, |ref_map, pairs| {
                     let w = self.frames[r].width;
                     let mut reps = vec![Reprojection::default(); pairs.len()];
+                    let mut scratch = Vec::with_capacity(pairs.len());
+                    let mut first = Vec::with_capacity(ref_map.len());
                     for (i, &d) in ref_map.iter().enumerate() {
                         let mut c = 1;
                         if d > 0.0 {
@@ -510,22 +570,13 @@ impl Prepared<'_> {
                             for (rep, pair) in reps.iter_mut().zip(pairs) {
                                 *rep = pair.reproject(x, y, d as f64);
                             }
-                            // First grid index in 1..grid where the pixel is
-                            // not kept (grid when kept everywhere).
-                            let (mut lo, mut hi) = (1, grid);
-                            while lo < hi {
-                                let mid = (lo + hi) / 2;
-                                if kept(&reps, &tables[mid]) {
-                                    lo = mid + 1;
-                                } else {
-                                    hi = mid;
-                                }
-                            }
-                            c = lo;
+                            c = first_failing(&reps, &tables, grid, &mut scratch);
                         }
                         hist[c] += 1;
+                        // c <= grid <= 2^16 (at most 16 steps).
+                        first.push((c - 1) as u16);
                     }
-                    Ok(hist)
+                    Ok((hist, first))
                 })
             })
             .collect()
@@ -533,7 +584,15 @@ impl Prepared<'_> {
 
     /// The final pass at one exponent: points, colours, kept counts and
     /// (with `keep_maps`) masks and fused depths.
-    fn final_pass(&self, exponent: f64, keep_maps: bool) -> Result<Vec<ViewOutput>, String> {
+    /// `known`: per view the `c - 1` of [`Self::grid_histograms`] and the
+    /// grid index of `exponent`; a pixel is kept there when `c > j`, so only
+    /// kept pixels are reprojected (for their fused depth).
+    fn final_pass(
+        &self,
+        exponent: f64,
+        keep_maps: bool,
+        known: Option<(&[Vec<u16>], usize)>,
+    ) -> Result<Vec<ViewOutput>, String> {
         let t = Thresholds::at(exponent);
         (0..self.inputs.len())
             .into_par_iter()
@@ -546,15 +605,21 @@ impl Prepared<'_> {
                 self.with_pairs(r, |ref_map, pairs| {
                     let mut reps = vec![Reprojection::default(); pairs.len()];
                     let mut kept_pixels = Vec::new();
+                    let first = known.map(|(f, j)| (&f[r], j));
                     for (i, &d) in ref_map.iter().enumerate() {
                         if d <= 0.0 {
+                            continue;
+                        }
+                        if let Some((first, j)) = first
+                            && (first[i] as usize) < j
+                        {
                             continue;
                         }
                         let (x, y) = ((i % f.width) as f64, (i / f.width) as f64);
                         for (rep, pair) in reps.iter_mut().zip(pairs) {
                             *rep = pair.reproject(x, y, d as f64);
                         }
-                        if kept(&reps, &t) {
+                        if first.is_some() || kept(&reps, &t) {
                             kept_pixels.push((i, fused_depth(d as f64, &reps, &t)));
                         }
                     }
@@ -655,11 +720,21 @@ pub fn dcc_stitch(inputs: &[StitchInput], params: &StitchParams) -> Result<Stitc
     let prep = prepare(inputs, params)?;
     let has_sources: Vec<bool> = inputs.iter().map(|i| !i.sources.is_empty()).collect();
     let mut steps = Vec::new();
+    let mut firsts: Vec<Vec<u16>> = Vec::new();
+    let mut final_index = None;
     let exponent = match params.fixed_exponent {
         Some(e) => e,
         None => {
+            if params.steps > 16 {
+                return Err(format!(
+                    "{} bisection steps: at most 16 are supported",
+                    params.steps
+                ));
+            }
             let grid = 1usize << params.steps;
-            let hists = prep.grid_histograms(grid)?;
+            let (hists, first): (Vec<Vec<u64>>, Vec<Vec<u16>>) =
+                prep.grid_histograms(grid)?.into_iter().unzip();
+            firsts = first;
             // Pixels kept at grid index j: those whose first failing index > j.
             let kept_at =
                 |r: usize, j: usize| -> usize { hists[r][j + 1..].iter().sum::<u64>() as usize };
@@ -685,11 +760,13 @@ pub fn dcc_stitch(inputs: &[StitchInput], params: &StitchParams) -> Result<Stitc
                     mean,
                     raised,
                 });
+                final_index = Some(j);
             }
             steps.last().map_or(0.0, |s| s.exponent)
         }
     };
-    let views = prep.final_pass(exponent, params.keep_maps)?;
+    let known = final_index.map(|j| (firsts.as_slice(), j));
+    let views = prep.final_pass(exponent, params.keep_maps, known)?;
     Ok(assemble(&prep, views, exponent, steps, params))
 }
 
@@ -1193,6 +1270,69 @@ mod tests {
                 assert!(
                     (p[a] - q[a]).abs() <= 1e-4 * q[a].abs().max(1.0),
                     "{p:?} vs {q:?}"
+                );
+            }
+        }
+    }
+
+    /// `first_failing` finds what a binary search with `kept` finds, on
+    /// random reprojections near the thresholds, with NaN, zero and huge
+    /// errors, for every source count and several grids.
+    #[test]
+    fn first_failing_equals_the_binary_search() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut rand = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut scratch = Vec::new();
+        for steps in [1, 4, 10, 16] {
+            let grid = 1usize << steps;
+            let tables: Vec<Thresholds> = (0..grid)
+                .map(|j| Thresholds::at(grid_exponent(j, grid)))
+                .collect();
+            for case in 0..4000 {
+                let n = 1 + case % 12;
+                let reps: Vec<Reprojection> = (0..n)
+                    .map(|_| {
+                        // Errors spanning the thresholds at e in [-2, 2]:
+                        // dist in ~[5e-3, 500], rel in ~[1.5e-5, 1.5].
+                        let pick = |lo: f64, hi: f64, r: f64| 10f64.powf(lo + (hi - lo) * r);
+                        let special = rand();
+                        let dist = if special < 0.03 {
+                            f64::NAN
+                        } else if special < 0.06 {
+                            0.0
+                        } else {
+                            pick(-2.5, 2.8, rand())
+                        };
+                        let rel = if special > 0.97 {
+                            f64::INFINITY
+                        } else {
+                            pick(-5.0, 0.3, rand())
+                        };
+                        Reprojection {
+                            dist,
+                            rel,
+                            depth: 1.0,
+                        }
+                    })
+                    .collect();
+                let (mut lo, mut hi) = (1, grid);
+                while lo < hi {
+                    let mid = (lo + hi) / 2;
+                    if kept(&reps, &tables[mid]) {
+                        lo = mid + 1;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                assert_eq!(
+                    first_failing(&reps, &tables, grid, &mut scratch),
+                    lo,
+                    "grid {grid}, {reps:?}"
                 );
             }
         }

@@ -231,6 +231,49 @@ fn views(v: &Vectors) -> Result<Vec<View>, String> {
         .collect()
 }
 
+/// The stitch's inputs on the vectors in `dir` as the parity check builds
+/// them (our multires of the recorded maps, the recorded cameras, images
+/// and pair lists, the reference's parameters): what `mvsflow-bench`
+/// times.
+pub struct StitchCase {
+    pub views: Vec<View>,
+    /// Multires output per view (1/2 of the images; `params.rescale` = 2).
+    pub depths: Vec<DepthMap>,
+    pub pairs: Vec<Vec<usize>>,
+    pub params: StitchParams,
+}
+
+pub fn stitch_case(dir: &Path) -> Result<StitchCase, String> {
+    let v = Vectors::read(&dir.join("fusion.safetensors"))?;
+    let meta = read_meta(&dir.join("meta.json"))?;
+    let (low, high) = (maps(v.get("multires.im1"))?, maps(v.get("multires.im2"))?);
+    let depths = low
+        .iter()
+        .zip(&high)
+        .map(|(l, h)| multires(l, h, 0.02).map(|o| o.depth))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())?;
+    let views = views(&v)?;
+    if meta.pairs.len() != views.len() || depths.len() != views.len() {
+        return Err(format!(
+            "meta.json lists {} pair lists for {} views",
+            meta.pairs.len(),
+            views.len()
+        ));
+    }
+    Ok(StitchCase {
+        views,
+        depths,
+        pairs: meta.pairs,
+        params: StitchParams {
+            rescale: meta.rescale,
+            keep_fraction: meta.keep_fraction,
+            steps: meta.steps.len(),
+            ..StitchParams::default()
+        },
+    })
+}
+
 /// Every fusion comparison on the vectors in `dir`.
 pub fn check_fusion(dir: &Path) -> Result<Vec<Line>, String> {
     let v = Vectors::read(&dir.join("fusion.safetensors"))?;
