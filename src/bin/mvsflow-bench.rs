@@ -69,8 +69,9 @@ struct Args {
     #[arg(long, value_delimiter = ',', default_value = "public,synthetic")]
     stitch_cases: Vec<String>,
     /// Stitch implementations: `ours`, `plain` (ten-pass reference
-    /// transcription), `colmap` (COLMAP stereo_fusion, skipped without colmap).
-    #[arg(long, value_delimiter = ',', default_value = "ours,plain,colmap")]
+    /// transcription; slow on the synthetic case), `colmap` (COLMAP
+    /// stereo_fusion, skipped without colmap).
+    #[arg(long, value_delimiter = ',', default_value = "ours,colmap")]
     stitch_impls: Vec<String>,
     /// Internal: run one configuration in this process.
     #[arg(long, hide = true)]
@@ -390,6 +391,19 @@ mod stitch_bench {
         params: StitchParams,
     }
 
+    /// User + system CPU time of this process so far (`/proc/self/stat`,
+    /// clock ticks of 10 ms): less sensitive than wall time to other work
+    /// on a shared machine.
+    fn cpu_seconds() -> Option<f64> {
+        let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+        // Fields after the command name in parentheses; utime and stime
+        // are fields 14 and 15 (1-based) of the whole line.
+        let rest = &stat[stat.rfind(')')? + 2..];
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        let ticks = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+        Some(ticks / 100.0)
+    }
+
     fn parity_dir() -> PathBuf {
         std::env::var_os("MVSFLOW_PARITY_DIR")
             .map(PathBuf::from)
@@ -497,19 +511,30 @@ mod stitch_bench {
         match which {
             "ours" | "plain" => {
                 let ins = inputs(&c);
-                let run = || -> Result<(f64, usize, f64), String> {
-                    let t = Instant::now();
+                let run = || -> Result<(f64, usize, f64, Option<f64>), String> {
+                    let (t, cpu) = (Instant::now(), cpu_seconds());
                     let out = if which == "ours" {
                         dcc_stitch(&ins, &c.params)?
                     } else {
                         dcc_stitch_reference(&ins, &c.params)?
                     };
-                    Ok((t.elapsed().as_secs_f64(), out.cloud.len(), out.exponent))
+                    let cpu = cpu_seconds().zip(cpu).map(|(b, a)| b - a);
+                    Ok((
+                        t.elapsed().as_secs_f64(),
+                        out.cloud.len(),
+                        out.exponent,
+                        cpu,
+                    ))
                 };
-                let (_, points, exponent) = run()?; // warm-up
-                let times = (0..repeats.max(1))
-                    .map(|_| run().map(|r| r.0))
+                let (_, points, exponent, _) = run()?; // warm-up
+                let runs = (0..repeats.max(1))
+                    .map(|_| run())
                     .collect::<Result<Vec<_>, _>>()?;
+                let times: Vec<f64> = runs.iter().map(|r| r.0).collect();
+                let cpu: Vec<f64> = runs.iter().filter_map(|r| r.3).collect();
+                if !cpu.is_empty() {
+                    json["cpu_seconds"] = median(cpu).into();
+                }
                 let seconds = median(times.clone());
                 json["seconds"] = seconds.into();
                 json["seconds_per_view"] = (seconds / c.views.len() as f64).into();
@@ -518,7 +543,7 @@ mod stitch_bench {
                 json["exponent"] = exponent.into();
                 json["peak_rss_bytes"] = peak_rss_bytes().into();
             }
-            "colmap" => colmap(&c, sw, sh, threads, &mut json)?,
+            "colmap" => colmap(&c, (sw, sh), threads, repeats, &mut json)?,
             other => return Err(format!("unknown stitch implementation `{other}`")),
         }
         let pixels = (sw * sh) as f64;
@@ -542,9 +567,9 @@ mod stitch_bench {
     /// sees them) to a COLMAP workspace and time `colmap stereo_fusion`.
     fn colmap(
         c: &Case,
-        sw: usize,
-        sh: usize,
+        (sw, sh): (usize, usize),
         threads: usize,
+        repeats: usize,
         json: &mut serde_json::Value,
     ) -> Result<(), String> {
         let ws = std::env::temp_dir().join(format!("mvsflow-bench-colmap-{}", std::process::id()));
@@ -572,43 +597,66 @@ mod stitch_bench {
             };
         write_workspace(&exported, 16, &sink).map_err(|e| e.to_string())?;
         let fused = ws.join("fused.ply");
-        let t = Instant::now();
-        let out = Command::new("/usr/bin/time")
-            .args([
-                "-f",
-                "MAXRSS_KIB %M",
-                "colmap",
-                "stereo_fusion",
-                "--workspace_path",
-            ])
-            .arg(&ws)
-            .args([
-                "--workspace_format",
-                "COLMAP",
-                "--input_type",
-                "geometric",
-                "--output_type",
-                "PLY",
-                "--StereoFusion.num_threads",
-                &threads.to_string(),
-                "--output_path",
-            ])
-            .arg(&fused)
-            .output()
-            .map_err(|e| format!("cannot run /usr/bin/time colmap: {e}"))?;
-        let seconds = t.elapsed().as_secs_f64();
-        let err = String::from_utf8_lossy(&out.stderr);
-        if !out.status.success() {
-            let _ = std::fs::remove_dir_all(&ws);
-            return Err(format!(
-                "colmap stereo_fusion failed (is colmap installed?): {}",
-                err.lines().last().unwrap_or("")
-            ));
+        let once = || -> Result<(f64, Option<u64>, Option<f64>), String> {
+            let t = Instant::now();
+            let out = Command::new("/usr/bin/time")
+                .args([
+                    "-f",
+                    "MAXRSS_KIB %M CPU %U %S",
+                    "colmap",
+                    "stereo_fusion",
+                    "--workspace_path",
+                ])
+                .arg(&ws)
+                .args([
+                    "--workspace_format",
+                    "COLMAP",
+                    "--input_type",
+                    "geometric",
+                    "--output_type",
+                    "PLY",
+                    "--StereoFusion.num_threads",
+                    &threads.to_string(),
+                    "--output_path",
+                ])
+                .arg(&fused)
+                .output()
+                .map_err(|e| format!("cannot run /usr/bin/time colmap: {e}"))?;
+            let seconds = t.elapsed().as_secs_f64();
+            let err = String::from_utf8_lossy(&out.stderr);
+            if !out.status.success() {
+                return Err(format!(
+                    "colmap stereo_fusion failed (is colmap installed?): {}",
+                    err.lines().last().unwrap_or("")
+                ));
+            }
+            let line = err.lines().find_map(|l| l.strip_prefix("MAXRSS_KIB "));
+            let fields: Vec<&str> = line.unwrap_or("").split_whitespace().collect();
+            let kib = fields.first().and_then(|k| k.parse::<u64>().ok());
+            let num = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok());
+            Ok((seconds, kib, num(2).zip(num(3)).map(|(u, s)| u + s)))
+        };
+        // One warm-up (page cache), then the median of `repeats` runs.
+        let result = once().and_then(|_| {
+            (0..repeats.max(1))
+                .map(|_| once())
+                .collect::<Result<Vec<_>, _>>()
+        });
+        let runs = match result {
+            Ok(r) => r,
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(&ws);
+                return Err(e);
+            }
+        };
+        let times: Vec<f64> = runs.iter().map(|r| r.0).collect();
+        let seconds = median(times.clone());
+        let kib = runs.iter().filter_map(|r| r.1).max();
+        let cpu: Vec<f64> = runs.iter().filter_map(|r| r.2).collect();
+        if !cpu.is_empty() {
+            json["cpu_seconds"] = median(cpu).into();
         }
-        let kib = err
-            .lines()
-            .find_map(|l| l.strip_prefix("MAXRSS_KIB "))
-            .and_then(|k| k.trim().parse::<u64>().ok());
+        json["runs"] = times.into();
         let points = mvsflow_nodes::io::ply::read_ply(&fused)
             .map(|p| p.len())
             .map_err(|e| e.to_string())?;

@@ -19,13 +19,15 @@
 //! pixel does not depend on `e`, and whether the pixel is kept falls
 //! monotonically with `e`. Every exponent the bisection can visit lies on the
 //! grid `-2 + 4j/2^steps`, so one pass finds, per pixel, the first grid
-//! exponent at which it is no longer kept (a binary search over the exact
-//! comparisons above) and adds it to a per-view histogram; the bisection then
-//! reads kept fractions off the histograms, and a second pass at the final
-//! exponent produces the points. Two geometry passes instead of ten, the
-//! same decisions bit for bit ([`dcc_stitch_reference`] is the plain
-//! ten-pass transcription; a test compares the two), and only the maps of
-//! the views in use are held at stitching resolution.
+//! exponent at which it is no longer kept ([`first_failing`]: a bound from
+//! the sorted source errors, settled by the exact comparisons above) and
+//! adds it to a per-view histogram; the bisection then reads kept fractions
+//! off the histograms, and the final pass reprojects only the pixels kept at
+//! the final exponent, for their fused depth and points. About 1.25
+//! geometry passes instead of ten, the same decisions bit for bit
+//! ([`dcc_stitch_reference`] is the plain ten-pass transcription; a test
+//! compares the two), and only the maps of the views in use are held at
+//! stitching resolution.
 
 use std::borrow::Cow;
 
@@ -328,10 +330,12 @@ fn kept(reprojections: &[Reprojection], t: &Thresholds) -> bool {
         // The first level whose distance threshold exceeds `dist`, and the
         // same for `rel`: both threshold lists grow with the level, so the
         // first level passed is the later of the two (NaN passes none).
+        // Counted rather than binary-searched: nine branch-free compares
+        // (the thresholds ascend, so the count is the partition point).
         #[allow(clippy::neg_cmp_op_on_partial_ord)] // NaN must fail every level
-        let by_dist = t.dist.partition_point(|&x| !(r.dist < x));
+        let by_dist: usize = t.dist.iter().map(|&x| !(r.dist < x) as usize).sum();
         #[allow(clippy::neg_cmp_op_on_partial_ord)]
-        let by_rel = t.rel.partition_point(|&x| !(r.rel < x));
+        let by_rel: usize = t.rel.iter().map(|&x| !(r.rel < x) as usize).sum();
         let l = by_dist.max(by_rel);
         if l < top - 1 {
             first_pass[l] += 1;
@@ -362,14 +366,15 @@ fn fused_depth(depth: f64, reprojections: &[Reprojection], t: &Thresholds) -> f3
 
 /// The first grid index in `1..grid` at which a pixel with these
 /// reprojections is no longer kept (`grid` when kept everywhere): what a
-/// binary search with [`kept`] over `tables` finds, in two or three calls
-/// of [`kept`] instead of `log2(grid)`.
+/// binary search with [`kept`] over `tables` finds, mostly without calling
+/// [`kept`] at all (instead of `log2(grid)` times).
 ///
 /// Source s passes level i at m = 10^e exactly when `m · u_s < i` with
 /// `u_s = max(4·dist, 1300·rel)` (up to the rounding of the reference's
 /// thresholds), so with the `u` sorted ascending, the pixel is kept while
-/// `m < max_i i / u_(i)`. That bound gives the index up to rounding; the
-/// exact comparisons of [`kept`] at the guess and its neighbour settle it.
+/// `m < max_i i / u_(i)`. That bound gives the index up to rounding; near a
+/// grid exponent the exact comparisons of [`kept`] at the guess and its
+/// neighbour settle it.
 /// `u` is a scratch buffer.
 fn first_failing(
     reprojections: &[Reprojection],
@@ -406,6 +411,20 @@ fn first_failing(
     } else {
         guess.clamp(1.0, grid as f64) as usize
     };
+    // Far from both neighbouring grid exponents, the exact comparisons
+    // cannot decide otherwise: the reference's thresholds and `u` carry a
+    // relative rounding error of a few 1e-16, a margin of 1e-9 in log10
+    // is 2e-9 relative. (At the margin, and for an infinite or zero bound,
+    // `kept` decides.)
+    const MARGIN: f64 = 1e-9;
+    let le = bound.log10();
+    if le.is_finite() {
+        let below = c == 1 || le - grid_exponent(c - 1, grid) > MARGIN;
+        let above = c == grid || grid_exponent(c, grid) - le > MARGIN;
+        if below && above {
+            return c;
+        }
+    }
     // Invariant wanted: kept below c (from index 1), not kept at c.
     while c > 1 && !kept(reprojections, &tables[c - 1]) {
         c -= 1;
@@ -1320,6 +1339,24 @@ mod tests {
                         }
                     })
                     .collect();
+                let mut reps = reps;
+                if case % 3 == 0 {
+                    // Put sources exactly on, and one ulp beside, a grid
+                    // threshold: where rounding decides.
+                    let j = 1 + (rand() * (grid - 1) as f64) as usize;
+                    let l = (rand() * LEVELS as f64) as usize;
+                    for (k, r) in reps.iter_mut().enumerate() {
+                        let ulp = [0i64, 1, -1][k % 3];
+                        let t = tables[j.min(grid - 1)];
+                        if k % 2 == 0 {
+                            r.dist = f64::from_bits((t.dist[l].to_bits() as i64 + ulp) as u64);
+                            r.rel = t.rel[l] * 0.5;
+                        } else {
+                            r.rel = f64::from_bits((t.rel[l].to_bits() as i64 + ulp) as u64);
+                            r.dist = t.dist[l] * 0.5;
+                        }
+                    }
+                }
                 let (mut lo, mut hi) = (1, grid);
                 while lo < hi {
                     let mid = (lo + hi) / 2;

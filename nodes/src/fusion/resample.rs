@@ -108,6 +108,16 @@ pub fn resize_linear_channels(
     dst
 }
 
+/// `x.floor()` for finite `x` without a libm call (baseline x86-64 has no
+/// rounding instruction): truncate, step down for negative fractions.
+/// Beyond ±2^63 the saturated value is returned, which every caller treats
+/// as outside the map, as it would the exact floor.
+#[inline]
+fn floor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x { t - 1.0 } else { t }
+}
+
 /// Bilinear sample of a row-major `width`x`height` map at pixel position
 /// (`x`, `y`), pixel centres at integers, corners outside the map counting
 /// as 0 — torch `grid_sample(align_corners=True, padding_mode="zeros")` on
@@ -117,8 +127,7 @@ pub fn sample_bilinear_zero(map: &[f32], width: usize, height: usize, x: f64, y:
     if !(x.is_finite() && y.is_finite()) {
         return 0.0;
     }
-    let x0 = x.floor();
-    let y0 = y.floor();
+    let (x0, y0) = (floor(x), floor(y));
     let (fx, fy) = (x - x0, y - y0);
     let (w, h) = (width as f64, height as f64);
     if x0 < -1.0 || y0 < -1.0 || x0 >= w || y0 >= h {
@@ -139,6 +148,38 @@ pub fn sample_bilinear_zero(map: &[f32], width: usize, height: usize, x: f64, y:
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fast_floor_equals_floor() {
+        for x in [
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            -1.0000001,
+            2.9999999,
+            -3.5,
+            1e15 + 0.5,
+            -1e15 - 0.5,
+            4503599627370497.0,
+            -4503599627370497.0,
+            1e300,
+            -1e300,
+        ] {
+            let (a, b) = (floor(x), x.floor());
+            assert!(
+                a == b || (x.abs() > 9.2e18 && (a.abs() >= 9.2e18)),
+                "{x}: {a} vs {b}"
+            );
+        }
+        let mut v = 0.123f64;
+        for _ in 0..10000 {
+            v = (v * 7919.0 + 0.3).fract() * 4000.0 - 2000.0;
+            assert_eq!(floor(v), v.floor(), "{v}");
+        }
+    }
 
     #[test]
     fn upscale_by_two_uses_quarter_weights_and_clamps() {
