@@ -464,10 +464,15 @@ mod tests {
         assert_eq!((v[0], v[2]), (1.0, -3.0));
         assert!(v[1].is_nan());
         let a = dec.shared(|d| d.u64()).unwrap();
-        let b = dec.shared(|_| -> Result<u64, String> { panic!("cached") });
-        assert!(b.is_err(), "no second key in the buffer: truncated");
+        // The second reference to the record: decoded once, then shared.
+        let b = dec
+            .shared(|_| -> Result<u64, String> { panic!("decoded once, then cached") })
+            .unwrap();
         assert_eq!(*a, 99);
+        assert!(Arc::ptr_eq(&a, &b));
         assert!(dec.is_at_end());
+        let e = dec.u8().unwrap_err();
+        assert!(e.contains("truncated"), "{e}");
 
         // A list length beyond the buffer fails before allocating.
         let mut shared = MemoryShared::default();
