@@ -10,9 +10,10 @@
 //!    in file order (DTU's `reducePts`, deterministic instead of shuffled);
 //!    `voxel` replaces the points of each voxel of side `spacing` by their
 //!    mean (Open3D's `voxel_down_sample`, what the T&T script does at τ/2).
-//! 3. Prediction points outside the observation mask are left out (DTU's
-//!    ObsMask): an axis-aligned box, and/or the voxels (side `mask_voxel`)
-//!    that hold a point of a mask cloud. The GT is not masked.
+//! 3. Prediction points outside the observation mask are left out: an
+//!    axis-aligned box, DTU's `ObsMask{scan}_10.mat` grid (indexed as
+//!    `BaseEvalMain_web.m` does), and/or the voxels (side `mask_voxel`) that
+//!    hold a point of a mask cloud. The GT is not masked.
 //! 4. Nearest-neighbour distances, prediction → GT and GT → prediction
 //!    (KD-tree, queries in parallel).
 //! 5. accuracy = mean prediction → GT distance, completeness = mean GT →
@@ -70,6 +71,87 @@ pub struct ObservationMask {
     pub bounds: Option<(Point, Point)>,
     /// Occupied voxels of side `voxel`; a point counts when its voxel is one.
     pub voxels: Option<VoxelSet>,
+    /// DTU's `ObsMask{scan}_10.mat` grid.
+    pub grid: Option<ObsGrid>,
+}
+
+/// DTU's observation mask: a logical 3-D grid `ObsMask` of voxels of side
+/// `Res` from the corner `BB(1,:)`. As the DTU evaluation
+/// (`BaseEvalMain_web.m`) indexes it, a point p is inside when
+/// `round((p - BB(1,:)) / Res) + 1` is a true voxel (MATLAB `round`: half
+/// away from zero; 1-based, column-major).
+#[derive(Clone, Debug)]
+pub struct ObsGrid {
+    pub dims: [usize; 3],
+    pub origin: Point,
+    pub res: f64,
+    /// Column-major, x fastest.
+    pub occupied: Vec<bool>,
+}
+
+impl ObsGrid {
+    /// Read `ObsMask`, `BB` and `Res` from a DTU MAT file.
+    pub fn from_mat(path: &Path) -> Result<ObsGrid, NodeError> {
+        let arrays = crate::io::matlab::read_mat(path)?;
+        let find = |name: &str| {
+            arrays.iter().find(|a| a.name == name).ok_or_else(|| {
+                let names: Vec<&str> = arrays.iter().map(|a| a.name.as_str()).collect();
+                NodeError::file(
+                    path,
+                    format!(
+                        "no numeric variable `{name}` (a DTU observation mask holds ObsMask, BB and Res; found: {})",
+                        if names.is_empty() { "none".to_string() } else { names.join(", ") }
+                    ),
+                )
+            })
+        };
+        let (mask, bb, res) = (find("ObsMask")?, find("BB")?, find("Res")?);
+        let bad = |m: String| NodeError::file(path, m);
+        let dims: [usize; 3] = match mask.dims[..] {
+            [x, y, z] => [x, y, z],
+            [x, y] => [x, y, 1],
+            _ => return Err(bad(format!("`ObsMask` is {:?}, expected 3-D", mask.dims))),
+        };
+        if bb.data.len() != 6 || bb.dims.first() != Some(&2) {
+            return Err(bad(format!("`BB` is {:?}, expected 2x3", bb.dims)));
+        }
+        let res = match res.data.len() {
+            1 => res.data.get(0),
+            n => return Err(bad(format!("`Res` holds {n} numbers, expected 1"))),
+        };
+        if !(res.is_finite() && res > 0.0) {
+            return Err(bad(format!(
+                "`Res` = {res}, expected a positive voxel size"
+            )));
+        }
+        // BB(1, :) is the minimum corner: elements 0, 2, 4 column-major.
+        let origin = [bb.data.get(0), bb.data.get(2), bb.data.get(4)];
+        if origin.iter().any(|v| !v.is_finite()) {
+            return Err(bad(format!("`BB` has a non-finite corner {origin:?}")));
+        }
+        let occupied = (0..mask.data.len())
+            .map(|i| mask.data.get(i) != 0.0)
+            .collect();
+        Ok(ObsGrid {
+            dims,
+            origin,
+            res,
+            occupied,
+        })
+    }
+
+    pub fn contains(&self, p: &Point) -> bool {
+        let mut idx = [0usize; 3];
+        for a in 0..3 {
+            // f64::round is half away from zero, as MATLAB's.
+            let v = ((p[a] - self.origin[a]) / self.res).round();
+            if !(v >= 0.0 && v < self.dims[a] as f64) {
+                return false;
+            }
+            idx[a] = v as usize;
+        }
+        self.occupied[idx[0] + self.dims[0] * (idx[1] + self.dims[1] * idx[2])]
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -107,11 +189,16 @@ impl ObservationMask {
         {
             return false;
         }
+        if let Some(g) = &self.grid
+            && !g.contains(p)
+        {
+            return false;
+        }
         true
     }
 
     pub fn is_empty(&self) -> bool {
-        self.bounds.is_none() && self.voxels.is_none()
+        self.bounds.is_none() && self.voxels.is_none() && self.grid.is_none()
     }
 }
 
@@ -468,7 +555,7 @@ impl NodeFactory for Factory {
         .param(ParamSpec::optional_input_path(
             "mask_file",
             PathKind::InputFile,
-            "Observation mask as a PLY: prediction points count inside voxels that hold a mask point",
+            "Observation mask: DTU's ObsMask .mat (ObsMask, BB, Res), or a PLY whose points' voxels (side `mask_voxel`) count",
         ))
         .param(
             ParamSpec::float("mask_voxel", 1.0, "Voxel side of `mask_file`")
@@ -504,9 +591,16 @@ impl NodeFactory for Factory {
             }
         }
         if let Some(file) = params.opt_path("mask_file")? {
-            let cloud = read_ply(file)?;
-            let (pts, _) = finite_points(&cloud);
-            mask.voxels = Some(VoxelSet::from_points(&pts, params.float("mask_voxel")?));
+            let is_mat = file
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("mat"));
+            if is_mat {
+                mask.grid = Some(ObsGrid::from_mat(file)?);
+            } else {
+                let cloud = read_ply(file)?;
+                let (pts, _) = finite_points(&cloud);
+                mask.voxels = Some(VoxelSet::from_points(&pts, params.float("mask_voxel")?));
+            }
         }
         let eval = CloudEvalParams {
             spacing: params.float("spacing")?,
@@ -686,6 +780,85 @@ mod tests {
         p.mask.voxels = Some(VoxelSet::from_points(&gt_pts, 1.0));
         let m = evaluate_clouds(&pred, &gt, &p).unwrap();
         assert_eq!(m.pred_points_scored, 64);
+    }
+
+    /// A DTU ObsMask file written in code (compressed, as MATLAB -v7 saves
+    /// it): indexed `round((p - BB(1,:)) / Res)` column-major, half away
+    /// from zero; it masks the scored points.
+    #[test]
+    fn dtu_obs_mask_mat_file() {
+        use crate::io::matlab::write::{compressed, doubles, file, matrix};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ObsMask1_10.mat");
+        // 3 x 2 x 2 voxels of side 2 from (10, 20, 30); true at (1, 0, 0)
+        // and (2, 1, 1).
+        let mut occ = vec![0u8; 12];
+        occ[1] = 1;
+        occ[2 + 3 * (1 + 2)] = 1;
+        let bb = [10.0, 16.0, 20.0, 24.0, 30.0, 34.0]; // BB column-major: [min; max]
+        let bytes = file(&[
+            compressed(&matrix("BB", &[2, 3], 6, false, 9, &doubles(&bb))),
+            compressed(&matrix("Res", &[1, 1], 6, false, 9, &doubles(&[2.0]))),
+            compressed(&matrix("ObsMask", &[3, 2, 2], 9, true, 2, &occ)),
+        ]);
+        std::fs::write(&path, bytes).unwrap();
+        let g = ObsGrid::from_mat(&path).unwrap();
+        assert_eq!(g.dims, [3, 2, 2]);
+        assert!(g.contains(&[12.0, 20.0, 30.0]));
+        assert!(
+            g.contains(&[12.999, 20.9, 30.9]),
+            "rounds to voxel (1, 0, 0)"
+        );
+        assert!(
+            !g.contains(&[13.0, 20.0, 30.0]),
+            "1.5 rounds away from zero: voxel 2"
+        );
+        assert!(g.contains(&[14.0, 22.0, 32.0]));
+        assert!(!g.contains(&[10.0, 20.0, 30.0]));
+        assert!(!g.contains(&[8.9, 20.0, 30.0]), "index -1 is outside");
+        assert!(!g.contains(&[16.0, 22.0, 32.0]), "index 3 is outside");
+        assert!(!g.contains(&[f64::NAN, 20.0, 30.0]));
+
+        let gt = grid(4);
+        let pred = shifted(&gt, [0.0; 3]);
+        let mut p = no_decimation();
+        let here = [
+            gt.positions[5][0] as f64,
+            gt.positions[5][1] as f64,
+            gt.positions[5][2] as f64,
+        ];
+        p.mask.grid = Some(ObsGrid {
+            dims: [1, 1, 1],
+            origin: here,
+            res: 0.5,
+            occupied: vec![true],
+        });
+        let m = evaluate_clouds(&pred, &gt, &p).unwrap();
+        assert_eq!(m.pred_points_scored, 1, "only the point in the one voxel");
+
+        // A file without the variables, and a malformed BB, say so.
+        std::fs::write(
+            &path,
+            file(&[matrix("Res", &[1, 1], 6, false, 9, &doubles(&[2.0]))]),
+        )
+        .unwrap();
+        let e = ObsGrid::from_mat(&path).unwrap_err().to_string();
+        assert!(
+            e.contains("ObsMask1_10.mat") && e.contains("no numeric variable `ObsMask`"),
+            "{e}"
+        );
+        assert!(e.contains("found: Res"), "{e}");
+        std::fs::write(
+            &path,
+            file(&[
+                matrix("BB", &[1, 3], 6, false, 9, &doubles(&[0.0; 3])),
+                matrix("Res", &[1, 1], 6, false, 9, &doubles(&[2.0])),
+                matrix("ObsMask", &[3, 2, 2], 9, true, 2, &occ),
+            ]),
+        )
+        .unwrap();
+        let e = ObsGrid::from_mat(&path).unwrap_err().to_string();
+        assert!(e.contains("`BB` is [1, 3], expected 2x3"), "{e}");
     }
 
     #[test]

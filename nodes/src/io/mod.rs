@@ -7,6 +7,7 @@ pub mod colmap_workspace;
 pub mod depth_png;
 pub mod error_png;
 pub mod figure;
+pub mod matlab;
 pub mod metrics_png;
 pub mod mvsnet_scene;
 pub mod pfm;
