@@ -110,6 +110,15 @@ enum Command {
             allow_hyphen_values = true
         )]
         mask_box: Option<Vec<f64>>,
+        /// Observation mask file: DTU's ObsMask .mat (ObsMask, BB, Res).
+        #[arg(long, value_name = "MAT")]
+        mask_mat: Option<PathBuf>,
+        /// T&T alignment of the prediction: a 4x4 matrix in text (`<scene>_trans.txt`).
+        #[arg(long, value_name = "FILE")]
+        align: Option<PathBuf>,
+        /// T&T crop of both clouds: an Open3D SelectionPolygonVolume JSON (`<scene>.json`).
+        #[arg(long, value_name = "JSON")]
+        crop: Option<PathBuf>,
         /// Also write the metrics as JSON to this file.
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
@@ -231,6 +240,9 @@ fn main() -> ExitCode {
             spacing,
             decimation,
             mask_box,
+            mask_mat,
+            align,
+            crop,
             json,
         } => {
             use mvsflow_nodes::eval::pointcloud::{
@@ -247,6 +259,22 @@ fn main() -> ExitCode {
                 }
                 mask.bounds = Some(([b[0], b[1], b[2]], [b[3], b[4], b[5]]));
             }
+            let files = (|| -> Result<_, mvsflow_core::NodeError> {
+                use mvsflow_nodes::eval::{pointcloud::ObsGrid, tnt};
+                Ok((
+                    mask_mat.as_deref().map(ObsGrid::from_mat).transpose()?,
+                    align.as_deref().map(tnt::read_alignment).transpose()?,
+                    crop.as_deref().map(tnt::CropVolume::read).transpose()?,
+                ))
+            })();
+            let (grid, alignment, crop) = match files {
+                Ok(f) => f,
+                Err(e) => {
+                    eprintln!("error: {}", error_chain(&e));
+                    return ExitCode::FAILURE;
+                }
+            };
+            mask.grid = grid;
             let params = CloudEvalParams {
                 spacing,
                 decimation: if decimation == "voxel" {
@@ -262,6 +290,8 @@ fn main() -> ExitCode {
                 },
                 tau,
                 mask,
+                alignment,
+                crop,
             };
             eval(&pred, &gt, &params, json.as_deref())
         }

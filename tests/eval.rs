@@ -218,3 +218,56 @@ file = "eval/pointcloud.png"
     assert!(cloud["completeness"].as_f64().unwrap() > 0.0);
     assert!(dir.path().join("out/eval/pointcloud.png").is_file());
 }
+
+#[test]
+fn eval_cli_aligns_and_crops_like_tanks_and_temples() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), "gt.ply", &grid([0.0; 3]));
+    // The prediction in its own frame: shifted by (10, 0, 0).
+    write(dir.path(), "pred.ply", &grid([10.0, 0.0, 0.0]));
+    std::fs::write(
+        dir.path().join("scene_trans.txt"),
+        "1 0 0 -10\n0 1 0 0\n0 0 1 0\n0 0 0 1\n",
+    )
+    .unwrap();
+    // Keep x <= 1.5 and z in [0, 2]: 2 x 5 x 3 = 30 points of each cloud.
+    std::fs::write(
+        dir.path().join("scene.json"),
+        r#"{"class_name": "SelectionPolygonVolume", "orthogonal_axis": "Z",
+            "axis_min": 0.0, "axis_max": 2.0,
+            "bounding_polygon": [[-1, -1, 0], [1.5, -1, 0], [1.5, 9, 0], [-1, 9, 0]]}"#,
+    )
+    .unwrap();
+    let args = |extra: &[&'static str]| {
+        let mut v = vec![
+            "eval",
+            "--pred",
+            "pred.ply",
+            "--gt",
+            "gt.ply",
+            "--spacing",
+            "0",
+            "--tau",
+            "0.5",
+            "--json",
+            "m.json",
+        ];
+        v.extend_from_slice(extra);
+        v
+    };
+    let o = mvsflow_in(
+        dir.path(),
+        &args(&["--align", "scene_trans.txt", "--crop", "scene.json"]),
+    );
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("m.json")).unwrap()).unwrap();
+    assert_eq!(m["accuracy"], 0.0, "{m}");
+    assert_eq!(m["fscore"], 1.0, "{m}");
+    assert_eq!(m["gt_points_scored"], 30, "{m}");
+    // A bad alignment file names itself.
+    std::fs::write(dir.path().join("bad.txt"), "1 0 0\n").unwrap();
+    let o = mvsflow_in(dir.path(), &args(&["--align", "bad.txt"]));
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("bad.txt") && err.contains("found 3"), "{err}");
+}

@@ -11,6 +11,7 @@ use serde::Serialize;
 pub mod depth;
 pub mod depth_summary;
 pub mod pointcloud;
+pub mod tnt;
 
 pub const DEPTH_METRICS: PortType = PortType("DepthMetrics");
 pub const ERROR_MAP: PortType = PortType("ErrorMap");

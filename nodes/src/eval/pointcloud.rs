@@ -212,6 +212,10 @@ pub struct CloudEvalParams {
     /// The precision/recall threshold τ.
     pub tau: f64,
     pub mask: ObservationMask,
+    /// T&T: the prediction's alignment to the GT, applied first.
+    pub alignment: Option<crate::eval::tnt::Alignment>,
+    /// T&T: both clouds cropped to this volume after alignment.
+    pub crop: Option<crate::eval::tnt::CropVolume>,
 }
 
 impl Default for CloudEvalParams {
@@ -224,6 +228,8 @@ impl Default for CloudEvalParams {
             outliers: Outliers::Exclude,
             tau: 1.0,
             mask: ObservationMask::default(),
+            alignment: None,
+            crop: None,
         }
     }
 }
@@ -402,8 +408,18 @@ pub fn evaluate_clouds(
     gt: &PointCloud,
     params: &CloudEvalParams,
 ) -> Result<CloudMetrics, NodeError> {
-    let (pred_pts, pred_dropped) = finite_points(pred);
-    let (gt_pts, gt_dropped) = finite_points(gt);
+    let (mut pred_pts, pred_dropped) = finite_points(pred);
+    let (mut gt_pts, gt_dropped) = finite_points(gt);
+    // T&T order: align the prediction, crop both, then decimate.
+    if let Some(t) = &params.alignment {
+        for p in &mut pred_pts {
+            *p = crate::eval::tnt::apply(t, p);
+        }
+    }
+    if let Some(c) = &params.crop {
+        pred_pts.retain(|p| c.contains(p));
+        gt_pts.retain(|p| c.contains(p));
+    }
     if gt_pts.is_empty() {
         return Err(NodeError::msg(
             "the ground-truth cloud has no (finite) point; nothing to evaluate against",
@@ -561,6 +577,16 @@ impl NodeFactory for Factory {
             ParamSpec::float("mask_voxel", 1.0, "Voxel side of `mask_file`")
                 .range(1e-12, 1e300),
         )
+        .param(ParamSpec::optional_input_path(
+            "align_file",
+            PathKind::InputFile,
+            "T&T alignment: a 4x4 matrix in text (`<scene>_trans.txt`) applied to the prediction first",
+        ))
+        .param(ParamSpec::optional_input_path(
+            "crop_file",
+            PathKind::InputFile,
+            "T&T crop: an Open3D SelectionPolygonVolume JSON (`<scene>.json`); both clouds are cropped after alignment",
+        ))
         .param(ParamSpec::output_path(
             "file",
             "eval/pointcloud.json",
@@ -615,6 +641,14 @@ impl NodeFactory for Factory {
             },
             tau: params.float("tau")?,
             mask,
+            alignment: params
+                .opt_path("align_file")?
+                .map(crate::eval::tnt::read_alignment)
+                .transpose()?,
+            crop: params
+                .opt_path("crop_file")?
+                .map(crate::eval::tnt::CropVolume::read)
+                .transpose()?,
         };
         Ok(NodeImpl::Map(Box::new(EvalPointcloud {
             eval,
@@ -780,6 +814,50 @@ mod tests {
         p.mask.voxels = Some(VoxelSet::from_points(&gt_pts, 1.0));
         let m = evaluate_clouds(&pred, &gt, &p).unwrap();
         assert_eq!(m.pred_points_scored, 64);
+    }
+
+    /// T&T: a prediction in its own frame, aligned by the matrix and cropped
+    /// with the GT, scores as the GT itself.
+    #[test]
+    fn tnt_alignment_then_crop() {
+        let gt = grid(4);
+        // pred = T^-1 · gt with T a quarter turn about z plus a shift.
+        let t = [
+            [0.0, -1.0, 0.0, 1.0],
+            [1.0, 0.0, 0.0, 2.0],
+            [0.0, 0.0, 1.0, 3.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let mut pred = gt.clone();
+        for p in &mut pred.positions {
+            let (x, y, z) = (p[0] as f64 - 1.0, p[1] as f64 - 2.0, p[2] as f64 - 3.0);
+            *p = [y as f32, -x as f32, z as f32];
+        }
+        let unaligned = evaluate_clouds(&pred, &gt, &no_decimation()).unwrap();
+        assert!(unaligned.accuracy > 0.5);
+        let aligned = CloudEvalParams {
+            alignment: Some(t),
+            ..no_decimation()
+        };
+        let m = evaluate_clouds(&pred, &gt, &aligned).unwrap();
+        assert!(m.accuracy < 1e-5 && m.completeness < 1e-5, "{m:?}");
+        // Crop to x < 1.5 (z any): half of the 4x4x4 grid, both clouds.
+        let cropped = CloudEvalParams {
+            crop: Some(crate::eval::tnt::CropVolume {
+                axis: 2,
+                axis_min: -10.0,
+                axis_max: 10.0,
+                polygon: vec![[-10.0, -10.0], [1.5, -10.0], [1.5, 10.0], [-10.0, 10.0]],
+            }),
+            ..aligned
+        };
+        let m = evaluate_clouds(&pred, &gt, &cropped).unwrap();
+        assert_eq!(
+            (m.pred_points_scored, m.gt_points_scored),
+            (32, 32),
+            "{m:?}"
+        );
+        assert_eq!(m.fscore, 1.0);
     }
 
     /// A DTU ObsMask file written in code (compressed, as MATLAB -v7 saves
