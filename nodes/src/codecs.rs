@@ -26,7 +26,7 @@ pub fn register(registry: &mut Registry) {
     registry.register_codec(Arc::new(MetricsCodec));
 }
 
-fn get<'v, T: mvsflow_core::PortValue>(v: &'v Value, want: PortType) -> Result<&'v T, String> {
+fn get<T: mvsflow_core::PortValue>(v: &Value, want: PortType) -> Result<&T, String> {
     v.downcast_ref::<T>()
         .ok_or_else(|| format!("expected a {want}, got a {}", v.port_type()))
 }

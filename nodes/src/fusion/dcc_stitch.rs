@@ -497,6 +497,10 @@ impl<'a> Pair<'a> {
     }
 }
 
+/// A view's histogram over the bisection grid and its pixels' first failing
+/// grid index minus one (see [`Prepared::grid_histograms`]).
+type ViewHistogram = (Vec<u64>, Vec<u16>);
+
 /// Everything prepared once: frames, checks, and which views take part.
 struct Prepared<'a> {
     inputs: &'a [StitchInput<'a>],
@@ -566,7 +570,7 @@ impl Prepared<'_> {
     /// exponents j < c; and per pixel `c - 1` (u16: half a depth map per
     /// view), so the final pass knows which pixels are kept without
     /// checking them again.
-    fn grid_histograms(&self, grid: usize) -> Result<Vec<(Vec<u64>, Vec<u16>)>, String> {
+    fn grid_histograms(&self, grid: usize) -> Result<Vec<ViewHistogram>, String> {
         let tables: Vec<Thresholds> = (0..grid)
             .map(|j| Thresholds::at(grid_exponent(j, grid)))
             .collect();

@@ -257,7 +257,7 @@ pub(crate) mod write {
     use std::io::Write;
 
     fn pad(v: &mut Vec<u8>) {
-        while v.len() % 8 != 0 {
+        while !v.len().is_multiple_of(8) {
             v.push(0);
         }
     }
@@ -380,7 +380,7 @@ mod tests {
     #[test]
     fn bad_files_are_errors_that_say_why() {
         let res = matrix("Res", &[1, 1], 6, false, MI_DOUBLE, &doubles(&[0.5]));
-        let good = file(&[res.clone()]);
+        let good = file(std::slice::from_ref(&res));
         let cases: Vec<(Vec<u8>, &str)> = vec![
             (b"hello".to_vec(), "the header alone has 128"),
             (vec![b'x'; 200], "no `MATLAB 5.0 MAT-file` header"),
