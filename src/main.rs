@@ -106,6 +106,29 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
     },
+    /// Train the network nodes of a graph with a [train] table: checkpoints,
+    /// model.safetensors, loss.csv and loss.png go to the run directory.
+    Train {
+        /// The training graph.
+        graph: PathBuf,
+        #[arg(long = "set", value_name = "NAME=VALUE", value_parser = parse_set)]
+        sets: Vec<(String, String)>,
+        /// Run directory (default: out/<graph name>/).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Continue from the checkpoint in the run directory.
+        #[arg(long)]
+        resume: bool,
+        /// Stop after this many steps of this run (the schedule still spans [train] steps).
+        #[arg(long, value_name = "N")]
+        max_steps: Option<usize>,
+        /// CPU worker threads (default: one per core).
+        #[arg(long, value_name = "N", default_value_t = 0)]
+        threads: usize,
+        /// Never draw the progress bar.
+        #[arg(long)]
+        no_progress: bool,
+    },
 }
 
 fn parse_set(s: &str) -> Result<(String, String), String> {
@@ -253,6 +276,28 @@ fn main() -> ExitCode {
             };
             eval(&pred, &gt, &params, json.as_deref())
         }
+        Command::Train {
+            graph,
+            sets,
+            out,
+            resume,
+            max_steps,
+            threads,
+            no_progress,
+        } => {
+            let Some(g) = load(&graph, &sets, &registry()) else {
+                return ExitCode::FAILURE;
+            };
+            let out_dir = out.unwrap_or_else(|| Path::new("out").join(&g.name));
+            let opts = executor::TrainOptions {
+                out_dir: out_dir.clone(),
+                threads,
+                resume,
+                progress: !no_progress,
+                max_steps,
+            };
+            train(&g, &opts)
+        }
         Command::Run {
             graph,
             sets,
@@ -308,6 +353,38 @@ fn main() -> ExitCode {
                     ExitCode::FAILURE
                 }
             }
+        }
+    }
+}
+
+/// `mvsflow train`: run the executor's training mode with burn's trainer.
+fn train(g: &graph::Graph, opts: &executor::TrainOptions) -> ExitCode {
+    use mvsflow_nodes::train::trainer::{BurnTrainer, CHECKPOINT, MODEL};
+    let mut trainer = BurnTrainer::new();
+    let dir = opts.out_dir.display();
+    match executor::train(g, opts, &mut trainer) {
+        Ok(r) => {
+            let last = r.log.last();
+            println!(
+                "{}: trained steps {}..{} of {}{}; wrote {dir}/{MODEL}, {dir}/{CHECKPOINT}, {dir}/{}, {dir}/loss.png",
+                g.name,
+                r.start_step,
+                r.steps_done,
+                g.train.as_ref().map_or(0, |t| t.steps),
+                last.map(|l| format!(" (last loss {:.5})", l.loss))
+                    .unwrap_or_default(),
+                executor::LOSS_CSV,
+            );
+            ExitCode::SUCCESS
+        }
+        Err(f) => {
+            eprintln!("error: {}", error_chain(&f.error));
+            if opts.out_dir.join(CHECKPOINT).is_file() {
+                eprintln!(
+                    "the last checkpoint ({dir}/{CHECKPOINT}) is intact; continue with --resume"
+                );
+            }
+            ExitCode::FAILURE
         }
     }
 }

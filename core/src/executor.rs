@@ -19,6 +19,7 @@ use crate::node::{
     BuildCtx, GatherInputs, Inputs, ItemKey, NodeError, NodeImpl, NodeKind, Outputs, RunCtx,
 };
 use crate::output::OutputLog;
+use crate::train::{CheckpointMeta, LOSS, LossRow, TrainProgress, Trainer};
 use crate::value::Value;
 
 #[derive(Clone, Debug)]
@@ -141,28 +142,10 @@ pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailur
         return Err(fail(e, report, &log));
     }
     let placements = place(graph);
-    let mut built = Vec::with_capacity(graph.nodes.len());
-    for (i, n) in graph.nodes.iter().enumerate() {
-        let ctx = BuildCtx {
-            node_id: &n.id,
-            weights: n.weights.as_ref(),
-            graph_dir: &n.graph_dir,
-            placement: &placements[i],
-        };
-        match n.factory.build(&n.params, &ctx) {
-            Ok(b) => built.push(Arc::new(b)),
-            Err(source) => {
-                return Err(fail(
-                    ExecError::Build {
-                        node: n.id.clone(),
-                        source,
-                    },
-                    report,
-                    &log,
-                ));
-            }
-        }
-    }
+    let built = match build_nodes(graph, &placements, None) {
+        Ok(b) => b,
+        Err(e) => return Err(fail(e, report, &log)),
+    };
     let items = match plan_items(graph, &built) {
         Ok(items) => items,
         Err(e) => return Err(fail(e, report, &log)),
@@ -182,6 +165,355 @@ pub fn run(graph: &Graph, opts: &ExecOptions) -> Result<RunReport, Box<RunFailur
     match result {
         Ok(()) => Ok(report),
         Err(error) => Err(Box::new(RunFailure { error, report })),
+    }
+}
+
+/// Build every node on its placement (for training: `Some(session)`).
+fn build_nodes(
+    graph: &Graph,
+    placements: &[Placement],
+    training: Option<u64>,
+) -> Result<Vec<Arc<NodeImpl>>, ExecError> {
+    let mut built = Vec::with_capacity(graph.nodes.len());
+    for (i, n) in graph.nodes.iter().enumerate() {
+        let ctx = BuildCtx {
+            node_id: &n.id,
+            weights: n.weights.as_ref(),
+            graph_dir: &n.graph_dir,
+            placement: &placements[i],
+            training,
+        };
+        let b = n
+            .factory
+            .build(&n.params, &ctx)
+            .map_err(|source| ExecError::Build {
+                node: n.id.clone(),
+                source,
+            })?;
+        built.push(Arc::new(b));
+    }
+    Ok(built)
+}
+
+/// Options of a training run.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    /// The run directory: checkpoints, `loss.csv`, the curve.
+    pub out_dir: PathBuf,
+    /// CPU worker threads; 0 = one per core.
+    pub threads: usize,
+    /// Continue from the checkpoint in `out_dir`.
+    pub resume: bool,
+    /// Show the progress bar.
+    pub progress: bool,
+    /// Stop after this many steps of this run (the schedule still spans
+    /// `[train] steps`); `None` = to the end.
+    pub max_steps: Option<usize>,
+}
+
+/// What a training run did.
+#[derive(Debug, Default, Clone)]
+pub struct TrainReport {
+    pub out_dir: PathBuf,
+    /// Step this run started from (0, or the resumed checkpoint's).
+    pub start_step: usize,
+    /// Steps completed in total.
+    pub steps_done: usize,
+    pub log: Vec<LossRow>,
+}
+
+/// A training run that stopped on an error; `report` holds what was done
+/// (the last checkpoint written is intact).
+#[derive(Debug)]
+pub struct TrainFailure {
+    pub error: ExecError,
+    pub report: TrainReport,
+}
+
+/// The loss log file of a run directory.
+pub const LOSS_CSV: &str = "loss.csv";
+
+/// Train the graph: the executor's training mode. Samples (the items of
+/// the graph's sources, in a seeded order per epoch) stream through the
+/// per-item nodes, which are built for training; every loss value goes to
+/// `trainer` as it is computed, and after every `batch` samples the trainer
+/// takes an optimiser step. Checkpoints go to `opts.out_dir`.
+pub fn train(
+    graph: &Graph,
+    opts: &TrainOptions,
+    trainer: &mut dyn Trainer,
+) -> Result<TrainReport, Box<TrainFailure>> {
+    let mut report = TrainReport {
+        out_dir: opts.out_dir.clone(),
+        ..Default::default()
+    };
+    match train_inner(graph, opts, trainer, &mut report) {
+        Ok(()) => Ok(report),
+        Err(error) => Err(Box::new(TrainFailure { error, report })),
+    }
+}
+
+static SESSIONS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+
+fn train_inner(
+    graph: &Graph,
+    opts: &TrainOptions,
+    trainer: &mut dyn Trainer,
+    report: &mut TrainReport,
+) -> Result<(), ExecError> {
+    let settings = graph.train.clone().ok_or_else(|| {
+        ExecError::Plan(format!(
+            "graph `{}` has no [train] table; `mvsflow train` needs one (steps, batch, lr, ...)",
+            graph.name
+        ))
+    })?;
+    if let Some(n) = graph
+        .nodes
+        .iter()
+        .find(|n| n.descriptor.kind == NodeKind::Gather)
+    {
+        return Err(ExecError::Plan(format!(
+            "node `{}` ({}) gathers the whole scene; a training graph runs per-sample nodes only",
+            n.id, n.type_name
+        )));
+    }
+    let loss_nodes: Vec<&str> = graph
+        .nodes
+        .iter()
+        .filter(|n| n.descriptor.outputs.iter().any(|p| p.ty == LOSS))
+        .map(|n| n.id.as_str())
+        .collect();
+    if loss_nodes.is_empty() {
+        return Err(ExecError::Plan(format!(
+            "graph `{}` has no loss node: training needs a node with a `Loss` output (e.g. `train.loss`)",
+            graph.name
+        )));
+    }
+    check_out_dir(&opts.out_dir)?;
+    let session = SESSIONS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    trainer
+        .begin(&settings, session)
+        .map_err(|source| ExecError::Build {
+            node: "[train]".into(),
+            source,
+        })?;
+    let placements = place(graph);
+    let built = build_nodes(graph, &placements, Some(session))?;
+    let items = plan_items(graph, &built)?;
+    if items.is_empty() {
+        return Err(ExecError::Plan(
+            "the graph's sources emit no samples to train on".into(),
+        ));
+    }
+
+    let mut start = 0;
+    let csv = opts.out_dir.join(LOSS_CSV);
+    if opts.resume {
+        if !trainer.has_checkpoint(&opts.out_dir) {
+            return Err(ExecError::Plan(format!(
+                "--resume: no checkpoint in `{}` (train without --resume to start)",
+                opts.out_dir.display()
+            )));
+        }
+        let meta = trainer
+            .load(&opts.out_dir)
+            .map_err(|source| ExecError::Build {
+                node: "[train] --resume".into(),
+                source,
+            })?;
+        if meta.graph != graph.name {
+            return Err(ExecError::Plan(format!(
+                "--resume: the checkpoint in `{}` was written by graph `{}`, not `{}`",
+                opts.out_dir.display(),
+                meta.graph,
+                graph.name
+            )));
+        }
+        start = meta.step;
+        // Keep the log of the steps the checkpoint has seen.
+        if let Ok(text) = std::fs::read_to_string(&csv) {
+            report.log = text
+                .lines()
+                .filter_map(LossRow::parse)
+                .filter(|r| r.step < start)
+                .collect();
+        }
+        tracing::info!("resuming at step {start} of {}", settings.steps);
+    } else if trainer.has_checkpoint(&opts.out_dir) {
+        return Err(ExecError::Plan(format!(
+            "`{}` already holds a training checkpoint: pass --resume to continue it, or choose another --out",
+            opts.out_dir.display()
+        )));
+    }
+    report.start_step = start;
+    report.steps_done = start;
+    let end = match opts.max_steps {
+        Some(m) => (start + m).min(settings.steps),
+        None => settings.steps,
+    };
+
+    let bar = if opts.progress {
+        ProgressBar::with_draw_target(Some(settings.steps as u64), ProgressDrawTarget::stderr())
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.set_position(start as u64);
+    let order = SampleOrder::new(items.len(), settings.seed);
+    let inner_opts = ExecOptions {
+        out_dir: opts.out_dir.clone(),
+        threads: opts.threads,
+        max_in_flight: 1,
+        memory_budget: None,
+        resume: false,
+        progress: false,
+    };
+    let log = Arc::new(OutputLog::default());
+    let began = Instant::now();
+    let offset = report.log.last().map_or(0.0, |r| r.seconds);
+    let save = |trainer: &mut dyn Trainer, step: usize, rows: &[LossRow]| {
+        let text: String = std::iter::once(LossRow::HEADER.to_string())
+            .chain(rows.iter().map(LossRow::csv))
+            .map(|l| l + "\n")
+            .collect();
+        crate::output::write_atomic(&csv, |w| w.write_all(text.as_bytes())).map_err(|e| {
+            ExecError::OutputDir {
+                path: csv.clone(),
+                source: e,
+            }
+        })?;
+        trainer
+            .save(
+                &opts.out_dir,
+                &CheckpointMeta {
+                    step,
+                    graph: graph.name.clone(),
+                },
+                rows,
+            )
+            .map_err(|source| ExecError::Node {
+                node: "[train] checkpoint".into(),
+                item: Some(format!("step {step}")),
+                source,
+            })
+    };
+    for step in start..end {
+        let batch: Vec<ItemKey> = (0..settings.batch)
+            .map(|b| items[order.at(step * settings.batch + b)].clone())
+            .collect();
+        let mut losses: Vec<f64> = Vec::with_capacity(batch.len());
+        {
+            let mut sched = Scheduler::new(
+                graph,
+                &inner_opts,
+                built.clone(),
+                placements.clone(),
+                batch,
+                log.clone(),
+            );
+            sched.train = Some(TrainProgress {
+                step,
+                total: settings.steps,
+            });
+            let trainer_ref = &mut *trainer;
+            let losses_ref = &mut losses;
+            sched.loss_tap = Some(Box::new(move |node, item, value| {
+                let l = trainer_ref
+                    .accumulate(value)
+                    .map_err(|source| ExecError::Node {
+                        node: graph.nodes[node].id.clone(),
+                        item: Some(item.name.clone()),
+                        source,
+                    })?;
+                losses_ref.push(l);
+                Ok(())
+            }));
+            sched.run()?;
+        }
+        if losses.is_empty() {
+            return Err(ExecError::Plan(format!(
+                "step {step}: no loss was computed (is the loss node connected to the samples?)"
+            )));
+        }
+        let lr = settings.lr_at(step);
+        let stats = trainer
+            .step(lr, losses.len())
+            .map_err(|source| ExecError::Node {
+                node: "[train] optimiser".into(),
+                item: Some(format!("step {step}")),
+                source,
+            })?;
+        let loss = losses.iter().sum::<f64>() / losses.len() as f64;
+        if !loss.is_finite() {
+            return Err(ExecError::Plan(format!(
+                "step {step}: the loss is {loss} (diverged); the last checkpoint in `{}` is intact — \
+                 lower [train] lr or raise clip",
+                opts.out_dir.display()
+            )));
+        }
+        report.log.push(LossRow {
+            step,
+            loss,
+            lr,
+            grad_norm: stats.grad_norm,
+            seconds: offset + began.elapsed().as_secs_f64(),
+        });
+        report.steps_done = step + 1;
+        let done_here = (step + 1 - start) as f64;
+        bar.set_message(format!(
+            "loss {loss:.4} lr {lr:.2e} {:.2} steps/s",
+            done_here / began.elapsed().as_secs_f64().max(1e-9)
+        ));
+        bar.set_position((step + 1) as u64);
+        if (step + 1) % settings.checkpoint_every == 0 || step + 1 == end {
+            save(trainer, step + 1, &report.log)?;
+        }
+    }
+    bar.finish_and_clear();
+    Ok(())
+}
+
+/// The sample order: a seeded permutation of the items, a new one per epoch.
+struct SampleOrder {
+    n: usize,
+    seed: u64,
+    cache: std::cell::RefCell<(usize, Vec<usize>)>,
+}
+
+impl SampleOrder {
+    fn new(n: usize, seed: u64) -> Self {
+        SampleOrder {
+            n,
+            seed,
+            cache: std::cell::RefCell::new((usize::MAX, vec![])),
+        }
+    }
+
+    /// The item of the `k`-th sample.
+    fn at(&self, k: usize) -> usize {
+        let epoch = k / self.n;
+        let mut cache = self.cache.borrow_mut();
+        if cache.0 != epoch {
+            let mut p: Vec<usize> = (0..self.n).collect();
+            let mut state = self.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            // Fisher-Yates with splitmix64.
+            for i in (1..self.n).rev() {
+                state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                let mut z = state;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                z ^= z >> 31;
+                p.swap(i, (z % (i as u64 + 1)) as usize);
+            }
+            *cache = (epoch, p);
+        }
+        cache.1[k % self.n]
     }
 }
 
@@ -282,7 +614,13 @@ struct Scheduler<'g> {
     tx: Sender<Done>,
     rx: Receiver<Done>,
     gpu_tx: Option<Sender<Job>>,
+    /// Training mode: the step the items belong to, and what receives the
+    /// loss values (node index, item, value) as they are computed.
+    train: Option<TrainProgress>,
+    loss_tap: Option<LossTap<'g>>,
 }
+
+type LossTap<'g> = Box<dyn FnMut(usize, &ItemKey, &Value) -> Result<(), ExecError> + 'g>;
 
 impl<'g> Scheduler<'g> {
     fn new(
@@ -344,6 +682,8 @@ impl<'g> Scheduler<'g> {
             tx,
             rx,
             gpu_tx: None,
+            train: None,
+            loss_tap: None,
         }
     }
 
@@ -424,7 +764,13 @@ impl<'g> Scheduler<'g> {
                         failure = Some(e);
                     }
                 }
-                Ok(outputs) => self.complete(done.node, done.item, outputs),
+                Ok(outputs) => {
+                    if let Err(e) = self.complete(done.node, done.item, outputs)
+                        && failure.is_none()
+                    {
+                        failure = Some(e);
+                    }
+                }
             }
         }
         match failure {
@@ -513,6 +859,7 @@ impl<'g> Scheduler<'g> {
                             placement: &self.placements[i],
                             out_dir: &self.opts.out_dir,
                             outputs: &self.log,
+                            train: None,
                         };
                         !m.outputs_exist(&ctx)
                     }
@@ -604,6 +951,7 @@ impl<'g> Scheduler<'g> {
         let out_dir = self.opts.out_dir.clone();
         let log = self.log.clone();
         let tx = self.tx.clone();
+        let train = self.train;
         let job = move || {
             let start = Instant::now();
             let ctx = RunCtx {
@@ -612,6 +960,7 @@ impl<'g> Scheduler<'g> {
                 placement: &placement,
                 out_dir: &out_dir,
                 outputs: &log,
+                train,
             };
             let outcome = catch_unwind(AssertUnwindSafe(|| match (node.as_ref(), &input) {
                 (NodeImpl::Source(s), _) => match key.as_ref() {
@@ -659,7 +1008,12 @@ impl<'g> Scheduler<'g> {
         }
     }
 
-    fn complete(&mut self, i: usize, item: Option<usize>, outputs: Outputs) {
+    fn complete(
+        &mut self,
+        i: usize,
+        item: Option<usize>,
+        outputs: Outputs,
+    ) -> Result<(), ExecError> {
         let declared = &self.graph.nodes[i].descriptor.outputs;
         if let Some(bar) = &self.bars[i] {
             bar.inc(1);
@@ -668,10 +1022,19 @@ impl<'g> Scheduler<'g> {
             Some(idx) => {
                 let item_name = self.items[idx].name.clone();
                 let Some(state) = self.active.get_mut(&idx) else {
-                    return;
+                    return Ok(());
                 };
                 for (port, v) in outputs.values {
-                    if declared.iter().any(|p| p.name == port) {
+                    let spec = declared.iter().find(|p| p.name == port);
+                    if let (Some(tap), Some(spec)) = (self.loss_tap.as_mut(), spec)
+                        && spec.ty == LOSS
+                    {
+                        // Back-propagated now, so the sample's autodiff graph
+                        // is freed before the next sample runs.
+                        tap(i, &self.items[idx], &v)?;
+                        continue;
+                    }
+                    if spec.is_some() {
                         state.bytes += v.bytes() as u64;
                         state.values.insert((i, port), v);
                     }
@@ -694,6 +1057,7 @@ impl<'g> Scheduler<'g> {
                 tracing::debug!(node = %self.graph.nodes[i].id, "done");
             }
         }
+        Ok(())
     }
 
     /// Every per-item node is done for item `idx`: hand its values to the

@@ -11,6 +11,7 @@ pub mod output;
 pub mod param;
 pub mod plugin;
 pub mod registry;
+pub mod train;
 pub mod value;
 
 pub use device::{DeviceChoice, GpuContext, Placement};
@@ -24,6 +25,7 @@ pub use node::{
 };
 pub use param::{ParamType, ParamValue, Params, PathKind};
 pub use registry::Registry;
+pub use train::{TrainProgress, TrainSettings, Trainer};
 pub use value::{PortType, PortValue, Value};
 #[cfg(test)]
 mod tests;

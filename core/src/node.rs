@@ -414,6 +414,8 @@ pub struct RunCtx<'a> {
     pub placement: &'a Placement,
     pub out_dir: &'a Path,
     pub(crate) outputs: &'a OutputLog,
+    /// Set while training: the step the sample belongs to.
+    pub train: Option<crate::train::TrainProgress>,
 }
 
 impl RunCtx<'_> {
@@ -446,6 +448,9 @@ pub struct BuildCtx<'a> {
     /// Directory of the graph file that declared the node.
     pub graph_dir: &'a Path,
     pub placement: &'a Placement,
+    /// `Some(session)` when the node is built for training: learnable
+    /// parameters go on an autodiff device and register with the session.
+    pub training: Option<u64>,
 }
 
 pub trait SourceNode: Send + Sync {

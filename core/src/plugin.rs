@@ -954,6 +954,7 @@ mod tests {
             weights: None,
             graph_dir: Path::new("."),
             placement: &placement,
+            training: None,
         };
         let NodeImpl::Map(m) = node.factory.build(&params, &ctx)? else {
             panic!("plugin nodes are map nodes");
@@ -974,6 +975,7 @@ mod tests {
             placement: &placement,
             out_dir: Path::new("."),
             outputs: &log,
+            train: None,
         };
         let out = m.run(&ctx, &inputs)?;
         Ok(out.values[0].1.downcast_ref::<Grid>().unwrap().clone())

@@ -38,6 +38,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(eval::pointcloud::Factory));
     registry.register(Arc::new(fusion::multires::Factory));
     registry.register(Arc::new(fusion::dcc_stitch::Factory));
+    registry.register(Arc::new(train::loss_node::Factory));
 }
 
 /// A registry holding the built-in nodes.

@@ -165,7 +165,15 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
     if diags.has_errors() {
         return None;
     }
+    let train = flat
+        .train
+        .as_ref()
+        .map(|t| crate::train::TrainSettings::from_entries(t, diags));
+    if diags.has_errors() {
+        return None;
+    }
     Some(Graph {
+        train,
         name: flat.name,
         description: flat.description,
         nodes,

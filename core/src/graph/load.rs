@@ -11,8 +11,8 @@ use crate::diag::{Diagnostic, Diagnostics, FileId, SourceMap};
 
 /// Keys of a node table that are not parameters.
 pub const RESERVED_NODE_KEYS: [&str; 4] = ["type", "inputs", "device", "weights"];
-const TOP_LEVEL_KEYS: [&str; 5] = ["graph", "params", "weights", "plugins", "nodes"];
-const GRAPH_KEYS: [&str; 4] = ["name", "description", "inputs", "outputs"];
+const TOP_LEVEL_KEYS: [&str; 6] = ["graph", "params", "weights", "plugins", "nodes", "train"];
+const GRAPH_KEYS: [&str; 5] = ["name", "description", "inputs", "outputs", "extends"];
 
 /// A declared input of a graph used as a subgraph.
 #[derive(Clone, Debug)]
@@ -34,6 +34,11 @@ pub struct RawGraph {
     pub weights: Vec<Entry>,
     pub plugins: Vec<Entry>,
     pub nodes: Vec<Entry>,
+    /// The `[train]` table as written.
+    pub train: Vec<Entry>,
+    /// `[graph] extends = "base.toml"`: this file is the base with its
+    /// `[params]`, `[weights]` and `[train]` entries overriding the base's.
+    pub extends: Option<(String, Loc)>,
 }
 
 /// A plugin library a graph file asks for, resolved relative to that file.
@@ -114,6 +119,9 @@ pub struct Flattened {
     pub scope_ids: HashMap<String, Vec<String>>,
     /// Plugins named by `[plugins] paths` in any of the graph's files.
     pub plugins: Vec<PluginRef>,
+    /// The top graph's `[train]` table, parameters substituted; `None`
+    /// when it has none.
+    pub train: Option<Vec<Entry>>,
 }
 
 pub fn suggest<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<String> {
@@ -159,18 +167,24 @@ impl<'a> Loader<'a> {
                 subgraphs: HashMap::new(),
                 scope_ids: HashMap::new(),
                 plugins: vec![],
+                train: None,
             },
         }
     }
 
     /// Read `path` as the top-level graph with `--set` overrides.
     pub fn load_top(mut self, path: &Path, sets: &[(String, String)]) -> Option<Flattened> {
-        let raw = self.parse_file(path, None)?;
+        let mut raw = self.parse_file(path, None)?;
         self.stack
             .push(path.canonicalize().unwrap_or_else(|_| path.to_path_buf()));
         self.out.name = raw.name.clone();
         self.out.description = raw.description.clone();
         let mut overrides = Vec::new();
+        if let Some((base, loc)) = raw.extends.take() {
+            let (merged, child_params) = self.extend(raw, &base, &loc)?;
+            raw = merged;
+            overrides = child_params;
+        }
         for (k, v) in sets {
             let kind = tv::parse_cli_value(v);
             if tv::entry(&raw.params, k).is_none() {
@@ -205,8 +219,72 @@ impl<'a> Loader<'a> {
                 .help("use it from another graph: [nodes.X] type = \"graph\", file = \"...\""),
             );
         }
-        self.instantiate(&raw, "", &overrides, &HashMap::new());
+        let params = self.instantiate(&raw, "", &overrides, &HashMap::new());
+        if !raw.train.is_empty() {
+            let train = raw
+                .train
+                .iter()
+                .map(|e| Entry {
+                    key: e.key.clone(),
+                    key_loc: e.key_loc.clone(),
+                    value: self.subst(&e.value, &params),
+                })
+                .collect();
+            self.out.train = Some(train);
+        }
         Some(self.out)
+    }
+
+    /// `child` extends the graph file `base` (relative to the child): the
+    /// base's nodes, with the child's `[weights]` and `[train]` entries
+    /// replacing the base's of the same key, and the child's `[params]`
+    /// returned as overrides of the base's parameters.
+    fn extend(&mut self, child: RawGraph, base: &str, loc: &Loc) -> Option<(RawGraph, Vec<Entry>)> {
+        if !child.nodes.is_empty() {
+            self.diags.push(
+                Diagnostic::error("a graph that `extends` another may not declare nodes")
+                    .at_opt(child.nodes[0].key_loc.pair())
+                    .help("change the base's nodes through its [params], or copy the base"),
+            );
+        }
+        let path = normalize(&child.dir.join(base));
+        let canonical = path.canonicalize().unwrap_or_else(|_| path.clone());
+        if self.stack.contains(&canonical) {
+            self.diags.push(
+                Diagnostic::error(format!(
+                    "`extends` cycle: `{}` extends itself",
+                    path.display()
+                ))
+                .at_opt(loc.pair()),
+            );
+            return None;
+        }
+        let mut merged = self.parse_file(&path, Some(loc))?;
+        if let Some((_, l)) = &merged.extends {
+            self.diags.push(
+                Diagnostic::error("the base of `extends` extends another graph itself")
+                    .at_opt(l.pair())
+                    .note("one level of `extends` is supported; point at the last base"),
+            );
+        }
+        let replace = |base: &mut Vec<Entry>, child: Vec<Entry>| {
+            for c in child {
+                match base.iter_mut().find(|b| b.key == c.key) {
+                    Some(b) => *b = c,
+                    None => base.push(c),
+                }
+            }
+        };
+        replace(&mut merged.weights, child.weights);
+        replace(&mut merged.train, child.train);
+        merged.plugins.extend(child.plugins);
+        merged.name = child.name;
+        if !child.description.is_empty() {
+            merged.description = child.description;
+        }
+        self.out.name = merged.name.clone();
+        self.out.description = merged.description.clone();
+        Some((merged, child.params))
     }
 
     /// Read and structurally check one graph file.
@@ -252,6 +330,8 @@ impl<'a> Loader<'a> {
             weights: vec![],
             plugins: vec![],
             nodes: vec![],
+            train: vec![],
+            extends: None,
         };
         let root = tv::from_item(doc.as_item(), file);
         let Some(TvKind::Table(top)) = root.map(|t| t.kind) else {
@@ -277,6 +357,7 @@ impl<'a> Loader<'a> {
                 "weights" => raw.weights = table.clone(),
                 "nodes" => raw.nodes = table.clone(),
                 "plugins" => raw.plugins = table.clone(),
+                "train" => raw.train = table.clone(),
                 other => {
                     let d = Diagnostic::error(format!("unknown section `[{other}]`"))
                         .at_opt(e.key_loc.pair())
@@ -288,7 +369,7 @@ impl<'a> Loader<'a> {
                 }
             }
         }
-        if raw.nodes.is_empty() {
+        if raw.nodes.is_empty() && raw.extends.is_none() {
             self.diags.push(
                 Diagnostic::error("the graph has no nodes")
                     .at(file, 0..0)
@@ -332,6 +413,7 @@ impl<'a> Loader<'a> {
                     }
                 }
                 ("outputs", TvKind::Table(outputs)) => raw.outputs = outputs.clone(),
+                ("extends", TvKind::Str(s)) => raw.extends = Some((s.clone(), e.value.loc.clone())),
                 (k, _) if GRAPH_KEYS.contains(&k) => self.diags.push(
                     Diagnostic::error(format!(
                         "`graph.{k}` has the wrong type: found {}",
@@ -356,7 +438,7 @@ impl<'a> Loader<'a> {
         prefix: &str,
         overrides: &[Entry],
         parent_weights: &HashMap<String, WeightsRef>,
-    ) {
+    ) -> HashMap<String, Tv> {
         let params = self.param_values(raw, overrides);
         let weights = self.weights_scope(raw, &params, parent_weights);
         let ids: Vec<String> = raw.nodes.iter().map(|e| e.key.clone()).collect();
@@ -494,6 +576,7 @@ impl<'a> Loader<'a> {
                 weights_scope: weights.clone(),
             });
         }
+        params
     }
 
     fn instantiate_subgraph(

@@ -5,7 +5,7 @@
 
 mod check;
 pub(crate) mod load;
-mod tv;
+pub(crate) mod tv;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -35,6 +35,8 @@ pub struct Graph {
     pub edges: Vec<Edge>,
     /// Node indices in topological order.
     pub order: Vec<usize>,
+    /// The `[train]` table, when the graph has one (`mvsflow train`).
+    pub train: Option<crate::train::TrainSettings>,
 }
 
 pub struct GraphNode {
@@ -109,6 +111,7 @@ fn check_checkpoints(graph: &Graph, diagnostics: &mut Diagnostics) {
             weights: Some(weights),
             graph_dir: &n.graph_dir,
             placement: &crate::device::Placement::Cpu,
+            training: None,
         };
         if let Err(e) = n.factory.build(&n.params, &ctx) {
             let loc = n.weights_loc.as_ref().unwrap_or(&n.loc);

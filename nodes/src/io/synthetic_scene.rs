@@ -30,6 +30,10 @@ pub struct SceneParams {
     pub noise: f64,
     /// Boxes and spheres placed on the ground.
     pub objects: usize,
+    /// Camera distance to the scene, relative to the default (~4.5 units).
+    pub distance: f64,
+    /// Angle between neighbouring cameras on the arc, degrees.
+    pub baseline_deg: f64,
 }
 
 impl Default for SceneParams {
@@ -42,6 +46,8 @@ impl Default for SceneParams {
             seed: 0,
             noise: 0.0,
             objects: 4,
+            distance: 1.0,
+            baseline_deg: 12.0,
         }
     }
 }
@@ -409,7 +415,9 @@ impl SyntheticScene {
         let views = params.views;
         // 12° between neighbours (a DTU-like baseline), spread over at most
         // 100° so the back wall still fills every frame.
-        let span = (12f64 * (views as f64 - 1.0)).min(100.0).to_radians();
+        let span = (params.baseline_deg * (views as f64 - 1.0))
+            .min(100.0)
+            .to_radians();
         let hfov = 55f64.to_radians();
         let fx = params.width as f64 / 2.0 / (hfov / 2.0).tan();
         let pixel_from_cam = Matrix3::new(
@@ -433,7 +441,7 @@ impl SyntheticScene {
                 };
                 let azimuth = -span / 2.0 + span * t + rng.range(-0.01, 0.01);
                 let elevation = rng.range(26.0, 34.0).to_radians();
-                let radius = rng.range(4.3, 4.7);
+                let radius = rng.range(4.3, 4.7) * params.distance;
                 let center = target
                     + radius
                         * Vector3::new(
@@ -534,7 +542,12 @@ impl SyntheticScene {
     /// Render view `index`: image (with noise, if any) and exact depth.
     /// `None` when `index` is out of range.
     pub fn render(&self, index: usize) -> Option<View> {
-        let camera = self.cameras.get(index)?.clone();
+        self.render_with(index, self.cameras.get(index)?.clone())
+    }
+
+    /// Render view `index` through `camera` (its pose with other
+    /// intrinsics or image size: a rescaled, cropped view).
+    pub fn render_with(&self, index: usize, camera: Camera) -> Option<View> {
         // A look-at pose is a rigid transform, always invertible.
         let world_from_cam = camera.world_from_cam()?;
         let (w, h) = (camera.width as usize, camera.height as usize);
@@ -644,7 +657,7 @@ impl NodeFactory for Factory {
         .output(PortSpec::new(
             "views",
             VIEW_SET,
-            "Reference view and its neighbours (scale 1)",
+            "Reference view and its neighbours (scene scale per `scale`)",
         ))
         .output(PortSpec::new(
             "depth",
@@ -672,6 +685,43 @@ impl NodeFactory for Factory {
                 .range(0.0, 64.0),
         )
         .param(ParamSpec::int("objects", 4, "Boxes and spheres on the ground").range(0.0, 32.0))
+        .param(ParamSpec::choice(
+            "scale",
+            &["auto", "unit"],
+            "auto",
+            "Scene scale s: auto = 425 / nearest depth of the reference view (the network sees depths >= 400 like DTU's mm); unit = 1",
+        ))
+        .param(ParamSpec::choice(
+            "mode",
+            &["scene", "train"],
+            "scene",
+            "scene: one scene, one item per view; train: a deterministic stream of `samples` random scenes (objects, distances, baselines, textures), one sample each",
+        ))
+        .param(
+            ParamSpec::int("samples", 100_000, "train: length of the sample stream")
+                .range(1.0, 1e9),
+        )
+        .param(
+            ParamSpec::int(
+                "crop_width",
+                0,
+                "train: crop width after the random scale (0 = the whole image)",
+            )
+            .range(0.0, 4096.0),
+        )
+        .param(
+            ParamSpec::int(
+                "crop_height",
+                0,
+                "train: crop height after the random scale (0 = the whole image)",
+            )
+            .range(0.0, 4096.0),
+        )
+        .param(ParamSpec::bool(
+            "augment",
+            true,
+            "train: random scale 2^U(-0.15, 0.5) of every sample before the crop (reference augmentation)",
+        ))
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
@@ -689,7 +739,47 @@ impl NodeFactory for Factory {
             seed: params.int("seed")? as u64,
             noise: params.float("noise")?.max(0.0),
             objects: params.usize("objects")?,
+            ..SceneParams::default()
         };
+        let unit_scale = params.str("scale")? == "unit";
+        if params.str("mode")? == "train" {
+            let crop = (params.usize("crop_width")?, params.usize("crop_height")?);
+            let (w, h) = (scene_params.width as usize, scene_params.height as usize);
+            let crop = (
+                if crop.0 == 0 { w } else { crop.0 },
+                if crop.1 == 0 { h } else { crop.1 },
+            );
+            let augment = params.bool("augment")?;
+            let min_scale = if augment { 2f64.powf(-0.15) } else { 1.0 };
+            if (crop.0 as f64) > w as f64 * min_scale || (crop.1 as f64) > h as f64 * min_scale {
+                return Err(NodeError::msg(format!(
+                    "crop {}x{} does not fit the {w}x{h} images{}; make width/height larger or the crop smaller",
+                    crop.0,
+                    crop.1,
+                    if augment {
+                        " at the smallest random scale (x0.90)"
+                    } else {
+                        ""
+                    }
+                )));
+            }
+            if crop.0 % 8 != 0 || crop.1 % 8 != 0 {
+                return Err(NodeError::msg(format!(
+                    "crop {}x{}: width and height must be multiples of 8 (the network's 1/4-resolution pyramid)",
+                    crop.0, crop.1
+                )));
+            }
+            let samples = params.usize("samples")?;
+            return Ok(NodeImpl::Source(Box::new(TrainStream {
+                base: scene_params,
+                crop: (crop.0 as u32, crop.1 as u32),
+                augment,
+                unit_scale,
+                items: (0..samples)
+                    .map(|k| ItemKey::new(k, format!("sample{k:06}")))
+                    .collect(),
+            })));
+        }
         let scene = SyntheticScene::new(scene_params);
         let items = (0..scene.cameras.len())
             .map(|i| ItemKey::new(i, view_name(i)))
@@ -698,7 +788,106 @@ impl NodeFactory for Factory {
             scene,
             items,
             cache: Mutex::new(HashMap::new()),
+            unit_scale,
         })))
+    }
+}
+
+/// Scene scale `s = 425 / nearest depth` of `reference` (1 without depth):
+/// the nearest surface lands at 425 scaled units, inside the network's
+/// first-stage range (depth >= 400), as DTU's nearest surfaces do in mm.
+pub fn auto_scale(reference: &View) -> f64 {
+    match reference.gt_depth.as_ref().and_then(|d| d.valid_range()) {
+        Some((near, _)) if near > 0.0 => 425.0 / near as f64,
+        _ => 1.0,
+    }
+}
+
+/// The training stream: sample k is a new random scene from (seed, k),
+/// seen by a random reference view and its neighbours, randomly scaled and
+/// cropped (the same scale and crop for every view of the sample).
+struct TrainStream {
+    base: SceneParams,
+    crop: (u32, u32),
+    augment: bool,
+    unit_scale: bool,
+    items: Vec<ItemKey>,
+}
+
+impl TrainStream {
+    fn sample(&self, k: usize) -> Result<(ViewSet, Arc<DepthMap>), NodeError> {
+        let mut rng = SplitMix64::new(mix64(self.base.seed ^ mix64(k as u64 ^ 0x7472_6169_6e)));
+        let params = SceneParams {
+            seed: rng.next_u64(),
+            objects: 2 + (rng.next_u64() % 9) as usize,
+            distance: rng.range(0.75, 1.4),
+            baseline_deg: rng.range(7.0, 15.0),
+            ..self.base.clone()
+        };
+        let scene = SyntheticScene::new(params);
+        let reference = (rng.next_u64() % scene.cameras.len() as u64) as usize;
+        let (w, h) = (self.base.width as f64, self.base.height as f64);
+        let (cw, ch) = (self.crop.0 as f64, self.crop.1 as f64);
+        // Never smaller than the crop.
+        let smallest = (cw / w).max(ch / h);
+        let f = if self.augment {
+            2f64.powf(rng.range(-0.15, 0.5)).max(smallest)
+        } else {
+            1.0f64.max(smallest)
+        };
+        let (sw, sh) = ((w * f).floor(), (h * f).floor());
+        let x0 = (rng.unit() * (sw - cw + 1.0)).floor().clamp(0.0, sw - cw);
+        let y0 = (rng.unit() * (sh - ch + 1.0)).floor().clamp(0.0, sh - ch);
+        let render = |i: usize| -> Result<Arc<View>, NodeError> {
+            let mut cam = scene.cameras[i].clone();
+            let m = &mut cam.pixel_from_cam;
+            // Scale about pixel centres (0.5 offsets), then crop.
+            m[(0, 0)] *= f;
+            m[(1, 1)] *= f;
+            m[(0, 2)] = (m[(0, 2)] + 0.5) * f - 0.5 - x0;
+            m[(1, 2)] = (m[(1, 2)] + 0.5) * f - 0.5 - y0;
+            cam.width = self.crop.0;
+            cam.height = self.crop.1;
+            scene
+                .render_with(i, cam)
+                .map(Arc::new)
+                .ok_or_else(|| NodeError::msg(format!("synthetic sample {k} has no view {i}")))
+        };
+        let ref_view = render(reference)?;
+        let neighbours = scene.neighbours[reference]
+            .iter()
+            .map(|&j| render(j))
+            .collect::<Result<Vec<_>, _>>()?;
+        let depth = ref_view
+            .gt_depth
+            .clone()
+            .ok_or_else(|| NodeError::msg("synthetic view without depth (implementation error)"))?;
+        let scale = if self.unit_scale {
+            1.0
+        } else {
+            auto_scale(&ref_view)
+        };
+        Ok((
+            ViewSet {
+                reference: ref_view,
+                neighbours,
+                scale,
+            },
+            depth,
+        ))
+    }
+}
+
+impl SourceNode for TrainStream {
+    fn items(&self) -> &[ItemKey] {
+        &self.items
+    }
+
+    fn load(&self, _ctx: &RunCtx, item: &ItemKey) -> Result<Outputs, NodeError> {
+        let (views, depth) = self.sample(item.index)?;
+        Ok(Outputs::new()
+            .with("views", views)
+            .with_value("depth", Value::from_arc(depth)))
     }
 }
 
@@ -708,6 +897,7 @@ struct SyntheticSource {
     /// Each view is rendered once while any item still holds it; a view is
     /// the reference of one item and the neighbour of several.
     cache: Mutex<HashMap<usize, Weak<View>>>,
+    unit_scale: bool,
 }
 
 impl SyntheticSource {
@@ -756,13 +946,18 @@ impl SourceNode for SyntheticSource {
             .gt_depth
             .clone()
             .ok_or_else(|| NodeError::msg("synthetic view without depth (implementation error)"))?;
+        let scale = if self.unit_scale {
+            1.0
+        } else {
+            auto_scale(&reference)
+        };
         Ok(Outputs::new()
             .with(
                 "views",
                 ViewSet {
                     reference,
                     neighbours,
-                    scale: 1.0,
+                    scale,
                 },
             )
             .with_value("depth", Value::from_arc(depth)))

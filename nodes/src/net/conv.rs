@@ -1,13 +1,24 @@
-//! A faster CPU convolution for inference: im2col into the layout the
+//! A faster CPU convolution: im2col into the layout the
 //! `gemm` crate's microkernels read without repacking, then one GEMM per
 //! column tile, written straight into the NCHW output with the bias
 //! pre-filled. burn flex's convolution spends about half its time packing
 //! its im2col matrix (measured with `perf` on the network); this path
-//! avoids that. It runs where it is exact and useful: the CPU backend, f32,
-//! no autodiff (training keeps burn's differentiable convolution), one
-//! group, explicit symmetric padding. Everything else, and the reference
-//! the tests compare against, is `Conv2d::forward`.
+//! avoids that. Under autodiff (training) the same forward runs as a burn
+//! backend extension with a hand-written backward on the same GEMM: the
+//! weight gradient `dY · colsᵀ`, the input gradient `col2im(Wᵀ · dY)`, both
+//! split over threads by rows (burn flex's own backward is a direct,
+//! single-threaded convolution). It runs where it is exact and useful: the
+//! CPU backend, f32, one group, explicit symmetric padding. Everything
+//! else, and the reference the tests compare against, is `Conv2d::forward`.
 
+use burn::backend::autodiff::{
+    checkpoint::{base::Checkpointer, strategy::CheckpointStrategy},
+    grads::Gradients,
+    ops::{Backward, Ops, OpsKind},
+};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{DType, Tensor, TensorData};
@@ -19,8 +30,369 @@ const TILE_VALUES: usize = 1 << 22;
 /// `conv.forward(x)`, on the fast path where it applies.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     match fast_geometry(conv, &x) {
+        Some(g) if x.device().is_autodiff() => differentiable(conv, x, g),
         Some(g) => fast(conv, x, g),
         None => conv.forward(x),
+    }
+}
+
+/// The autodiff path: the extension op on (x, weight, bias).
+fn differentiable(conv: &Conv2d, x: Tensor<4>, g: Geometry) -> Tensor<4> {
+    let weight = conv.weight.val();
+    let bias = match &conv.bias {
+        Some(b) => b.val(),
+        // A constant zero bias: its gradient goes nowhere.
+        None => Tensor::<1>::zeros([g.c_out], &x.device()),
+    };
+    Tensor::from_dispatch(<Dispatch as ConvGemmBackend>::conv_gemm(
+        x.into_dispatch(),
+        weight.into_dispatch(),
+        bias.into_dispatch(),
+        g.stride[0],
+        g.stride[1],
+        g.pad[0],
+        g.pad[1],
+        g.dilation[0],
+        g.dilation[1],
+    ))
+}
+
+/// The differentiable GEMM convolution: x (B, Cin, H, W), weight
+/// (Cout, Cin, kh, kw), bias (Cout), stride, padding, dilation per axis.
+#[backend_extension(Flex, Autodiff)]
+pub trait ConvGemmBackend: Backend {
+    #[allow(clippy::too_many_arguments)]
+    fn conv_gemm(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        stride_h: usize,
+        stride_w: usize,
+        pad_h: usize,
+        pad_w: usize,
+        dil_h: usize,
+        dil_w: usize,
+    ) -> FloatTensor<Self>;
+}
+
+/// The backward kernels behind [`ConvGemmBackend`] on autodiff.
+pub trait ConvGemmGrads: Backend {
+    /// (dx, dweight, dbias) for output gradient `grad`.
+    fn conv_gemm_grads(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        spec: [usize; 6],
+        need_x: bool,
+    ) -> (
+        Option<FloatTensor<Self>>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+    );
+}
+
+fn flex_f32(t: FlexTensor) -> FlexTensor {
+    let t = if t.is_contiguous() {
+        t
+    } else {
+        t.to_contiguous()
+    };
+    if t.dtype() == DType::F32 {
+        t
+    } else {
+        FlexTensor::from_data(t.into_data().convert::<f32>())
+    }
+}
+
+fn flex_slice(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>().unwrap_or(&[])
+}
+
+/// The geometry of x and weight shapes with `spec` = [stride h, w, pad h,
+/// w, dilation h, w].
+fn geometry_of(xs: &[usize], ws: &[usize], spec: [usize; 6]) -> Geometry {
+    let out =
+        |n: usize, k: usize, s: usize, d: usize, p: usize| (n + 2 * p - (d * (k - 1) + 1)) / s + 1;
+    Geometry {
+        batch: xs[0],
+        c_in: xs[1],
+        height: xs[2],
+        width: xs[3],
+        c_out: ws[0],
+        kh: ws[2],
+        kw: ws[3],
+        stride: [spec[0], spec[1]],
+        dilation: [spec[4], spec[5]],
+        pad: [spec[2], spec[3]],
+        out_h: out(xs[2], ws[2], spec[0], spec[4], spec[2]),
+        out_w: out(xs[3], ws[3], spec[1], spec[5], spec[3]),
+    }
+}
+
+impl ConvGemmBackend for Flex {
+    fn conv_gemm(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        stride_h: usize,
+        stride_w: usize,
+        pad_h: usize,
+        pad_w: usize,
+        dil_h: usize,
+        dil_w: usize,
+    ) -> FloatTensor<Self> {
+        let [x, w, b] = [x, weight, bias].map(flex_f32);
+        let g = geometry_of(
+            &x.shape(),
+            &w.shape(),
+            [stride_h, stride_w, pad_h, pad_w, dil_h, dil_w],
+        );
+        let out = conv2d_host(flex_slice(&x), flex_slice(&w), Some(flex_slice(&b)), &g);
+        FlexTensor::from_data(TensorData::new(out, [g.batch, g.c_out, g.out_h, g.out_w]))
+    }
+}
+
+impl ConvGemmGrads for Flex {
+    fn conv_gemm_grads(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        spec: [usize; 6],
+        need_x: bool,
+    ) -> (
+        Option<FloatTensor<Self>>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+    ) {
+        let [x, w, dy] = [x, weight, grad].map(flex_f32);
+        let (xs, ws) = (x.shape().to_vec(), w.shape().to_vec());
+        let g = geometry_of(&xs, &ws, spec);
+        let (dx, dw, db) =
+            conv2d_grads_host(flex_slice(&x), flex_slice(&w), flex_slice(&dy), &g, need_x);
+        (
+            dx.map(|v| FlexTensor::from_data(TensorData::new(v, xs))),
+            FlexTensor::from_data(TensorData::new(dw, ws)),
+            FlexTensor::from_data(TensorData::new(db, [g.c_out])),
+        )
+    }
+}
+
+impl<B: Backend + ConvGemmBackend + ConvGemmGrads, C: CheckpointStrategy> ConvGemmBackend
+    for Autodiff<B, C>
+{
+    fn conv_gemm(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        stride_h: usize,
+        stride_w: usize,
+        pad_h: usize,
+        pad_w: usize,
+        dil_h: usize,
+        dil_w: usize,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct ConvBackward;
+        impl<B: Backend + ConvGemmGrads> Backward<B, 3> for ConvBackward {
+            /// x, weight, spec.
+            type State = (FloatTensor<B>, FloatTensor<B>, [usize; 6]);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 3>,
+                grads: &mut Gradients,
+                _checkpointer: &mut Checkpointer,
+            ) {
+                let [node_x, node_w, node_b] = ops.parents;
+                let grad = grads.consume::<B>(&ops.node);
+                let (x, w, spec) = ops.state;
+                let (dx, dw, db) = B::conv_gemm_grads(x, w, grad, spec, node_x.is_some());
+                if let (Some(node), Some(dx)) = (node_x, dx) {
+                    grads.register::<B>(node.id, dx);
+                }
+                if let Some(node) = node_w {
+                    grads.register::<B>(node.id, dw);
+                }
+                if let Some(node) = node_b {
+                    grads.register::<B>(node.id, db);
+                }
+            }
+        }
+        let spec = [stride_h, stride_w, pad_h, pad_w, dil_h, dil_w];
+        match ConvBackward
+            .prepare::<C>([x.node(), weight.node(), bias.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let out = B::conv_gemm(
+                    x.primitive().clone(),
+                    weight.primitive().clone(),
+                    bias.primitive().clone(),
+                    stride_h,
+                    stride_w,
+                    pad_h,
+                    pad_w,
+                    dil_h,
+                    dil_w,
+                );
+                prep.finish((x.into_primitive(), weight.into_primitive(), spec), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::conv_gemm(
+                x.into_primitive(),
+                weight.into_primitive(),
+                bias.into_primitive(),
+                stride_h,
+                stride_w,
+                pad_h,
+                pad_w,
+                dil_h,
+                dil_w,
+            )),
+        }
+    }
+}
+
+/// Row blocks `[r0, r1)` of `rows`, about two per thread.
+fn row_blocks(rows: usize) -> Vec<(usize, usize)> {
+    let threads = rayon::current_num_threads().max(1);
+    let step = rows.div_ceil(2 * threads).max(1);
+    (0..rows)
+        .step_by(step)
+        .map(|r| (r, (r + step).min(rows)))
+        .collect()
+}
+
+/// The gradients of the convolution for output gradient `dy` (NCHW):
+/// (dx if asked, dweight, dbias), per image of the batch:
+/// `dW += dY · colsᵀ`, `dcols = Wᵀ · dY`, `dx = col2im(dcols)`.
+fn conv2d_grads_host(
+    x: &[f32],
+    w: &[f32],
+    dy: &[f32],
+    g: &Geometry,
+    need_x: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    let k = g.c_in * g.kh * g.kw;
+    let pixels = g.out_h * g.out_w;
+    let plane = g.height * g.width;
+    let mut dw = vec![0.0f32; g.c_out * k];
+    let mut db = vec![0.0f32; g.c_out];
+    let mut dx = need_x.then(|| vec![0.0f32; g.batch * g.c_in * plane]);
+    let mut cols = vec![0.0f32; k * pixels];
+    let mut dcols = if need_x {
+        vec![0.0f32; k * pixels]
+    } else {
+        vec![]
+    };
+    for b in 0..g.batch {
+        let xb = &x[b * g.c_in * plane..][..g.c_in * plane];
+        let dyb = &dy[b * g.c_out * pixels..][..g.c_out * pixels];
+        for (c, d) in db.iter_mut().enumerate() {
+            *d += dyb[c * pixels..][..pixels].iter().sum::<f32>();
+        }
+        im2col_parallel(xb, g, &mut cols);
+        let dw_addr = dw.as_mut_ptr() as usize;
+        row_blocks(g.c_out).into_par_iter().for_each(|(r0, r1)| {
+            // SAFETY: disjoint row blocks of dW (c_out x k, row stride k);
+            // dY rows r0..r1 (stride pixels) and cols (k x pixels) are read only.
+            unsafe {
+                gemm::gemm(
+                    r1 - r0,
+                    k,
+                    pixels,
+                    (dw_addr as *mut f32).add(r0 * k),
+                    1,
+                    k as isize,
+                    true,
+                    dyb.as_ptr().add(r0 * pixels),
+                    1,
+                    pixels as isize,
+                    cols.as_ptr(),
+                    pixels as isize,
+                    1,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        });
+        if let Some(dx) = dx.as_mut() {
+            let dc_addr = dcols.as_mut_ptr() as usize;
+            row_blocks(k).into_par_iter().for_each(|(r0, r1)| {
+                // SAFETY: disjoint row blocks of dcols (k x pixels); Wᵀ rows
+                // r0..r1 are columns of W (c_out x k, row stride k).
+                unsafe {
+                    gemm::gemm(
+                        r1 - r0,
+                        pixels,
+                        g.c_out,
+                        (dc_addr as *mut f32).add(r0 * pixels),
+                        1,
+                        pixels as isize,
+                        false,
+                        w.as_ptr().add(r0),
+                        k as isize,
+                        1,
+                        dyb.as_ptr(),
+                        1,
+                        pixels as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            });
+            let dxb = &mut dx[b * g.c_in * plane..][..g.c_in * plane];
+            let taps = g.kh * g.kw;
+            dxb.par_chunks_mut(plane)
+                .zip(dcols.par_chunks(taps * pixels))
+                .for_each(|(dst, rows)| col2im_channel(rows, g, dst));
+        }
+    }
+    (dx, dw, db)
+}
+
+/// im2col of a whole image (k x pixels), channels split over threads.
+fn im2col_parallel(x: &[f32], g: &Geometry, cols: &mut [f32]) {
+    let pixels = g.out_h * g.out_w;
+    let plane = g.height * g.width;
+    let taps = g.kh * g.kw;
+    let one = Geometry { c_in: 1, ..*g };
+    cols.par_chunks_mut(taps * pixels)
+        .enumerate()
+        .for_each(|(c, dst)| im2col(&x[c * plane..][..plane], &one, 0, pixels, dst));
+}
+
+/// Add the im2col rows of one input channel (taps x pixels) back into its plane.
+fn col2im_channel(rows: &[f32], g: &Geometry, dst: &mut [f32]) {
+    let pixels = g.out_h * g.out_w;
+    for i in 0..g.kh {
+        for j in 0..g.kw {
+            let row = &rows[(i * g.kw + j) * pixels..][..pixels];
+            let dy = (i * g.dilation[0]) as isize - g.pad[0] as isize;
+            let dx = (j * g.dilation[1]) as isize - g.pad[1] as isize;
+            for oy in 0..g.out_h {
+                let y = (oy * g.stride[0]) as isize + dy;
+                if y < 0 || y >= g.height as isize {
+                    continue;
+                }
+                let drow = &mut dst[y as usize * g.width..][..g.width];
+                let src = &row[oy * g.out_w..][..g.out_w];
+                for (ox, v) in src.iter().enumerate() {
+                    let xx = (ox * g.stride[1]) as isize + dx;
+                    if xx >= 0 && xx < g.width as isize {
+                        drow[xx as usize] += v;
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -42,11 +414,7 @@ struct Geometry {
 
 fn fast_geometry(conv: &Conv2d, x: &Tensor<4>) -> Option<Geometry> {
     let device = x.device();
-    if device.is_autodiff()
-        || x.dtype() != DType::F32
-        || !crate::net::sampled_dot::on_cpu(&device)
-        || conv.groups != 1
-    {
+    if x.dtype() != DType::F32 || !crate::net::sampled_dot::on_cpu(&device) || conv.groups != 1 {
         return None;
     }
     let pad = match conv.padding {
@@ -290,10 +658,65 @@ mod tests {
         }
     }
 
+    /// Under autodiff the GEMM convolution's output and gradients (input,
+    /// weight, bias) equal burn's differentiable convolution.
     #[test]
-    fn autodiff_and_other_devices_use_burn() {
-        let conv = Conv2dConfig::new([2, 2], [3, 3]).init(&Device::flex().autodiff());
-        let x = Tensor::<4>::zeros([1, 2, 5, 5], &Device::flex().autodiff());
-        assert!(fast_geometry(&conv, &x).is_none());
+    fn autodiff_conv_gradients_match_burn() {
+        let device = Device::flex().autodiff();
+        let cases: &[([usize; 4], usize, usize, usize, usize, usize, bool)] = &[
+            ([2, 3, 17, 23], 5, 7, 2, 3, 1, true),
+            ([1, 8, 12, 10], 6, 3, 1, 1, 1, true),
+            ([1, 8, 12, 10], 6, 3, 2, 1, 1, false),
+            ([2, 5, 9, 11], 4, 1, 1, 0, 1, true),
+            ([1, 3, 15, 13], 2, 3, 1, 2, 2, true),
+            ([1, 4, 8, 9], 3, 1, 2, 0, 1, true),
+        ];
+        for &(dims, c_out, k, s, p, d, bias) in cases {
+            let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
+                .with_stride([s, s])
+                .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+                .with_dilation([d, d])
+                .with_bias(bias)
+                .init(&device);
+            let x0 = Tensor::<4>::random(
+                dims,
+                burn::tensor::Distribution::Uniform(-1.0, 1.0),
+                &device,
+            );
+            let run = |fast: bool| {
+                let x = x0.clone().detach().require_grad();
+                let y = if fast {
+                    assert!(fast_geometry(&conv, &x).is_some());
+                    conv2d(&conv, x.clone())
+                } else {
+                    conv.forward(x.clone())
+                };
+                // A non-uniform output gradient.
+                let wgt = Tensor::<4>::ones(y.dims(), &device).cumsum(3);
+                let grads = (y.clone() * wgt).sum().backward();
+                let mut out = vec![values(y.inner())];
+                out.push(values(x.grad(&grads).expect("dx")));
+                out.push(values(conv.weight.val().grad(&grads).expect("dw")));
+                if let Some(b) = &conv.bias {
+                    let db = b.val().grad(&grads).expect("db");
+                    out.push(db.into_data().try_into_vec::<f32>().expect("f32"));
+                }
+                out
+            };
+            let (want, got) = (run(false), run(true));
+            for (i, (w, g)) in want.into_iter().zip(got).enumerate() {
+                let name = ["y", "dx", "dw", "db"][i];
+                check(
+                    &format!("{name} {dims:?} -> {c_out}, k{k} s{s} p{p} d{d}"),
+                    &g,
+                    &Recorded {
+                        shape: vec![w.len()],
+                        data: w,
+                        data_f64: None,
+                    },
+                    1e-5,
+                );
+            }
+        }
     }
 }

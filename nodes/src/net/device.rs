@@ -32,6 +32,17 @@ fn create_gpu() -> Result<mvsflow_core::GpuContext, String> {
     })
 }
 
+/// The burn device of a node being built: its placement's, under autodiff
+/// when the node is built for training.
+pub fn node_device(ctx: &mvsflow_core::BuildCtx) -> Device {
+    let d = burn_device(ctx.placement);
+    if ctx.training.is_some() {
+        d.autodiff()
+    } else {
+        d
+    }
+}
+
 /// The burn device for `placement`: flex on the CPU, burn's wgpu device
 /// on the GPU.
 pub fn burn_device(placement: &Placement) -> Device {

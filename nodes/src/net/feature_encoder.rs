@@ -2,20 +2,18 @@
 //! item at 1/4 resolution (cer-mvs-reference.md "Feature and context
 //! encoders", `fnet`: instance norm, 64 channels).
 
-use std::sync::Arc;
-
 use burn::tensor::{Device, Tensor};
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
     ParamSpec, Params, PortSpec, RunCtx,
 };
 
-use crate::net::device::burn_device;
+use crate::net::device::node_device;
 use crate::net::encoder::{BasicEncoder, FEATURE_DIM, Norm};
 use crate::net::inputs;
 use crate::net::values::{FEATURES, Features};
-use crate::net::weights::shared_weights;
 use crate::scene::{VIEW_SET, ViewSet};
+use crate::train::params::{Shared, node_module};
 
 pub const NORMS: [&str; 2] = ["instance", "none"];
 
@@ -27,30 +25,20 @@ pub fn parse_norm(s: &str) -> Result<Norm, NodeError> {
     }
 }
 
-/// An encoder from the node's `weights`, or randomly initialised (logged).
+/// An encoder from the node's `weights` (trainable when the node is built
+/// for training), or randomly initialised (logged).
 pub fn encoder(
     ctx: &BuildCtx,
     device: &Device,
     output_dim: usize,
-) -> Result<Arc<BasicEncoder>, NodeError> {
-    match ctx.weights.filter(|w| !w.path.as_os_str().is_empty()) {
-        Some(w) => shared_weights(&w.path, &w.prefix, device, |d| {
-            BasicEncoder::new(d, output_dim)
-        }),
-        None => {
-            tracing::warn!(
-                node = ctx.node_id,
-                "no checkpoint: the encoder is randomly initialised"
-            );
-            Ok(Arc::new(BasicEncoder::new(device, output_dim)))
-        }
-    }
+) -> Result<Shared<BasicEncoder>, NodeError> {
+    node_module(ctx, device, "encoder", |d| BasicEncoder::new(d, output_dim))
 }
 
 /// What both encoder nodes share: a BasicEncoder from the node's weights,
 /// its normalisation and the input rescale.
 pub struct EncoderNode {
-    pub encoder: Arc<BasicEncoder>,
+    pub encoder: Shared<BasicEncoder>,
     pub norm: Norm,
     pub rescale: f64,
     pub device: Device,
@@ -88,7 +76,7 @@ impl EncoderNode {
     }
 
     pub fn build(params: &Params, ctx: &BuildCtx, output_dim: usize) -> Result<Self, NodeError> {
-        let device = burn_device(ctx.placement);
+        let device = node_device(ctx);
         Ok(EncoderNode {
             encoder: encoder(ctx, &device, output_dim)?,
             norm: parse_norm(params.str("norm")?)?,
@@ -100,7 +88,10 @@ impl EncoderNode {
     /// The encoder's output for `views` (all of them, view 0 first).
     pub fn encode(&self, views: &ViewSet) -> Result<(Tensor<4>, inputs::NetInput), NodeError> {
         let input = inputs::prepare(views, self.rescale, &self.device)?;
-        Ok((self.encoder.forward(input.images.clone(), self.norm), input))
+        Ok((
+            self.encoder.get().forward(input.images.clone(), self.norm),
+            input,
+        ))
     }
 }
 

@@ -4,7 +4,6 @@
 //! disparity head, disparity detached before every iteration.
 
 use std::str::FromStr;
-use std::sync::Arc;
 
 use burn::tensor::Tensor;
 use mvsflow_core::{
@@ -13,13 +12,13 @@ use mvsflow_core::{
 };
 
 use crate::net::correlation::Aggregation;
-use crate::net::device::{burn_device, host_values};
+use crate::net::device::{host_values, node_device};
 use crate::net::epipolar_volume::AGGREGATIONS;
 use crate::net::forward::iterate_stage;
 use crate::net::update::UpdateBlock;
 use crate::net::values::{CONTEXT, COST_VOLUME, Context, CostVolume, GRU_STATE, GruState};
-use crate::net::weights::shared_weights;
 use crate::scene::{DEPTH_MAP, DepthMap};
+use crate::train::params::{Shared, node_module};
 
 pub struct Factory;
 
@@ -82,25 +81,16 @@ impl NodeFactory for Factory {
     }
 
     fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
-        let device = burn_device(ctx.placement);
+        let device = node_device(ctx);
         let aggregation = params
             .str_list("aggregation")?
             .iter()
             .map(|a| Aggregation::from_str(a).map_err(|e| NodeError::msg(e.to_string())))
             .collect::<Result<Vec<_>, _>>()?;
         let aggregations = aggregation.len();
-        let update = match ctx.weights.filter(|w| !w.path.as_os_str().is_empty()) {
-            Some(w) => shared_weights(&w.path, &w.prefix, &device, |d| {
-                UpdateBlock::new(d, aggregations)
-            })?,
-            None => {
-                tracing::warn!(
-                    node = ctx.node_id,
-                    "no checkpoint: the update block is randomly initialised"
-                );
-                Arc::new(UpdateBlock::new(&device, aggregations))
-            }
-        };
+        let update = node_module(ctx, &device, "update block", |d| {
+            UpdateBlock::new(d, aggregations)
+        })?;
         Ok(NodeImpl::Map(Box::new(GruIterator {
             update,
             iterations: params.usize("iterations")?,
@@ -111,7 +101,7 @@ impl NodeFactory for Factory {
 }
 
 struct GruIterator {
-    update: Arc<UpdateBlock>,
+    update: Shared<UpdateBlock>,
     iterations: usize,
     head: usize,
     aggregation: Vec<Aggregation>,
@@ -141,7 +131,7 @@ impl MapNode for GruIterator {
             (context.net.clone(), zeros, vec![], f64::NAN)
         };
         let (net, disparity) = iterate_stage(
-            &self.update,
+            &self.update.get(),
             &volume.pyramid,
             &volume.aggregations,
             net,

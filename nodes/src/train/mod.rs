@@ -1,4 +1,10 @@
 //! Training: the CER-MVS loss ("dynamic supervision" and the paper's
-//! variants). The trainer and the training graph nodes build on it.
+//! variants), the `train.loss` node, the trainable parameter store, the
+//! trainer behind `mvsflow train` (AdamW, clipping, checkpoints) and the
+//! loss curve.
 
+pub mod curve;
 pub mod loss;
+pub mod loss_node;
+pub mod params;
+pub mod trainer;

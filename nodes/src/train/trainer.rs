@@ -1,0 +1,370 @@
+//! The tensor side of `mvsflow train` ([`mvsflow_core::Trainer`]): back
+//! propagation of each sample's loss, gradient accumulation over the batch,
+//! global gradient-norm clipping and AdamW (torch's decoupled form, host
+//! side: 1.1 M parameters cost well under a millisecond per step next to
+//! the network's seconds), and checkpoints as `.safetensors`.
+//!
+//! A run directory holds `checkpoint.safetensors` (parameters, AdamW
+//! moments, step; what `--resume` reads), `model.safetensors` (parameters
+//! only, keys as in the published checkpoints, for `[weights]` of an
+//! inference graph), `loss.csv` and `loss.png`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use burn::tensor::{Device, Tensor};
+use mvsflow_core::train::{CheckpointMeta, LossRow, StepStats};
+use mvsflow_core::{NodeError, PortType, PortValue, TrainSettings, Trainer, Value};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::train::params::{NamedTensor, Trainable, end_session, session_params};
+
+pub const CHECKPOINT: &str = "checkpoint.safetensors";
+pub const MODEL: &str = "model.safetensors";
+pub const CURVE: &str = "loss.png";
+const FORMAT: &str = "mvsflow-train-1";
+
+/// The value of a `Loss` port: one sample's differentiable loss.
+#[derive(Clone, Debug)]
+pub struct LossValue {
+    /// One element, on the autodiff device of the network.
+    pub tensor: Tensor<1>,
+}
+
+impl PortValue for LossValue {
+    fn port_type(&self) -> PortType {
+        mvsflow_core::train::LOSS
+    }
+    fn bytes(&self) -> usize {
+        4
+    }
+}
+
+/// AdamW moments of one parameter.
+#[derive(Clone)]
+struct Moments {
+    m: Vec<f32>,
+    v: Vec<f32>,
+}
+
+#[derive(Default)]
+pub struct BurnTrainer {
+    session: Option<u64>,
+    settings: TrainSettings,
+    params: Vec<Arc<dyn Trainable>>,
+    /// Sum of the batch's gradients per parameter key.
+    accumulated: HashMap<String, Vec<f32>>,
+    moments: HashMap<String, Moments>,
+    /// AdamW's step count (bias correction).
+    adam_steps: u64,
+}
+
+impl BurnTrainer {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn params(&mut self) -> Result<&[Arc<dyn Trainable>], NodeError> {
+        if self.params.is_empty() {
+            let session = self
+                .session
+                .ok_or_else(|| NodeError::msg("the trainer was not started (internal error)"))?;
+            self.params = session_params(session);
+            if self.params.is_empty() {
+                return Err(NodeError::msg(
+                    "the graph has no trainable parameters (no network node was built for training)",
+                ));
+            }
+        }
+        Ok(&self.params)
+    }
+
+    fn all_values(&mut self) -> Result<Vec<NamedTensor>, NodeError> {
+        let mut out = Vec::new();
+        for p in self.params()? {
+            out.extend(p.values()?);
+        }
+        Ok(out)
+    }
+}
+
+impl Drop for BurnTrainer {
+    fn drop(&mut self) {
+        if let Some(s) = self.session {
+            end_session(s);
+        }
+    }
+}
+
+impl Trainer for BurnTrainer {
+    fn begin(&mut self, settings: &TrainSettings, session: u64) -> Result<(), NodeError> {
+        self.settings = settings.clone();
+        self.session = Some(session);
+        // The initialisation of modules without a checkpoint follows the seed.
+        Device::flex().seed(settings.seed);
+        Device::flex().autodiff().seed(settings.seed);
+        Ok(())
+    }
+
+    fn accumulate(&mut self, loss: &Value) -> Result<f64, NodeError> {
+        let loss = loss.downcast_ref::<LossValue>().ok_or_else(|| {
+            NodeError::msg(format!(
+                "a `Loss` port carried a {} value (a loss node of another tensor layer?)",
+                loss.port_type()
+            ))
+        })?;
+        let value = crate::net::device::host_values(loss.tensor.clone())?
+            .first()
+            .copied()
+            .ok_or_else(|| NodeError::msg("the loss tensor is empty"))? as f64;
+        if !value.is_finite() {
+            return Err(NodeError::msg(format!(
+                "the loss is {value}: check the ground truth and lower [train] lr"
+            )));
+        }
+        let grads = loss.tensor.backward();
+        let params = self.params()?.to_vec();
+        for p in &params {
+            for (name, g) in p.gradients(&grads)? {
+                if let Some(g) = g {
+                    match self.accumulated.get_mut(&name) {
+                        Some(acc) => acc.iter_mut().zip(&g).for_each(|(a, b)| *a += b),
+                        None => {
+                            self.accumulated.insert(name, g);
+                        }
+                    }
+                }
+            }
+        }
+        Ok(value)
+    }
+
+    fn step(&mut self, lr: f64, samples: usize) -> Result<StepStats, NodeError> {
+        let inv = 1.0 / samples.max(1) as f32;
+        let mut sum_sq = 0f64;
+        for g in self.accumulated.values_mut() {
+            for x in g.iter_mut() {
+                *x *= inv;
+                sum_sq += (*x as f64) * (*x as f64);
+            }
+        }
+        let norm = sum_sq.sqrt();
+        if !norm.is_finite() {
+            return Err(NodeError::msg(format!(
+                "the gradient norm is {norm}; the step was not applied"
+            )));
+        }
+        // torch clip_grad_norm_: scale by max / (norm + 1e-6) when below 1.
+        let clip = self.settings.clip;
+        let coef = if clip > 0.0 {
+            (clip / (norm + 1e-6)).min(1.0) as f32
+        } else {
+            1.0
+        };
+        self.adam_steps += 1;
+        let (b1, b2) = self.settings.betas;
+        let t = self.adam_steps as i32;
+        let bc1 = 1.0 - b1.powi(t);
+        let bc2_sqrt = (1.0 - b2.powi(t)).sqrt();
+        let step_size = (lr / bc1) as f32;
+        let decay = (1.0 - lr * self.settings.weight_decay) as f32;
+        let eps = self.settings.eps as f32;
+        let (b1, b2) = (b1 as f32, b2 as f32);
+        let bc2_sqrt = bc2_sqrt as f32;
+        let params = self.params()?.to_vec();
+        for p in &params {
+            let mut updated = HashMap::new();
+            for mut t in p.values()? {
+                // A parameter without a gradient this step (not used by the
+                // graph) is left as it is, as torch's AdamW does.
+                let Some(g) = self.accumulated.get(&t.name) else {
+                    continue;
+                };
+                let mo = self
+                    .moments
+                    .entry(t.name.clone())
+                    .or_insert_with(|| Moments {
+                        m: vec![0.0; g.len()],
+                        v: vec![0.0; g.len()],
+                    });
+                for i in 0..t.values.len() {
+                    let gi = g[i] * coef;
+                    let w = t.values[i] * decay;
+                    mo.m[i] = b1 * mo.m[i] + (1.0 - b1) * gi;
+                    mo.v[i] = b2 * mo.v[i] + (1.0 - b2) * gi * gi;
+                    let denom = mo.v[i].sqrt() / bc2_sqrt + eps;
+                    t.values[i] = w - step_size * mo.m[i] / denom;
+                }
+                updated.insert(t.name, t.values);
+            }
+            p.set(&updated)?;
+        }
+        self.accumulated.clear();
+        Ok(StepStats { grad_norm: norm })
+    }
+
+    fn save(
+        &mut self,
+        dir: &Path,
+        meta: &CheckpointMeta,
+        log: &[LossRow],
+    ) -> Result<(), NodeError> {
+        let values = self.all_values()?;
+        let mut metadata = HashMap::new();
+        metadata.insert("format".to_string(), FORMAT.to_string());
+        metadata.insert("step".to_string(), meta.step.to_string());
+        metadata.insert("graph".to_string(), meta.graph.clone());
+        metadata.insert("adam_steps".to_string(), self.adam_steps.to_string());
+        // Parameters only: what inference graphs load.
+        let model: Vec<(String, Vec<usize>, &[f32])> = values
+            .iter()
+            .map(|t| (t.name.clone(), t.shape.clone(), t.values.as_slice()))
+            .collect();
+        let model_bytes = serialize(&model, &metadata)?;
+        let mut full = model.clone();
+        for t in &values {
+            if let Some(mo) = self.moments.get(&t.name) {
+                full.push((
+                    format!("optimizer.exp_avg.{}", t.name),
+                    t.shape.clone(),
+                    &mo.m,
+                ));
+                full.push((
+                    format!("optimizer.exp_avg_sq.{}", t.name),
+                    t.shape.clone(),
+                    &mo.v,
+                ));
+            }
+        }
+        let full_bytes = serialize(&full, &metadata)?;
+        write(&dir.join(CHECKPOINT), &full_bytes)?;
+        write(&dir.join(MODEL), &model_bytes)?;
+        let png = dir.join(CURVE);
+        let curve = crate::train::curve::render(log, &meta.graph);
+        let mut bytes = Vec::new();
+        curve
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Png,
+            )
+            .map_err(|e| NodeError::file(&png, format!("cannot encode the loss curve: {e}")))?;
+        write(&png, &bytes)
+    }
+
+    fn has_checkpoint(&self, dir: &Path) -> bool {
+        dir.join(CHECKPOINT).is_file()
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<CheckpointMeta, NodeError> {
+        let path = dir.join(CHECKPOINT);
+        let bytes = std::fs::read(&path).map_err(|e| NodeError::io(&path, e))?;
+        let (_, header) = SafeTensors::read_metadata(&bytes)
+            .map_err(|e| NodeError::file(&path, format!("not a safetensors file: {e}")))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        if meta.get("format").map(String::as_str) != Some(FORMAT) {
+            return Err(NodeError::file(
+                &path,
+                format!("not an mvsflow training checkpoint (expected format `{FORMAT}`)"),
+            ));
+        }
+        let number = |key: &str| -> Result<u64, NodeError> {
+            meta.get(key)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| NodeError::file(&path, format!("checkpoint metadata lacks `{key}`")))
+        };
+        let step = number("step")? as usize;
+        let adam_steps = number("adam_steps")?;
+        let graph = meta.get("graph").cloned().unwrap_or_default();
+        let st = SafeTensors::deserialize(&bytes)
+            .map_err(|e| NodeError::file(&path, format!("cannot read checkpoint: {e}")))?;
+        let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, String> {
+            let t = st.tensor(name).map_err(|_| format!("missing `{name}`"))?;
+            if t.shape() != shape || t.dtype() != Dtype::F32 {
+                return Err(format!(
+                    "`{name}`: checkpoint {:?} {:?}, graph expects F32 {shape:?}",
+                    t.dtype(),
+                    t.shape()
+                ));
+            }
+            Ok(t.data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
+        };
+        let current = self.all_values()?;
+        let mut problems = Vec::new();
+        let mut values = HashMap::new();
+        let mut moments = HashMap::new();
+        let expected: std::collections::HashSet<&str> =
+            current.iter().map(|t| t.name.as_str()).collect();
+        for t in &current {
+            match read(&t.name, &t.shape) {
+                Ok(v) => {
+                    values.insert(t.name.clone(), v);
+                }
+                Err(e) => problems.push(e),
+            }
+            let m = read(&format!("optimizer.exp_avg.{}", t.name), &t.shape);
+            let v = read(&format!("optimizer.exp_avg_sq.{}", t.name), &t.shape);
+            if let (Ok(m), Ok(v)) = (m, v) {
+                moments.insert(t.name.clone(), Moments { m, v });
+            }
+        }
+        for name in st.names() {
+            if !name.starts_with("optimizer.") && !expected.contains(&name[..]) {
+                problems.push(format!(
+                    "unexpected `{name}` (not a parameter of this graph)"
+                ));
+            }
+        }
+        if !problems.is_empty() {
+            problems.sort();
+            return Err(NodeError::file(
+                &path,
+                format!(
+                    "the checkpoint does not fit this graph (was it written by another graph?):\n  {}",
+                    problems.join("\n  ")
+                ),
+            ));
+        }
+        for p in self.params()?.to_vec() {
+            p.set(&values)?;
+        }
+        self.moments = moments;
+        self.adam_steps = adam_steps;
+        self.accumulated.clear();
+        Ok(CheckpointMeta { step, graph })
+    }
+}
+
+fn serialize(
+    tensors: &[(String, Vec<usize>, &[f32])],
+    metadata: &HashMap<String, String>,
+) -> Result<Vec<u8>, NodeError> {
+    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(n, s, v)| {
+            (
+                n.clone(),
+                s.clone(),
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            )
+        })
+        .collect();
+    let views = raw
+        .iter()
+        .map(|(n, s, b)| {
+            TensorView::new(Dtype::F32, s.clone(), b)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| NodeError::msg(format!("tensor `{n}`: {e}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    safetensors::serialize(views, Some(metadata.clone()))
+        .map_err(|e| NodeError::msg(format!("cannot serialise the checkpoint: {e}")))
+}
+
+fn write(path: &PathBuf, bytes: &[u8]) -> Result<(), NodeError> {
+    mvsflow_core::output::write_atomic(path, |w| w.write_all(bytes))
+        .map_err(|e| NodeError::io(path, e))
+}
