@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+mod ablate;
 use mvsflow_core::executor::{self, ExecOptions};
 use mvsflow_core::{Registry, graph, output, registry};
 
@@ -126,6 +128,35 @@ enum Command {
         #[arg(long, value_name = "N", default_value_t = 0)]
         threads: usize,
         /// Never draw the progress bar.
+        #[arg(long)]
+        no_progress: bool,
+    },
+    /// Train every graph of an ablation set, score each on held-out scenes, and
+    /// write results.md, results.png and results.json.
+    Ablate {
+        /// The training graphs (e.g. graphs/ablations/loss-*.toml).
+        #[arg(required = true)]
+        graphs: Vec<PathBuf>,
+        /// The evaluation graph (needs a `weights` parameter and an eval.depth_summary node).
+        #[arg(
+            long,
+            default_value = "graphs/eval-synthetic.toml",
+            value_name = "GRAPH"
+        )]
+        eval: PathBuf,
+        /// Results directory; each graph trains into <out>/<graph name>/.
+        #[arg(long, default_value = "out/ablation", value_name = "DIR")]
+        out: PathBuf,
+        /// Override a parameter of every training graph (e.g. steps=300).
+        #[arg(long = "set", value_name = "NAME=VALUE", value_parser = parse_set)]
+        sets: Vec<(String, String)>,
+        /// Override a parameter of the evaluation graph (e.g. samples=4).
+        #[arg(long = "eval-set", value_name = "NAME=VALUE", value_parser = parse_set)]
+        eval_sets: Vec<(String, String)>,
+        /// CPU worker threads (default: one per core).
+        #[arg(long, value_name = "N", default_value_t = 0)]
+        threads: usize,
+        /// Never draw progress bars.
         #[arg(long)]
         no_progress: bool,
     },
@@ -276,6 +307,23 @@ fn main() -> ExitCode {
             };
             eval(&pred, &gt, &params, json.as_deref())
         }
+        Command::Ablate {
+            graphs,
+            eval,
+            out,
+            sets,
+            eval_sets,
+            threads,
+            no_progress,
+        } => ablate::run(&ablate::AblateArgs {
+            graphs,
+            eval,
+            out,
+            sets,
+            eval_sets,
+            threads,
+            progress: !no_progress,
+        }),
         Command::Train {
             graph,
             sets,

@@ -377,7 +377,7 @@ fn train_inner(
     let log = Arc::new(OutputLog::default());
     let began = Instant::now();
     let offset = report.log.last().map_or(0.0, |r| r.seconds);
-    let save = |trainer: &mut dyn Trainer, step: usize, rows: &[LossRow]| {
+    let write_log = |rows: &[LossRow]| {
         let text: String = std::iter::once(LossRow::HEADER.to_string())
             .chain(rows.iter().map(LossRow::csv))
             .map(|l| l + "\n")
@@ -387,7 +387,9 @@ fn train_inner(
                 path: csv.clone(),
                 source: e,
             }
-        })?;
+        })
+    };
+    let save = |trainer: &mut dyn Trainer, step: usize, rows: &[LossRow]| {
         trainer
             .save(
                 &opts.out_dir,
@@ -465,12 +467,28 @@ fn train_inner(
             seconds: offset + began.elapsed().as_secs_f64(),
         });
         report.steps_done = step + 1;
+        // The log is rewritten every step (it is small), so it can be
+        // watched during a run; rows past the last checkpoint are dropped
+        // again by --resume.
+        write_log(&report.log)?;
         let done_here = (step + 1 - start) as f64;
         bar.set_message(format!(
             "loss {loss:.4} lr {lr:.2e} {:.2} steps/s",
             done_here / began.elapsed().as_secs_f64().max(1e-9)
         ));
         bar.set_position((step + 1) as u64);
+        // Without a terminal the bar is hidden: a line per 2% instead.
+        let every = (settings.steps / 50).max(1);
+        if opts.progress && bar.is_hidden() && ((step + 1) % every == 0 || step + 1 == end) {
+            let rate = done_here / began.elapsed().as_secs_f64().max(1e-9);
+            eprintln!(
+                "train step {}/{}: loss {loss:.5} lr {lr:.2e} grad-norm {:.3} {rate:.2} steps/s eta {:.0} s",
+                step + 1,
+                settings.steps,
+                stats.grad_norm,
+                (end - step - 1) as f64 / rate.max(1e-9)
+            );
+        }
         if (step + 1) % settings.checkpoint_every == 0 || step + 1 == end {
             save(trainer, step + 1, &report.log)?;
         }

@@ -693,19 +693,19 @@ impl NodeFactory for Factory {
         ))
         .param(ParamSpec::choice(
             "mode",
-            &["scene", "train"],
+            &["scene", "stream"],
             "scene",
-            "scene: one scene, one item per view; train: a deterministic stream of `samples` random scenes (objects, distances, baselines, textures), one sample each",
+            "scene: one scene, one item per view; stream: a deterministic stream of `samples` random scenes (objects, distances, baselines, textures), one random reference view each (training, held-out evaluation)",
         ))
         .param(
-            ParamSpec::int("samples", 100_000, "train: length of the sample stream")
+            ParamSpec::int("samples", 100_000, "stream: length of the sample stream")
                 .range(1.0, 1e9),
         )
         .param(
             ParamSpec::int(
                 "crop_width",
                 0,
-                "train: crop width after the random scale (0 = the whole image)",
+                "stream: crop width after the random scale (0 = the whole image)",
             )
             .range(0.0, 4096.0),
         )
@@ -713,14 +713,14 @@ impl NodeFactory for Factory {
             ParamSpec::int(
                 "crop_height",
                 0,
-                "train: crop height after the random scale (0 = the whole image)",
+                "stream: crop height after the random scale (0 = the whole image)",
             )
             .range(0.0, 4096.0),
         )
         .param(ParamSpec::bool(
             "augment",
             true,
-            "train: random scale 2^U(-0.15, 0.5) of every sample before the crop (reference augmentation)",
+            "stream: random scale 2^U(-0.15, 0.5) of every sample before the crop (reference augmentation)",
         ))
     }
 
@@ -742,7 +742,7 @@ impl NodeFactory for Factory {
             ..SceneParams::default()
         };
         let unit_scale = params.str("scale")? == "unit";
-        if params.str("mode")? == "train" {
+        if params.str("mode")? == "stream" {
             let crop = (params.usize("crop_width")?, params.usize("crop_height")?);
             let (w, h) = (scene_params.width as usize, scene_params.height as usize);
             let crop = (
