@@ -11,3 +11,4 @@ mod network;
 mod plugins;
 mod readme;
 mod scenes;
+mod train;

@@ -426,13 +426,23 @@ fn train_inner(
             let trainer_ref = &mut *trainer;
             let losses_ref = &mut losses;
             sched.loss_tap = Some(Box::new(move |node, item, value| {
-                let l = trainer_ref
-                    .accumulate(value)
-                    .map_err(|source| ExecError::Node {
+                // The backward pass runs tensor kernels; a panic in one is
+                // reported like a node's, not allowed to end the process.
+                let outcome = catch_unwind(AssertUnwindSafe(|| trainer_ref.accumulate(value)));
+                let l = match outcome {
+                    Ok(r) => r.map_err(|source| ExecError::Node {
                         node: graph.nodes[node].id.clone(),
                         item: Some(item.name.clone()),
                         source,
-                    })?;
+                    })?,
+                    Err(panic) => {
+                        return Err(ExecError::Panic {
+                            node: format!("{} (backward)", graph.nodes[node].id),
+                            item: Some(item.name.clone()),
+                            message: panic_message(&panic),
+                        });
+                    }
+                };
                 losses_ref.push(l);
                 Ok(())
             }));

@@ -94,12 +94,7 @@ pub fn sequence_loss(
     let n = predictions.len();
     let mut total: Option<Tensor<1>> = None;
     for (i, pred) in predictions.iter().enumerate() {
-        let up = interpolate(
-            pred.clone(),
-            InterpolateOptions::new(InterpolateMode::Bilinear)
-                .with_align_corners(true)
-                .with_output_size([height, width]),
-        );
+        let up = upsample(pred.clone(), height, width);
         let e_disp = (up.clone() - disp_gt.clone()).abs();
         let e_depth = (inv(up) - gt_depth.clone())
             .abs()
@@ -114,6 +109,60 @@ pub fn sequence_loss(
         });
     }
     total.unwrap_or_else(|| Tensor::zeros([1], &disp_gt.device()))
+}
+
+/// Bilinear, align-corners upsampling of (B, 1, h, w) to (B, 1, H, W).
+/// On the CPU burn's `interpolate`; elsewhere the same map as two matrix
+/// products `Ry · x · Rxᵀ` (burn's wgpu backend has no backward for
+/// bilinear interpolation, and a matmul is differentiable everywhere).
+pub fn upsample(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
+    if crate::net::sampled_dot::on_cpu(&x.device()) {
+        interpolate(
+            x,
+            InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(true)
+                .with_output_size([height, width]),
+        )
+    } else {
+        upsample_matmul(x, height, width)
+    }
+}
+
+/// The align-corners bilinear weights from `n` to `m` samples, (m, n).
+fn bilinear_matrix(m: usize, n: usize) -> Vec<f32> {
+    let mut r = vec![0.0f32; m * n];
+    for i in 0..m {
+        let src = if m > 1 {
+            i as f64 * (n as f64 - 1.0) / (m as f64 - 1.0)
+        } else {
+            0.0
+        };
+        let j0 = (src.floor() as usize).min(n - 1);
+        let j1 = (j0 + 1).min(n - 1);
+        let t = (src - j0 as f64) as f32;
+        r[i * n + j0] += 1.0 - t;
+        r[i * n + j1] += t;
+    }
+    r
+}
+
+/// [`upsample`] as two matrix products (any device, differentiable).
+pub fn upsample_matmul(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
+    use burn::tensor::TensorData;
+    let [b, c, h, w] = x.dims();
+    let device = x.device();
+    let ry = Tensor::<2>::from_data(
+        TensorData::new(bilinear_matrix(height, h), [height, h]),
+        &device,
+    );
+    let rxt = Tensor::<2>::from_data(
+        TensorData::new(bilinear_matrix(width, w), [width, w]),
+        &device,
+    )
+    .transpose();
+    let x3 = x.reshape([b * c, h, w]);
+    let y = ry.unsqueeze::<3>().matmul(x3).matmul(rxt.unsqueeze::<3>());
+    y.reshape([b, c, height, width])
 }
 
 #[cfg(test)]
@@ -231,6 +280,26 @@ mod tests {
         ];
         for (name, got, tol) in picked {
             check(name, &got, v.get(name), tol);
+        }
+    }
+
+    #[test]
+    fn matmul_upsampling_equals_interpolate() {
+        let device = Device::flex();
+        let x = Tensor::<4>::random(
+            [2, 1, 6, 8],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        for (hh, ww) in [(24, 32), (13, 17), (6, 8)] {
+            let a = values(upsample(x.clone(), hh, ww));
+            let b = values(upsample_matmul(x.clone(), hh, ww));
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-6, "{hh}x{ww}: {worst}");
         }
     }
 

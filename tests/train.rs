@@ -1,0 +1,378 @@
+//! `mvsflow train` and `mvsflow ablate` on a tiny training graph (32x24
+//! crops, one GRU iteration per stage): learning, exact resume, checkpoint
+//! safety, bad settings, wgpu, and the ablation runner.
+
+use std::path::{Path, PathBuf};
+
+use crate::common::{expect_clean_failure, mvsflow, project_root, stderr, stdout};
+
+/// A tiny training graph in `dir`, using the repository's network subgraph.
+fn tiny_graph(dir: &Path, name: &str) -> PathBuf {
+    let net = project_root().join("graphs/cer-mvs-net.toml");
+    let text = format!(
+        r#"[graph]
+name = "{name}"
+
+[params]
+lr = 1e-3
+steps = 4
+samples = 1000
+aggregation = ["mean"]
+device = "auto"
+loss = "dynamic"
+
+[weights.cer]
+path = ""
+
+[train]
+steps = "${{steps}}"
+batch = 1
+lr = "${{lr}}"
+schedule = "constant"
+seed = 3
+checkpoint_every = 2
+
+[nodes.samples]
+type = "io.synthetic_scene"
+mode = "stream"
+samples = "${{samples}}"
+width = 40
+height = 32
+views = 3
+neighbours = 1
+crop_width = 32
+crop_height = 24
+
+[nodes.net]
+type = "graph"
+file = "{net}"
+inputs = {{ views = "samples.views" }}
+iterations = 1
+aggregation = "${{aggregation}}"
+net_device = "${{device}}"
+
+[nodes.loss]
+type = "train.loss"
+inputs = {{ state = "net.state", gt = "samples.depth" }}
+variant = "${{loss}}"
+"#,
+        net = net.display()
+    );
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn train(graph: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train",
+        graph.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+    ];
+    args.extend_from_slice(extra);
+    mvsflow(&args)
+}
+
+fn losses(dir: &Path) -> Vec<f64> {
+    std::fs::read_to_string(dir.join("loss.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
+        .collect()
+}
+
+fn ok(o: &std::process::Output) {
+    assert!(
+        o.status.success(),
+        "stdout: {}\nstderr: {}",
+        stdout(o),
+        stderr(o)
+    );
+}
+
+#[test]
+fn training_learns_and_resumes_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let g = tiny_graph(tmp.path(), "tiny-train");
+    // Straight through.
+    let a = tmp.path().join("a");
+    ok(&train(&g, &a, &["--set", "steps=6"]));
+    for f in [
+        "model.safetensors",
+        "checkpoint.safetensors",
+        "loss.csv",
+        "loss.png",
+    ] {
+        assert!(a.join(f).is_file(), "{f} missing");
+    }
+    assert_eq!(losses(&a).len(), 6);
+    // Stopped after 3 steps (checkpoint at 3, the end of that run), resumed.
+    let b = tmp.path().join("b");
+    ok(&train(&g, &b, &["--set", "steps=6", "--max-steps", "3"]));
+    assert_eq!(losses(&b).len(), 3);
+    let o = train(&g, &b, &["--set", "steps=6", "--resume"]);
+    ok(&o);
+    assert!(
+        stdout(&o).contains("trained steps 3..6 of 6"),
+        "{}",
+        stdout(&o)
+    );
+    assert_eq!(
+        losses(&a),
+        losses(&b),
+        "the resumed run saw the same losses"
+    );
+    let tensors = |d: &Path| {
+        let bytes = std::fs::read(d.join("model.safetensors")).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let mut all: Vec<(String, Vec<u8>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.data().to_vec()))
+            .collect();
+        all.sort();
+        all
+    };
+    assert!(
+        tensors(&a) == tensors(&b),
+        "a resumed run ends with exactly the same parameters"
+    );
+    // The model loads as inference weights (keys as in published checkpoints).
+    let model =
+        safetensors::SafeTensors::deserialize(&std::fs::read(a.join("model.safetensors")).unwrap())
+            .unwrap()
+            .names()
+            .into_iter()
+            .map(String::from)
+            .collect::<Vec<_>>();
+    assert!(
+        model.contains(&"module.fnet.conv1.weight".to_string()),
+        "{model:?}"
+    );
+    assert!(model.contains(&"module.update_block.gru.convz.weight".to_string()));
+    assert_eq!(model.len(), 62, "{model:?}");
+
+    // One sample over and over: the loss must fall.
+    let c = tmp.path().join("c");
+    ok(&train(
+        &g,
+        &c,
+        &[
+            "--set",
+            "steps=12",
+            "--set",
+            "samples=1",
+            "--set",
+            "lr=2e-3",
+        ],
+    ));
+    let l = losses(&c);
+    let tail = l[9..].iter().sum::<f64>() / 3.0;
+    assert!(tail < 0.8 * l[0], "loss did not fall: {l:?}");
+
+    // Resume refuses another graph's checkpoint, and a run without --resume
+    // refuses to overwrite one.
+    let err = expect_clean_failure(&train(
+        &g,
+        &a,
+        &[
+            "--set",
+            "aggregation=[\"mean\", \"max\"]",
+            "--resume",
+            "--set",
+            "steps=8",
+        ],
+    ));
+    assert!(err.contains("does not fit this graph"), "{err}");
+    assert!(
+        err.contains("module.update_block.corr_encoder.0.weight"),
+        "{err}"
+    );
+    let other = tiny_graph(tmp.path(), "other-graph");
+    let err = expect_clean_failure(&train(&other, &a, &["--resume", "--set", "steps=8"]));
+    assert!(err.contains("written by graph `tiny-train`"), "{err}");
+    let err = expect_clean_failure(&train(&g, &a, &[]));
+    assert!(err.contains("pass --resume"), "{err}");
+    let err = expect_clean_failure(&train(&g, &tmp.path().join("none"), &["--resume"]));
+    assert!(err.contains("no checkpoint"), "{err}");
+
+    // A checkpoint that cannot be written (file-size limit: "disk full")
+    // fails the run and leaves the last good checkpoint as it was.
+    #[cfg(target_os = "linux")]
+    {
+        let before = std::fs::read(b.join("checkpoint.safetensors")).unwrap();
+        let script = format!(
+            "trap '' XFSZ; ulimit -f 6000; exec {} train {} --out {} --no-progress --resume --set steps=8",
+            crate::common::mvsflow_bin().display(),
+            g.display(),
+            b.display()
+        );
+        let o = std::process::Command::new("bash")
+            .args(["-c", &script])
+            .output()
+            .unwrap();
+        let err = expect_clean_failure(&o);
+        assert!(err.contains("checkpoint"), "{err}");
+        assert!(err.contains("is intact; continue with --resume"), "{err}");
+        assert_eq!(
+            std::fs::read(b.join("checkpoint.safetensors")).unwrap(),
+            before
+        );
+        let leftovers: Vec<_> = std::fs::read_dir(&b)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains(".tmp-"))
+            .collect();
+        assert!(leftovers.is_empty(), "{leftovers:?}");
+    }
+}
+
+#[test]
+fn bad_train_settings_are_located() {
+    let tmp = tempfile::tempdir().unwrap();
+    let g = tiny_graph(tmp.path(), "tiny-bad");
+    let o = mvsflow(&["validate", g.to_str().unwrap(), "--set", "lr=0"]);
+    let err = expect_clean_failure(&o);
+    assert!(
+        err.contains("[train] `lr`: expected peak learning rate (> 0), found 0"),
+        "{err}"
+    );
+    assert!(err.contains("tiny-bad.toml:"), "{err}");
+    let text = std::fs::read_to_string(&g)
+        .unwrap()
+        .replace("checkpoint_every = 2", "checkpoint_evry = 2");
+    std::fs::write(&g, text).unwrap();
+    let err = expect_clean_failure(&mvsflow(&["validate", g.to_str().unwrap()]));
+    assert!(
+        err.contains("unknown key `checkpoint_evry` in [train]"),
+        "{err}"
+    );
+    assert!(err.contains("did you mean `checkpoint_every`?"), "{err}");
+    // A graph without [train] or without a loss cannot train.
+    let demo = project_root().join("graphs/demo.toml");
+    let err = expect_clean_failure(&train(&demo, &tmp.path().join("d"), &[]));
+    assert!(err.contains("has no [train] table"), "{err}");
+}
+
+/// A few steps on wgpu (Mesa's software driver on CI); without an adapter
+/// the nodes fall back to the CPU, which the note says.
+#[test]
+fn training_runs_on_wgpu() {
+    let tmp = tempfile::tempdir().unwrap();
+    let g = tiny_graph(tmp.path(), "tiny-gpu");
+    let out = tmp.path().join("gpu");
+    let o = train(&g, &out, &["--set", "device=gpu", "--set", "steps=2"]);
+    ok(&o);
+    if stderr(&o).contains("running on the CPU") {
+        eprintln!("note: no GPU adapter; the wgpu training test ran on the CPU");
+    }
+    let l = losses(&out);
+    assert_eq!(l.len(), 2);
+    assert!(l.iter().all(|x| x.is_finite() && *x > 0.0), "{l:?}");
+}
+
+#[test]
+fn ablation_runner_trains_scores_and_tabulates() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("ablation");
+    let root = project_root();
+    let graphs = [
+        root.join("graphs/ablations/aggregation-mean-max.toml"),
+        root.join("graphs/ablations/loss-depth.toml"),
+    ];
+    let o = mvsflow(&[
+        "ablate",
+        graphs[0].to_str().unwrap(),
+        graphs[1].to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+        "--set",
+        "steps=1",
+        "--set",
+        "iterations=1",
+        "--set",
+        "crop_width=32",
+        "--set",
+        "crop_height=24",
+        "--eval-set",
+        "samples=1",
+        "--eval-set",
+        "width=64",
+        "--eval-set",
+        "height=48",
+        "--eval-set",
+        "iterations=1",
+    ]);
+    ok(&o);
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("| aggregation-mean-max | 1 |"), "{md}");
+    assert!(md.contains("| loss-depth | 1 |"), "{md}");
+    assert!(md.contains("< 1% |"), "{md}");
+    assert!(out.join("results.png").is_file());
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(json.as_array().unwrap().len(), 2);
+    // The second invocation reuses the finished runs.
+    let o2 = mvsflow(&[
+        "ablate",
+        graphs[1].to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+        "--set",
+        "steps=1",
+        "--set",
+        "iterations=1",
+        "--set",
+        "crop_width=32",
+        "--set",
+        "crop_height=24",
+        "--eval-set",
+        "samples=1",
+        "--eval-set",
+        "width=64",
+        "--eval-set",
+        "height=48",
+        "--eval-set",
+        "iterations=1",
+    ]);
+    ok(&o2);
+    assert!(stdout(&o2).contains("already trained"), "{}", stdout(&o2));
+}
+
+/// Every ablation graph is the training graph with exactly the one
+/// parameter its name says changed.
+#[test]
+fn ablation_graphs_change_one_parameter() {
+    let dir = project_root().join("graphs/ablations");
+    let mut seen = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let path = e.unwrap().path();
+        let name = path.file_stem().unwrap().to_string_lossy().into_owned();
+        let Some((kind, _)) = name.split_once('-') else {
+            continue;
+        };
+        if kind != "loss" && kind != "aggregation" {
+            continue;
+        }
+        let doc: toml_edit::DocumentMut = std::fs::read_to_string(&path).unwrap().parse().unwrap();
+        assert_eq!(
+            doc["graph"]["extends"].as_str(),
+            Some("../train-synthetic.toml"),
+            "{name}"
+        );
+        let params = doc["params"].as_table().unwrap();
+        assert_eq!(params.len(), 1, "{name}");
+        assert!(params.contains_key(kind), "{name}");
+        assert!(
+            doc.get("nodes").is_none() && doc.get("train").is_none(),
+            "{name}"
+        );
+        seen += 1;
+    }
+    assert_eq!(seen, 8);
+}
