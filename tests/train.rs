@@ -376,3 +376,76 @@ fn ablation_graphs_change_one_parameter() {
     }
     assert_eq!(seen, 8);
 }
+
+/// `io.mvsnet_scene` with GT depth PFMs (DTU / BlendedMVS training folders)
+/// feeds the same training graph; a missing PFM and an unconfigured `depth`
+/// port are clear errors.
+#[test]
+fn training_reads_mvsnet_folders_with_gt_depth() {
+    use crate::common::{small_scene, write_mvsnet};
+    let tmp = tempfile::tempdir().unwrap();
+    let scene_dir = tmp.path().join("scan1");
+    let scene = small_scene(3);
+    write_mvsnet(&scene_dir, &scene);
+    std::fs::create_dir_all(scene_dir.join("depths")).unwrap();
+    for i in 0..3 {
+        let depth = scene.render(i).unwrap().gt_depth.unwrap();
+        let mut f = std::fs::File::create(scene_dir.join(format!("depths/{i:08}.pfm"))).unwrap();
+        mvsflow_nodes::io::pfm::write_pfm(&mut f, &depth).unwrap();
+    }
+    let net = project_root().join("graphs/cer-mvs-net.toml");
+    let graph = |depth: &str| {
+        format!(
+            r#"[graph]
+name = "mvsnet-train"
+
+[weights.cer]
+path = ""
+
+[train]
+steps = 3
+batch = 1
+checkpoint_every = 3
+
+[nodes.scene]
+type = "io.mvsnet_scene"
+dir = "{dir}"
+neighbours = 1
+{depth}
+
+[nodes.net]
+type = "graph"
+file = "{net}"
+inputs = {{ views = "scene.views" }}
+iterations = 1
+
+[nodes.loss]
+type = "train.loss"
+inputs = {{ state = "net.state", gt = "scene.depth" }}
+"#,
+            dir = scene_dir.display(),
+            net = net.display()
+        )
+    };
+    let g = crate::common::write_graph(
+        tmp.path(),
+        "ok.toml",
+        &graph("depth = \"depths/{id:08}.pfm\""),
+    );
+    ok(&train(&g, &tmp.path().join("run"), &[]));
+    // One epoch: every view of the scan once.
+    let l = losses(&tmp.path().join("run"));
+    assert_eq!(l.len(), 3);
+    assert!(l.iter().all(|x| x.is_finite()), "{l:?}");
+
+    std::fs::remove_file(scene_dir.join("depths/00000001.pfm")).unwrap();
+    let err = expect_clean_failure(&train(&g, &tmp.path().join("run2"), &[]));
+    assert!(err.contains("depths/00000001.pfm"), "{err}");
+
+    let g = crate::common::write_graph(tmp.path(), "nodepth.toml", &graph(""));
+    let err = expect_clean_failure(&train(&g, &tmp.path().join("run3"), &[]));
+    assert!(
+        err.contains("produced no `depth` output, which node `loss` needs"),
+        "{err}"
+    );
+}

@@ -1067,6 +1067,22 @@ impl<'g> Scheduler<'g> {
                         state.values.insert((i, port), v);
                     }
                 }
+                // A declared output that a node downstream needs but this
+                // run did not produce would leave the item waiting forever.
+                if let Some(e) = self.graph.edges.iter().find(|e| {
+                    e.from == i
+                        && state.needed[e.to]
+                        && !state.values.contains_key(&(i, e.from_port.clone()))
+                }) {
+                    return Err(ExecError::Node {
+                        node: self.graph.nodes[i].id.clone(),
+                        item: Some(item_name),
+                        source: NodeError::msg(format!(
+                            "produced no `{}` output, which node `{}` needs (is the node configured to produce it?)",
+                            e.from_port, self.graph.nodes[e.to].id
+                        )),
+                    });
+                }
                 state.remaining -= 1;
                 if self.graph.nodes[i].descriptor.kind == NodeKind::Source {
                     state.loading = state.loading.saturating_sub(1);

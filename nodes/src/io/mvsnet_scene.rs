@@ -49,7 +49,17 @@ impl NodeFactory for Factory {
             .param(ParamSpec::string("image_dir", "images", "Image folder inside `dir` (%08d.jpg or .png)"))
             .param(ParamSpec::string("cam_dir", "cams", "Camera folder inside `dir` (%08d_cam.txt)"))
             .param(ParamSpec::string("pair_file", "pair.txt", "View-selection file inside `dir`"))
+            .param(ParamSpec::string(
+                "depth",
+                "",
+                "Ground-truth depth PFM of a view inside `dir`, `{id}` = view id, `{id:04}` / `{id:08}` zero-padded (DTU training: `Depths/scan1_train/depth_map_{id:04}.pfm`; BlendedMVS: `rendered_depth_maps/{id:08}.pfm`); \"\" = none",
+            ))
             .output(PortSpec::new("views", scene::VIEW_SET, "A reference view and its neighbours"))
+            .output(PortSpec::new(
+                "depth",
+                scene::DEPTH_MAP,
+                "Ground-truth depth of the reference view (only with `depth`; training, evaluation)",
+            ))
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
@@ -66,6 +76,17 @@ enum ScaleRule {
 
 pub struct MvsnetScene {
     plan: ScenePlan,
+    dir: std::path::PathBuf,
+    /// The `depth` template ("" = none).
+    depth: String,
+}
+
+/// `template` with `{id}`, `{id:04}` and `{id:08}` replaced by `id`.
+pub fn depth_file(template: &str, id: usize) -> String {
+    template
+        .replace("{id:08}", &format!("{id:08}"))
+        .replace("{id:04}", &format!("{id:04}"))
+        .replace("{id}", &id.to_string())
 }
 
 impl MvsnetScene {
@@ -173,8 +194,16 @@ impl MvsnetScene {
             entries.len(),
             views.len()
         );
+        let depth = params.str("depth")?.to_string();
+        if !depth.is_empty() && !depth.contains("{id") {
+            return Err(NodeError::msg(format!(
+                "parameter `depth` = \"{depth}\" names no view: write `{{id}}`, `{{id:04}}` or `{{id:08}}` where the view id goes"
+            )));
+        }
         Ok(MvsnetScene {
             plan: ScenePlan::new(views, items),
+            dir: dir.to_path_buf(),
+            depth,
         })
     }
 
@@ -190,7 +219,25 @@ impl SourceNode for MvsnetScene {
     }
 
     fn load(&self, _ctx: &RunCtx, item: &ItemKey) -> Result<Outputs, NodeError> {
-        Ok(Outputs::new().with("views", self.load_item(item)?))
+        let views = self.load_item(item)?;
+        if self.depth.is_empty() {
+            return Ok(Outputs::new().with("views", views));
+        }
+        let path = self
+            .dir
+            .join(depth_file(&self.depth, views.reference.index));
+        let depth = crate::io::pfm::read_pfm(&path)?;
+        let (w, h) = (views.reference.camera.width, views.reference.camera.height);
+        if crate::scene::resolution_scale((depth.width, depth.height), (w, h)).is_none() {
+            return Err(NodeError::file(
+                &path,
+                format!(
+                    "ground-truth depth is {}x{} but image {} is {w}x{h}: not the same view at another resolution",
+                    depth.width, depth.height, views.reference.name
+                ),
+            ));
+        }
+        Ok(Outputs::new().with("views", views).with("depth", depth))
     }
 }
 
