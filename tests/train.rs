@@ -20,9 +20,10 @@ samples = 1000
 aggregation = ["mean"]
 device = "auto"
 loss = "dynamic"
+weights = ""
 
 [weights.cer]
-path = ""
+path = "${{weights}}"
 
 [train]
 steps = "${{steps}}"
@@ -448,4 +449,54 @@ inputs = {{ state = "net.state", gt = "scene.depth" }}
         err.contains("produced no `depth` output, which node `loss` needs"),
         "{err}"
     );
+}
+
+/// A published `.pth` checkpoint initialises training: after one step at
+/// a negligible learning rate the model holds the published weights (the
+/// parity vectors keep them also as .safetensors, same keys).
+#[test]
+fn training_starts_from_a_pth_checkpoint() {
+    let Some(dir) = mvsflow_nodes::net::parity::parity_dir() else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let g = tiny_graph(tmp.path(), "from-pth");
+    let out = tmp.path().join("run");
+    let set = format!("weights={}", dir.join("weights.pth").display());
+    ok(&train(
+        &g,
+        &out,
+        &["--set", &set, "--set", "steps=1", "--set", "lr=1e-12"],
+    ));
+    let read = |p: PathBuf| std::fs::read(p).unwrap();
+    let (ours, theirs) = (
+        read(out.join("model.safetensors")),
+        read(dir.join("weights.safetensors")),
+    );
+    let ours = safetensors::SafeTensors::deserialize(&ours).unwrap();
+    let theirs = safetensors::SafeTensors::deserialize(&theirs).unwrap();
+    let f32s = |b: &[u8]| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    };
+    let mut compared = 0;
+    for (name, t) in theirs.tensors() {
+        let key = if name.starts_with("module.") {
+            name.clone()
+        } else {
+            format!("module.{name}")
+        };
+        let Ok(o) = ours.tensor(&key) else { continue };
+        let (a, b) = (f32s(o.data()), f32s(t.data()));
+        assert_eq!(a.len(), b.len(), "{key}");
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-6, "{key}: {worst}");
+        compared += 1;
+    }
+    assert!(compared >= 40, "only {compared} tensors matched by name");
 }
