@@ -72,10 +72,12 @@ fn network_graph_equals_network_function() {
             .iter()
             .map(|&j| std::sync::Arc::new(scene.render(j).unwrap()))
             .collect();
+        // The scene's scale rule (`scale = "auto"`, the default).
+        let scale = mvsflow_nodes::io::synthetic_scene::auto_scale(&reference);
         let views = ViewSet {
             reference,
             neighbours,
-            scale: 1.0,
+            scale,
         };
         let input = prepare(&views, 1.0, &device).unwrap();
         let v = input.poses.len();
@@ -96,7 +98,13 @@ fn network_graph_equals_network_function() {
             .unwrap();
         let expected: Vec<f32> = disp
             .iter()
-            .map(|&d| if d > 0.0 { 1.0 / d } else { 0.0 })
+            .map(|&d| {
+                if d > 0.0 {
+                    (1.0 / (d as f64 * scale)) as f32
+                } else {
+                    0.0
+                }
+            })
             .collect();
         let written = pfm::read_pfm(out.path().join(format!("depth/{i:08}.pfm"))).unwrap();
         assert_eq!((written.width, written.height), (16, 12), "1/4 resolution");
