@@ -289,3 +289,86 @@ fn subgraph_file_missing_and_self_include() {
     let main = "[nodes.src]\ntype = \"test.source\"\n[nodes.lo]\ntype = \"graph\"\nfile = \"nope.toml\"\n[nodes.me]\ntype = \"graph\"\nfile = \"main.toml\"\n";
     insta::assert_snapshot!(diagnose(main));
 }
+
+/// `extends`: the base's nodes, the child's params over the base's, the
+/// child's [train] entries over the base's; --set on top.
+#[test]
+fn extends_overrides_params_and_train() {
+    let base = r#"
+[graph]
+name = "base"
+[params]
+step = 2.0
+lr = 1e-3
+[train]
+steps = 10
+lr = "${lr}"
+batch = 4
+[nodes.src]
+type = "test.source"
+items = 3
+[nodes.inc]
+type = "test.map"
+inputs = { x = "src.n" }
+add = "${step}"
+"#;
+    let child = r#"
+[graph]
+name = "variant"
+extends = "base.toml"
+[params]
+step = 7.0
+[train]
+steps = 20
+"#;
+    let dir = write_files(&[("base.toml", base), ("main.toml", child)]);
+    let sets = vec![("lr".to_string(), "0.5".to_string())];
+    let loaded = graph::load(&dir.path().join("main.toml"), &sets, &registry());
+    let g = loaded
+        .graph
+        .unwrap_or_else(|| panic!("{}", loaded.diagnostics.render(&loaded.sources, false)));
+    assert_eq!(g.name, "variant");
+    let inc = g.nodes.iter().find(|n| n.id == "inc").unwrap();
+    assert_eq!(inc.params.float("add").unwrap(), 7.0);
+    let t = g.train.expect("[train] kept");
+    assert_eq!((t.steps, t.batch, t.lr), (20, 4, 0.5));
+}
+
+#[test]
+fn extends_errors() {
+    let text = diagnose_with(&[("main.toml", "[graph]\nextends = \"main.toml\"\n")], &[]);
+    assert!(text.contains("`extends` cycle"), "{text}");
+    let text = diagnose_with(
+        &[
+            ("base.toml", OK),
+            (
+                "main.toml",
+                "[graph]\nextends = \"base.toml\"\n[params]\nstpe = 1.0\n[nodes.x]\ntype = \"test.source\"\n",
+            ),
+        ],
+        &[],
+    );
+    assert!(text.contains("may not declare nodes"), "{text}");
+    assert!(text.contains("unknown parameter `stpe`"), "{text}");
+    assert!(text.contains("did you mean `step`?"), "{text}");
+    let text = diagnose_with(&[("main.toml", "[graph]\nextends = \"gone.toml\"\n")], &[]);
+    assert!(text.contains("cannot read graph file"), "{text}");
+}
+
+#[test]
+fn train_table_is_checked() {
+    let text = diagnose(&format!(
+        "{OK}\n[train]\nsteps = 0\nlr = -1.0\nbetas = [0.9]\nwarmup = 1.5\nschedule = \"cosine\"\nbacth = 2\n"
+    ));
+    for want in [
+        "[train] `steps`: expected optimiser steps (integer >= 1), found 0",
+        "[train] `lr`: expected peak learning rate (> 0), found -1",
+        "[train] `betas`: expected AdamW betas",
+        "[train] `warmup`: expected warm-up fraction",
+        "[train] `schedule`: expected \"one-cycle\" or \"constant\", found \"cosine\"",
+        "unknown key `bacth` in [train]",
+        "did you mean `batch`?",
+    ] {
+        assert!(text.contains(want), "missing {want:?} in:\n{text}");
+    }
+}
