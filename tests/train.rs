@@ -275,72 +275,77 @@ fn training_runs_on_wgpu() {
     assert!(l.iter().all(|x| x.is_finite() && *x > 0.0), "{l:?}");
 }
 
+/// Tiny settings for the ablation runner: one step on 32x24 crops, one
+/// iteration, one small held-out scene.
+const TINY_ABLATION: [&str; 16] = [
+    "--set",
+    "steps=1",
+    "--set",
+    "iterations=1",
+    "--set",
+    "crop_width=32",
+    "--set",
+    "crop_height=24",
+    "--eval-set",
+    "samples=1",
+    "--eval-set",
+    "width=64",
+    "--eval-set",
+    "height=48",
+    "--eval-set",
+    "iterations=1",
+];
+
+fn ablation_graphs() -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(project_root().join("graphs/ablations"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            let n = p.file_name().unwrap().to_string_lossy();
+            n.starts_with("loss-") || n.starts_with("aggregation-")
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// Every ablation graph trains and is scored (the aggregation ones with
+/// their own aggregation: a mismatch would fail to load the model), and the
+/// runner writes the table, plot and JSON; a second run reuses the models.
 #[test]
-fn ablation_runner_trains_scores_and_tabulates() {
+fn ablation_runner_runs_every_ablation_graph() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("ablation");
-    let root = project_root();
-    let graphs = [
-        root.join("graphs/ablations/aggregation-mean-max.toml"),
-        root.join("graphs/ablations/loss-depth.toml"),
-    ];
-    let o = mvsflow(&[
-        "ablate",
-        graphs[0].to_str().unwrap(),
-        graphs[1].to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-progress",
-        "--set",
-        "steps=1",
-        "--set",
-        "iterations=1",
-        "--set",
-        "crop_width=32",
-        "--set",
-        "crop_height=24",
-        "--eval-set",
-        "samples=1",
-        "--eval-set",
-        "width=64",
-        "--eval-set",
-        "height=48",
-        "--eval-set",
-        "iterations=1",
+    let graphs = ablation_graphs();
+    assert_eq!(graphs.len(), 8);
+    let mut args: Vec<String> = vec!["ablate".into()];
+    args.extend(graphs.iter().map(|g| g.display().to_string()));
+    args.extend([
+        "--out".to_string(),
+        out.display().to_string(),
+        "--no-progress".into(),
     ]);
+    args.extend(TINY_ABLATION.iter().map(|s| s.to_string()));
+    let argv: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = mvsflow(&argv);
     ok(&o);
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
-    assert!(md.contains("| aggregation-mean-max | 1 |"), "{md}");
-    assert!(md.contains("| loss-depth | 1 |"), "{md}");
+    for g in &graphs {
+        let name = g.file_stem().unwrap().to_string_lossy();
+        assert!(
+            md.contains(&format!("| {name} | 1 |")),
+            "{name} missing:\n{md}"
+        );
+    }
     assert!(md.contains("< 1% |"), "{md}");
     assert!(out.join("results.png").is_file());
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
-    assert_eq!(json.as_array().unwrap().len(), 2);
-    // The second invocation reuses the finished runs.
-    let o2 = mvsflow(&[
-        "ablate",
-        graphs[1].to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-progress",
-        "--set",
-        "steps=1",
-        "--set",
-        "iterations=1",
-        "--set",
-        "crop_width=32",
-        "--set",
-        "crop_height=24",
-        "--eval-set",
-        "samples=1",
-        "--eval-set",
-        "width=64",
-        "--eval-set",
-        "height=48",
-        "--eval-set",
-        "iterations=1",
-    ]);
+    assert_eq!(json.as_array().unwrap().len(), 8);
+    let out_arg = out.display().to_string();
+    let mut again = vec!["ablate", argv[1], "--out", &out_arg, "--no-progress"];
+    again.extend(TINY_ABLATION);
+    let o2 = mvsflow(&again);
     ok(&o2);
     assert!(stdout(&o2).contains("already trained"), "{}", stdout(&o2));
 }

@@ -679,9 +679,11 @@ impl Neighbours {
 pub enum Aggregation {
     Mean,
     Max,
-    /// Population standard deviation `sqrt(mean((x - mean)^2))`: the ablation
-    /// code is not published, so this choice (not the N-1 sample form) is ours.
-    /// Its gradient is infinite where all neighbours agree exactly.
+    /// Population standard deviation `sqrt(mean((x - mean)^2) + 1e-12)`: the
+    /// ablation code is not published, so this choice (not the N-1 sample
+    /// form) is ours. The 1e-12 (at most 1e-6 on the value) keeps the
+    /// gradient finite where all neighbours agree exactly (0 · ∞ = NaN
+    /// there otherwise, e.g. where no neighbour sees a hypothesis).
     Std,
 }
 
@@ -718,6 +720,7 @@ pub fn aggregate(
                 let deviation = frames.clone() - mean.clone();
                 (deviation.clone() * deviation)
                     .mean_dim(1)
+                    .add_scalar(1e-12)
                     .sqrt()
                     .reshape(out)
             }
@@ -1340,6 +1343,19 @@ mod tests {
         for (g, w) in got.iter().zip(want) {
             assert!((*g as f64 - w).abs() < 1e-6, "{got:?} vs {want:?}");
         }
+        // Neighbours that agree exactly (all zero: nobody sees the
+        // hypothesis) still give finite gradients through the std.
+        let ad = Device::flex().autodiff();
+        let same = Tensor::<5>::zeros([1, 2, 2, 1, 1], &ad).require_grad();
+        let grads = aggregate(same.clone(), &[Aggregation::Std])
+            .expect("non-empty")
+            .sum()
+            .backward();
+        let g = same.grad(&grads).expect("gradient");
+        assert!(
+            g.into_data().iter::<f32>().all(f32::is_finite),
+            "std gradient at zero variance"
+        );
         let two =
             aggregate(frames.clone(), &[Aggregation::Max, Aggregation::Mean]).expect("non-empty");
         for (g, w) in host(two).iter().zip([5.0, 4.0, 3.0, 2.0 / 3.0]) {
