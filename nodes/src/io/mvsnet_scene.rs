@@ -49,6 +49,12 @@ impl NodeFactory for Factory {
             .param(ParamSpec::string("image_dir", "images", "Image folder inside `dir` (%08d.jpg or .png)"))
             .param(ParamSpec::string("cam_dir", "cams", "Camera folder inside `dir` (%08d_cam.txt)"))
             .param(ParamSpec::string("pair_file", "pair.txt", "View-selection file inside `dir`"))
+            .param(ParamSpec::choice(
+                "extend",
+                &["none", "neighbours-of-neighbours"],
+                "none",
+                "When a pair.txt list is shorter than `neighbours` (T&T lists 10; the paper uses 15 and 25): none, or append the neighbours' own lists in rank order",
+            ))
             .param(ParamSpec::string(
                 "depth",
                 "",
@@ -113,7 +119,10 @@ impl MvsnetScene {
         let cam_dir = existing_dir(dir, params.str("cam_dir")?, "cam_dir", "cams/%08d_cam.txt")?;
         let pair_path = dir.join(params.str("pair_file")?);
         let pair_text = fs::read_to_string(&pair_path).map_err(|e| NodeError::io(&pair_path, e))?;
-        let entries = parse_pair(&pair_path, &pair_text)?;
+        let mut entries = parse_pair(&pair_path, &pair_text)?;
+        if params.str("extend")? == "neighbours-of-neighbours" {
+            extend_neighbours(&mut entries, neighbour_count);
+        }
 
         // Every view pair.txt names, with the first line naming it (for errors).
         let mut named: BTreeMap<usize, usize> = BTreeMap::new();
@@ -474,6 +483,32 @@ fn check_intrinsics(path: &Path, line: usize, k: &Matrix3<f64>) -> Result<(), No
     Ok(())
 }
 
+/// Lengthen every list shorter than `count` with the neighbours of its
+/// neighbours: for each neighbour in rank order, that view's own list in
+/// rank order, skipping the reference and views already taken.
+pub(crate) fn extend_neighbours(entries: &mut [PairEntry], count: usize) {
+    let lists: BTreeMap<usize, Vec<(usize, f64)>> = entries
+        .iter()
+        .map(|e| (e.reference, e.neighbours.clone()))
+        .collect();
+    for e in entries.iter_mut() {
+        let first: Vec<(usize, f64)> = e.neighbours.clone();
+        for (j, _) in first {
+            if e.neighbours.len() >= count {
+                break;
+            }
+            for &(k, score) in lists.get(&j).into_iter().flatten() {
+                if e.neighbours.len() >= count {
+                    break;
+                }
+                if k != e.reference && !e.neighbours.iter().any(|(id, _)| *id == k) {
+                    e.neighbours.push((k, score));
+                }
+            }
+        }
+    }
+}
+
 /// One reference view of `pair.txt` with its ranked neighbours.
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) struct PairEntry {
@@ -583,6 +618,31 @@ mod tests {
     use crate::io::view_select::testing::{params, write_image};
     use mvsflow_core::ParamValue;
     use nalgebra::{Rotation3, Vector3};
+
+    #[test]
+    fn neighbours_of_neighbours_fill_short_lists() {
+        let entry = |reference: usize, ids: &[usize]| PairEntry {
+            reference,
+            line: 0,
+            neighbours: ids.iter().map(|&i| (i, 1.0)).collect(),
+        };
+        let mut e = vec![
+            entry(0, &[1, 2]),
+            entry(1, &[0, 3, 2]),
+            entry(2, &[4, 1]),
+            entry(3, &[1]),
+        ];
+        extend_neighbours(&mut e, 4);
+        let ids = |x: &PairEntry| x.neighbours.iter().map(|n| n.0).collect::<Vec<_>>();
+        // 0: own [1, 2], then 1's list without 0 and 2 -> 3, then 2's -> 4.
+        assert_eq!(ids(&e[0]), vec![1, 2, 3, 4]);
+        // 3: own [1], then 1's list: 0, (3 is itself), 2.
+        assert_eq!(ids(&e[3]), vec![1, 0, 2]);
+        // Lists already long enough are unchanged.
+        let before = ids(&e[1]);
+        extend_neighbours(&mut e, 2);
+        assert_eq!(ids(&e[1]), before);
+    }
 
     fn k() -> Matrix3<f64> {
         Matrix3::new(10.0, 0.0, 4.0, 0.0, 10.0, 3.0, 0.0, 0.0, 1.0)
