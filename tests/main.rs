@@ -12,3 +12,4 @@ mod plugins;
 mod readme;
 mod scenes;
 mod shard;
+mod train;

@@ -13,6 +13,7 @@ pub mod param;
 pub mod plugin;
 pub mod registry;
 pub mod shard;
+pub mod train;
 pub mod value;
 
 pub use device::{DeviceChoice, GpuContext, Placement};
@@ -27,6 +28,7 @@ pub use node::{
 };
 pub use param::{ParamType, ParamValue, Params, PathKind};
 pub use registry::Registry;
+pub use train::{TrainProgress, TrainSettings, Trainer};
 pub use value::{PortType, PortValue, Value};
 #[cfg(test)]
 mod tests;

@@ -49,7 +49,23 @@ impl NodeFactory for Factory {
             .param(ParamSpec::string("image_dir", "images", "Image folder inside `dir` (%08d.jpg or .png)"))
             .param(ParamSpec::string("cam_dir", "cams", "Camera folder inside `dir` (%08d_cam.txt)"))
             .param(ParamSpec::string("pair_file", "pair.txt", "View-selection file inside `dir`"))
+            .param(ParamSpec::choice(
+                "extend",
+                &["none", "neighbours-of-neighbours"],
+                "none",
+                "When a pair.txt list is shorter than `neighbours` (T&T lists 10; the paper uses 15 and 25): none, or append the neighbours' own lists in rank order",
+            ))
+            .param(ParamSpec::string(
+                "depth",
+                "",
+                "Ground-truth depth PFM of a view inside `dir`, `{id}` = view id, `{id:04}` / `{id:08}` zero-padded (DTU training: `Depths/scan1_train/depth_map_{id:04}.pfm`; BlendedMVS: `rendered_depth_maps/{id:08}.pfm`); \"\" = none",
+            ))
             .output(PortSpec::new("views", scene::VIEW_SET, "A reference view and its neighbours"))
+            .output(PortSpec::new(
+                "depth",
+                scene::DEPTH_MAP,
+                "Ground-truth depth of the reference view (only with `depth`; training, evaluation)",
+            ))
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
@@ -66,6 +82,17 @@ enum ScaleRule {
 
 pub struct MvsnetScene {
     plan: ScenePlan,
+    dir: std::path::PathBuf,
+    /// The `depth` template ("" = none).
+    depth: String,
+}
+
+/// `template` with `{id}`, `{id:04}` and `{id:08}` replaced by `id`.
+pub fn depth_file(template: &str, id: usize) -> String {
+    template
+        .replace("{id:08}", &format!("{id:08}"))
+        .replace("{id:04}", &format!("{id:04}"))
+        .replace("{id}", &id.to_string())
 }
 
 impl MvsnetScene {
@@ -92,7 +119,10 @@ impl MvsnetScene {
         let cam_dir = existing_dir(dir, params.str("cam_dir")?, "cam_dir", "cams/%08d_cam.txt")?;
         let pair_path = dir.join(params.str("pair_file")?);
         let pair_text = fs::read_to_string(&pair_path).map_err(|e| NodeError::io(&pair_path, e))?;
-        let entries = parse_pair(&pair_path, &pair_text)?;
+        let mut entries = parse_pair(&pair_path, &pair_text)?;
+        if params.str("extend")? == "neighbours-of-neighbours" {
+            extend_neighbours(&mut entries, neighbour_count);
+        }
 
         // Every view pair.txt names, with the first line naming it (for errors).
         let mut named: BTreeMap<usize, usize> = BTreeMap::new();
@@ -173,8 +203,16 @@ impl MvsnetScene {
             entries.len(),
             views.len()
         );
+        let depth = params.str("depth")?.to_string();
+        if !depth.is_empty() && !depth.contains("{id") {
+            return Err(NodeError::msg(format!(
+                "parameter `depth` = \"{depth}\" names no view: write `{{id}}`, `{{id:04}}` or `{{id:08}}` where the view id goes"
+            )));
+        }
         Ok(MvsnetScene {
             plan: ScenePlan::new(views, items),
+            dir: dir.to_path_buf(),
+            depth,
         })
     }
 
@@ -190,7 +228,25 @@ impl SourceNode for MvsnetScene {
     }
 
     fn load(&self, _ctx: &RunCtx, item: &ItemKey) -> Result<Outputs, NodeError> {
-        Ok(Outputs::new().with("views", self.load_item(item)?))
+        let views = self.load_item(item)?;
+        if self.depth.is_empty() {
+            return Ok(Outputs::new().with("views", views));
+        }
+        let path = self
+            .dir
+            .join(depth_file(&self.depth, views.reference.index));
+        let depth = crate::io::pfm::read_pfm(&path)?;
+        let (w, h) = (views.reference.camera.width, views.reference.camera.height);
+        if crate::scene::resolution_scale((depth.width, depth.height), (w, h)).is_none() {
+            return Err(NodeError::file(
+                &path,
+                format!(
+                    "ground-truth depth is {}x{} but image {} is {w}x{h}: not the same view at another resolution",
+                    depth.width, depth.height, views.reference.name
+                ),
+            ));
+        }
+        Ok(Outputs::new().with("views", views).with("depth", depth))
     }
 }
 
@@ -427,6 +483,32 @@ fn check_intrinsics(path: &Path, line: usize, k: &Matrix3<f64>) -> Result<(), No
     Ok(())
 }
 
+/// Lengthen every list shorter than `count` with the neighbours of its
+/// neighbours: for each neighbour in rank order, that view's own list in
+/// rank order, skipping the reference and views already taken.
+pub(crate) fn extend_neighbours(entries: &mut [PairEntry], count: usize) {
+    let lists: BTreeMap<usize, Vec<(usize, f64)>> = entries
+        .iter()
+        .map(|e| (e.reference, e.neighbours.clone()))
+        .collect();
+    for e in entries.iter_mut() {
+        let first: Vec<(usize, f64)> = e.neighbours.clone();
+        for (j, _) in first {
+            if e.neighbours.len() >= count {
+                break;
+            }
+            for &(k, score) in lists.get(&j).into_iter().flatten() {
+                if e.neighbours.len() >= count {
+                    break;
+                }
+                if k != e.reference && !e.neighbours.iter().any(|(id, _)| *id == k) {
+                    e.neighbours.push((k, score));
+                }
+            }
+        }
+    }
+}
+
 /// One reference view of `pair.txt` with its ranked neighbours.
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) struct PairEntry {
@@ -536,6 +618,31 @@ mod tests {
     use crate::io::view_select::testing::{params, write_image};
     use mvsflow_core::ParamValue;
     use nalgebra::{Rotation3, Vector3};
+
+    #[test]
+    fn neighbours_of_neighbours_fill_short_lists() {
+        let entry = |reference: usize, ids: &[usize]| PairEntry {
+            reference,
+            line: 0,
+            neighbours: ids.iter().map(|&i| (i, 1.0)).collect(),
+        };
+        let mut e = vec![
+            entry(0, &[1, 2]),
+            entry(1, &[0, 3, 2]),
+            entry(2, &[4, 1]),
+            entry(3, &[1]),
+        ];
+        extend_neighbours(&mut e, 4);
+        let ids = |x: &PairEntry| x.neighbours.iter().map(|n| n.0).collect::<Vec<_>>();
+        // 0: own [1, 2], then 1's list without 0 and 2 -> 3, then 2's -> 4.
+        assert_eq!(ids(&e[0]), vec![1, 2, 3, 4]);
+        // 3: own [1], then 1's list: 0, (3 is itself), 2.
+        assert_eq!(ids(&e[3]), vec![1, 0, 2]);
+        // Lists already long enough are unchanged.
+        let before = ids(&e[1]);
+        extend_neighbours(&mut e, 2);
+        assert_eq!(ids(&e[1]), before);
+    }
 
     fn k() -> Matrix3<f64> {
         Matrix3::new(10.0, 0.0, 4.0, 0.0, 10.0, 3.0, 0.0, 0.0, 1.0)
