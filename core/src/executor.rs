@@ -200,25 +200,33 @@ fn build_nodes(
     placements: &[Placement],
     training: Option<u64>,
 ) -> Result<Vec<Arc<NodeImpl>>, ExecError> {
-    let mut built = Vec::with_capacity(graph.nodes.len());
-    for (i, n) in graph.nodes.iter().enumerate() {
-        let ctx = BuildCtx {
-            node_id: &n.id,
-            weights: n.weights.as_ref(),
-            graph_dir: &n.graph_dir,
-            placement: &placements[i],
-            training,
-        };
-        let b = n
-            .factory
-            .build(&n.params, &ctx)
-            .map_err(|source| ExecError::Build {
-                node: n.id.clone(),
-                source,
-            })?;
-        built.push(Arc::new(b));
-    }
-    Ok(built)
+    (0..graph.nodes.len())
+        .map(|i| build_node(graph, placements, i, training))
+        .collect()
+}
+
+/// Build node `i` on its placement.
+fn build_node(
+    graph: &Graph,
+    placements: &[Placement],
+    i: usize,
+    training: Option<u64>,
+) -> Result<Arc<NodeImpl>, ExecError> {
+    let n = &graph.nodes[i];
+    let ctx = BuildCtx {
+        node_id: &n.id,
+        weights: n.weights.as_ref(),
+        graph_dir: &n.graph_dir,
+        placement: &placements[i],
+        training,
+    };
+    n.factory
+        .build(&n.params, &ctx)
+        .map(Arc::new)
+        .map_err(|source| ExecError::Build {
+            node: n.id.clone(),
+            source,
+        })
 }
 
 /// Options of a training run.
@@ -1332,32 +1340,15 @@ fn build_nodes_in_run(
     placements: &[Placement],
     in_run: &[bool],
 ) -> Result<Vec<Arc<NodeImpl>>, ExecError> {
-    if in_run.iter().all(|&b| b) {
-        return build_nodes(graph, placements, None);
-    }
-    let mut built = Vec::with_capacity(graph.nodes.len());
-    for (i, n) in graph.nodes.iter().enumerate() {
-        if !in_run[i] {
-            built.push(Arc::new(not_in_this_run()));
-            continue;
-        }
-        let ctx = BuildCtx {
-            node_id: &n.id,
-            weights: n.weights.as_ref(),
-            graph_dir: &n.graph_dir,
-            placement: &placements[i],
-            training: None,
-        };
-        let b = n
-            .factory
-            .build(&n.params, &ctx)
-            .map_err(|source| ExecError::Build {
-                node: n.id.clone(),
-                source,
-            })?;
-        built.push(Arc::new(b));
-    }
-    Ok(built)
+    (0..graph.nodes.len())
+        .map(|i| {
+            if in_run[i] {
+                build_node(graph, placements, i, None)
+            } else {
+                Ok(Arc::new(not_in_this_run()))
+            }
+        })
+        .collect()
 }
 
 /// A node a scale-out run leaves out (never scheduled).

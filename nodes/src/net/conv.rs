@@ -91,22 +91,7 @@ pub trait ConvGemmGrads: Backend {
     );
 }
 
-fn flex_f32(t: FlexTensor) -> FlexTensor {
-    let t = if t.is_contiguous() {
-        t
-    } else {
-        t.to_contiguous()
-    };
-    if t.dtype() == DType::F32 {
-        t
-    } else {
-        FlexTensor::from_data(t.into_data().convert::<f32>())
-    }
-}
-
-fn flex_slice(t: &FlexTensor) -> &[f32] {
-    t.as_slice::<f32>().unwrap_or(&[])
-}
+use crate::net::sampled_dot::{contiguous_f32 as flex_f32, slice as flex_slice};
 
 /// The geometry of x and weight shapes with `spec` = [stride h, w, pad h,
 /// w, dilation h, w].

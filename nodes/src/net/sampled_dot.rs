@@ -231,7 +231,7 @@ impl<B: Backend + SampledDotBackend + SampledDotGrads, C: CheckpointStrategy> Sa
 // ---------------------------------------------------------------------------
 
 /// A flex tensor made contiguous f32 (copied only when strided or of another dtype).
-fn contiguous_f32(t: FlexTensor) -> FlexTensor {
+pub(crate) fn contiguous_f32(t: FlexTensor) -> FlexTensor {
     let t = if t.is_contiguous() {
         t
     } else {
@@ -245,7 +245,7 @@ fn contiguous_f32(t: FlexTensor) -> FlexTensor {
 }
 
 /// The values of a tensor made by [`contiguous_f32`].
-fn slice(t: &FlexTensor) -> &[f32] {
+pub(crate) fn slice(t: &FlexTensor) -> &[f32] {
     t.as_slice::<f32>().unwrap_or(&[])
 }
 
