@@ -384,7 +384,7 @@ fn ablation_graphs_change_one_parameter() {
 }
 
 /// `io.mvsnet_scene` with GT depth PFMs (DTU / BlendedMVS training folders)
-/// feeds the same training graph; a missing PFM and an unconfigured `depth`
+/// feeds the same training graph through `train.augment`; a missing PFM and an unconfigured `depth`
 /// port are clear errors.
 #[test]
 fn training_reads_mvsnet_folders_with_gt_depth() {
@@ -419,15 +419,22 @@ dir = "{dir}"
 neighbours = 1
 {depth}
 
+# The reference augmentation: random scale, then a crop.
+[nodes.aug]
+type = "train.augment"
+inputs = {{ views = "scene.views", depth = "scene.depth" }}
+crop_width = 32
+crop_height = 24
+
 [nodes.net]
 type = "graph"
 file = "{net}"
-inputs = {{ views = "scene.views" }}
+inputs = {{ views = "aug.views" }}
 iterations = 1
 
 [nodes.loss]
 type = "train.loss"
-inputs = {{ state = "net.state", gt = "scene.depth" }}
+inputs = {{ state = "net.state", gt = "aug.depth" }}
 "#,
             dir = scene_dir.display(),
             net = net.display()
@@ -451,7 +458,7 @@ inputs = {{ state = "net.state", gt = "scene.depth" }}
     let g = crate::common::write_graph(tmp.path(), "nodepth.toml", &graph(""));
     let err = expect_clean_failure(&train(&g, &tmp.path().join("run3"), &[]));
     assert!(
-        err.contains("produced no `depth` output, which node `loss` needs"),
+        err.contains("produced no `depth` output, which node `aug` needs"),
         "{err}"
     );
 }

@@ -41,6 +41,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(fusion::multires::Factory));
     registry.register(Arc::new(fusion::dcc_stitch::Factory));
     registry.register(Arc::new(train::loss_node::Factory));
+    registry.register(Arc::new(train::augment::Factory));
 }
 
 /// A registry holding the built-in nodes.

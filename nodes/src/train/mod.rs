@@ -3,6 +3,7 @@
 //! trainer behind `mvsflow train` (AdamW, clipping, checkpoints) and the
 //! loss curve.
 
+pub mod augment;
 pub mod curve;
 pub mod loss;
 pub mod loss_node;

@@ -250,6 +250,41 @@ pub fn key_prefix(ctx: &BuildCtx) -> String {
     }
 }
 
+type RandomKey = (String, String, std::any::TypeId, Vec<String>);
+
+/// A randomly initialised inference module: nodes naming the same
+/// `weights` resource and prefix (with an empty path) share one, as they
+/// would share a checkpoint's; a node without `weights` gets its own.
+fn random_module<M>(ctx: &BuildCtx, device: &Device, build: impl FnOnce(&Device) -> M) -> Shared<M>
+where
+    M: Module + Clone + Send + Sync + 'static,
+{
+    static RANDOM: OnceLock<Mutex<HashMap<RandomKey, Arc<dyn Any + Send + Sync>>>> =
+        OnceLock::new();
+    let module = build(device);
+    let Some(w) = ctx.weights else {
+        return Shared::new(Arc::new(module));
+    };
+    let key: RandomKey = (
+        format!("{}:{}", w.resource, key_prefix(ctx)),
+        format!("{device:?}"),
+        std::any::TypeId::of::<M>(),
+        structure(&module),
+    );
+    let mut map = RANDOM
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
+    if let Some(hit) = map.get(&key)
+        && let Ok(shared) = hit.clone().downcast::<Shared<M>>()
+    {
+        return (*shared).clone();
+    }
+    let shared = Shared::new(Arc::new(module));
+    map.insert(key, Arc::new(shared.clone()));
+    shared
+}
+
 /// The module of a network node. Inference: loaded once per checkpoint,
 /// prefix and device (or randomly initialised when the node has no
 /// checkpoint, with a warning). Training: one module per session and key
@@ -275,7 +310,7 @@ where
                     node = ctx.node_id,
                     "no checkpoint: the {what} is randomly initialised"
                 );
-                Ok(Shared::new(Arc::new(build(device))))
+                Ok(random_module(ctx, device, build))
             }
         };
     };
