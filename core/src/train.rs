@@ -8,7 +8,7 @@ use std::path::Path;
 
 use crate::diag::{Diagnostic, Diagnostics};
 use crate::graph::load::suggest;
-use crate::graph::tv::{Entry, Loc, TvKind};
+use crate::graph::tv::{Entry, TvKind};
 use crate::node::NodeError;
 use crate::value::{PortType, Value};
 
@@ -329,11 +329,6 @@ pub trait Trainer {
     fn load(&mut self, dir: &Path) -> Result<CheckpointMeta, NodeError>;
     /// Whether `dir` holds a state `load` can read.
     fn has_checkpoint(&self, dir: &Path) -> bool;
-}
-
-/// Where the `[train]` table is written (for messages).
-pub fn table_loc(entries: &[Entry]) -> Option<Loc> {
-    entries.first().map(|e| e.key_loc.clone())
 }
 
 #[cfg(test)]
