@@ -157,14 +157,14 @@ fn paper_pipelines_run_on_a_tiny_mvsnet_scene() {
 }
 
 /// The stitch on exact depth through a graph: about p = 25 % of the pixels
-/// survive the bisection, written as a PLY.
+/// survive the bisection, written as a PLY. Placed on the GPU (lavapipe on
+/// CI), its f32 reprojection kernel gives nearly the same cloud.
 #[test]
 fn stitch_of_exact_depth_keeps_about_a_quarter() {
     let dir = tempfile::tempdir().unwrap();
-    write_graph(
-        dir.path(),
-        "g.toml",
-        r#"
+    let graph = |device: &str| {
+        format!(
+            r#"
 [nodes.scene]
 type = "io.synthetic_scene"
 width = 64
@@ -174,14 +174,18 @@ neighbours = 3
 
 [nodes.stitch]
 type = "fusion.dcc_stitch"
-inputs = { depth = "scene.depth", views = "scene.views" }
+device = "{device}"
+inputs = {{ depth = "scene.depth", views = "scene.views" }}
 
 [nodes.ply]
 type = "io.ply_writer"
-inputs = { points = "stitch.points" }
+inputs = {{ points = "stitch.points" }}
 file = "fused.ply"
-"#,
-    );
+"#
+        )
+    };
+    write_graph(dir.path(), "g.toml", &graph("cpu"));
+    write_graph(dir.path(), "gpu.toml", &graph("gpu"));
     let o = mvsflow_in(
         dir.path(),
         &["run", "g.toml", "--out", "out", "--no-progress"],
@@ -191,6 +195,24 @@ file = "fused.ply"
     let cloud = ply::read_ply(dir.path().join("out/fused.ply")).unwrap();
     let share = cloud.len() as f64 / (4.0 * 64.0 * 48.0);
     assert!((share - 0.25).abs() < 0.05, "{share}");
+
+    let o = mvsflow_in(
+        dir.path(),
+        &["run", "gpu.toml", "--out", "gpu", "--no-progress"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    if stderr(&o).contains("no GPU") {
+        eprintln!("SKIPPED the stitch on wgpu: {}", stderr(&o));
+        return;
+    }
+    let on_gpu = ply::read_ply(dir.path().join("gpu/fused.ply")).unwrap();
+    let differ = (on_gpu.len() as f64 - cloud.len() as f64).abs();
+    assert!(
+        differ <= 1e-3 * cloud.len() as f64,
+        "{} points on the GPU, {} on the CPU",
+        on_gpu.len(),
+        cloud.len()
+    );
 }
 
 #[test]

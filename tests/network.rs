@@ -160,17 +160,24 @@ fn parity_tool_reports_every_tensor_within_tolerance() {
     assert!(lines.iter().all(
         |l| l["ok"] == true && l["max_rel_err"].as_f64().unwrap() <= l["tol"].as_f64().unwrap()
     ));
-    // The network on the CPU always and on wgpu whenever an adapter exists
-    // (Mesa's lavapipe on CI); the fusion checks run on the CPU.
-    let on = |d: &str| {
+    // The network and the fusion on the CPU always and on wgpu whenever an
+    // adapter exists (Mesa's lavapipe on CI).
+    let on = |d: &str, fusion: bool| {
         lines
             .iter()
-            .filter(|l| l["device"] == d && l["file"] != "fusion")
+            .filter(|l| l["device"] == d && (l["file"] == "fusion") == fusion)
             .count()
     };
-    assert!(on("cpu") >= 6);
+    assert!(on("cpu", false) >= 6);
+    assert!(on("cpu", true) >= 15);
     if !stderr(&o).contains("note: no GPU run") {
-        assert_eq!(on("gpu"), on("cpu"), "the GPU run checks the same tensors");
+        for fusion in [false, true] {
+            assert_eq!(
+                on("gpu", fusion),
+                on("cpu", fusion),
+                "the GPU run checks the same tensors"
+            );
+        }
     }
 
     // A directory without vectors is an error, not an empty success.
@@ -217,8 +224,14 @@ fn parity_tool_reports_every_tensor_within_tolerance() {
         .map(|l| serde_json::from_str(l).unwrap())
         .filter(|l: &serde_json::Value| l["ok"] == false)
         .collect();
-    assert_eq!(bad.len(), 1, "{bad:?}");
-    assert_eq!(bad[0]["name"], "fusion.bisection.step3.kept_fraction");
+    // One line per device that ran the fusion checks.
+    let cpu: Vec<_> = bad.iter().filter(|l| l["device"] == "cpu").collect();
+    assert_eq!(cpu.len(), 1, "{bad:?}");
+    assert!(
+        bad.iter()
+            .all(|l| l["name"] == "fusion.bisection.step3.kept_fraction"),
+        "{bad:?}"
+    );
 }
 
 // ---------------------------------------------------------------- bad input

@@ -512,3 +512,57 @@ fn training_starts_from_a_pth_checkpoint() {
     }
     assert!(compared >= 40, "only {compared} tensors matched by name");
 }
+
+/// The bundled demo model against random weights on held-out synthetic
+/// scenes (`graphs/eval-synthetic.toml`, made small): the model must win by
+/// a wide margin, as the README's table says.
+#[test]
+fn bundled_model_beats_random_weights_on_held_out_scenes() {
+    let score = |weights: Option<&str>| -> (f64, f64) {
+        let out = tempfile::tempdir().unwrap();
+        let mut args = vec![
+            "run",
+            "graphs/eval-synthetic.toml",
+            "--out",
+            out.path().to_str().unwrap(),
+            "--no-progress",
+            "--set",
+            "samples=2",
+            "--set",
+            "width=160",
+            "--set",
+            "height=120",
+            "--set",
+            "iterations=4",
+        ];
+        if let Some(w) = weights {
+            args.extend(["--set", w]);
+        }
+        let o = mvsflow(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.path().join("eval/depth.json")).unwrap())
+                .unwrap();
+        let s = &report["summary"];
+        // Thresholds [0.01, 0.02, 0.05]. Null where no pixel was evaluated
+        // (random weights may predict no valid depth at all).
+        (s["within"][0].as_f64(), s["abs_rel"].as_f64())
+    };
+    let (model_within, model_abs_rel) = match score(None) {
+        (Some(w), Some(a)) => (w, a),
+        other => panic!("the bundled model evaluated no pixel: {other:?}"),
+    };
+    let (random_within, random_abs_rel) = score(Some("weights="));
+    let (random_within, random_abs_rel) = (
+        random_within.unwrap_or(0.0),
+        random_abs_rel.unwrap_or(f64::INFINITY),
+    );
+    assert!(
+        model_within > 0.2 && model_within > 20.0 * random_within,
+        "within 1 %: model {model_within}, random {random_within}"
+    );
+    assert!(
+        model_abs_rel < 0.1 && random_abs_rel > 10.0 * model_abs_rel,
+        "abs-rel: model {model_abs_rel}, random {random_abs_rel}"
+    );
+}

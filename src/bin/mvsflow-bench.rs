@@ -17,7 +17,8 @@
 //! on the public fusion vectors (`$MVSFLOW_PARITY_DIR`, default
 //! `../shared/parity/public`) and on a synthetic scene (20 views at
 //! 600x800, exact depth with 0.2 % noise, 10 sources), ours (two geometry
-//! passes) and the plain ten-pass transcription, and COLMAP's
+//! passes), the plain ten-pass transcription, ours with the reprojections
+//! on wgpu (`gpu`, f32 kernel), and COLMAP's
 //! `stereo_fusion` (when `colmap` is on PATH) on the same depth maps
 //! exported as a dense workspace (`io.colmap_workspace`), each in its own
 //! process for its peak memory:
@@ -69,7 +70,8 @@ struct Args {
     #[arg(long, value_delimiter = ',', default_value = "public,synthetic")]
     stitch_cases: Vec<String>,
     /// Stitch implementations: `ours`, `plain` (ten-pass reference
-    /// transcription; slow on the synthetic case), `colmap` (COLMAP
+    /// transcription; slow on the synthetic case), `gpu` (ours with the
+    /// reprojections on wgpu; needs an adapter), `colmap` (COLMAP
     /// stereo_fusion, skipped without colmap).
     #[arg(long, value_delimiter = ',', default_value = "ours,colmap")]
     stitch_impls: Vec<String>,
@@ -367,7 +369,7 @@ mod stitch_bench {
     use std::time::Instant;
 
     use mvsflow_nodes::fusion::dcc_stitch::{
-        StitchInput, StitchParams, dcc_stitch, dcc_stitch_reference,
+        Geometry, StitchInput, StitchParams, dcc_stitch_reference, dcc_stitch_with,
     };
     use mvsflow_nodes::fusion::parity::stitch_case;
     use mvsflow_nodes::fusion::resample::resize_linear;
@@ -509,14 +511,20 @@ mod stitch_bench {
             "threads": threads,
         });
         match which {
-            "ours" | "plain" => {
+            "ours" | "plain" | "gpu" => {
                 let ins = inputs(&c);
+                // `gpu`: the reprojections in the f32 kernel on wgpu.
+                let geometry = if which == "gpu" {
+                    Geometry::Kernel(mvsflow_nodes::net::device::gpu_burn_device()?)
+                } else {
+                    Geometry::Exact
+                };
                 let run = || -> Result<(f64, usize, f64, Option<f64>), String> {
                     let (t, cpu) = (Instant::now(), cpu_seconds());
-                    let out = if which == "ours" {
-                        dcc_stitch(&ins, &c.params)?
-                    } else {
+                    let out = if which == "plain" {
                         dcc_stitch_reference(&ins, &c.params)?
+                    } else {
+                        dcc_stitch_with(&ins, &c.params, geometry.clone())?
                     };
                     let cpu = cpu_seconds().zip(cpu).map(|(b, a)| b - a);
                     Ok((

@@ -7,8 +7,9 @@
 //! flex) and on the GPU (burn wgpu) when an adapter exists; `--device
 //! cpu|gpu|all` chooses (default all; `gpu` without an adapter is an error,
 //! `all` notes the skip on stderr). When the directory has
-//! `fusion.safetensors` (with `meta.json`), the fusion nodes (CPU) are
-//! checked on it too: multires, the kept fraction and decision of every
+//! `fusion.safetensors` (with `meta.json`), the fusion nodes are checked on
+//! it too, on the same devices (the stitch's reprojections on the GPU run
+//! in its f32 kernel): multires, the kept fraction and decision of every
 //! bisection step, the final exponent, the keep mask, the fused depth,
 //! points and colours, one line each. Exits 1 when any line is outside
 //! tolerance.
@@ -17,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use burn::tensor::Device;
+use mvsflow_nodes::fusion::dcc_stitch::Geometry;
 use mvsflow_nodes::fusion::parity::check_fusion;
 use mvsflow_nodes::net::encoder::normalize_images;
 use mvsflow_nodes::net::forward::{ForwardOutput, NetConfig, forward};
@@ -236,6 +238,13 @@ fn main() -> ExitCode {
         );
         return ExitCode::FAILURE;
     }
+    let devices = match devices(&device_choice) {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     let mut failed = false;
     if !files.is_empty() {
         let weights = ["weights.safetensors", "weights.pth"]
@@ -248,13 +257,6 @@ fn main() -> ExitCode {
                 dir.display()
             );
             return ExitCode::FAILURE;
-        };
-        let devices = match devices(&device_choice) {
-            Ok(d) => d,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return ExitCode::FAILURE;
-            }
         };
         for (name, device) in &devices {
             let mut report = Report {
@@ -270,14 +272,19 @@ fn main() -> ExitCode {
             failed |= report.failed;
         }
     }
-    if fusion {
-        match check_fusion(&dir) {
+    for (name, device) in devices.iter().filter(|_| fusion) {
+        let geometry = if *name == "gpu" {
+            Geometry::Kernel(device.clone())
+        } else {
+            Geometry::Exact
+        };
+        match check_fusion(&dir, geometry) {
             Ok(lines) => {
                 for l in lines {
                     failed |= !l.ok;
                     let json = serde_json::json!({
                         "file": "fusion", "name": l.name, "max_abs_err": l.max_abs_err,
-                        "max_rel_err": l.max_rel_err, "tol": l.tol, "ok": l.ok, "device": "cpu",
+                        "max_rel_err": l.max_rel_err, "tol": l.tol, "ok": l.ok, "device": name,
                     });
                     println!("{json}");
                     if !l.ok {
@@ -286,7 +293,7 @@ fn main() -> ExitCode {
                 }
             }
             Err(e) => {
-                eprintln!("error: fusion: {e}");
+                eprintln!("error: fusion ({name}): {e}");
                 return ExitCode::FAILURE;
             }
         }

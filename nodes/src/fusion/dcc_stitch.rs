@@ -31,15 +31,17 @@
 
 use std::borrow::Cow;
 
+use burn::tensor::Device;
 use image::RgbImage;
 use mvsflow_core::{
     BuildCtx, GatherInputs, GatherNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind,
-    Outputs, ParamSpec, Params, PortSpec, RunCtx,
+    Outputs, ParamSpec, Params, Placement, PortSpec, RunCtx,
 };
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 use rayon::prelude::*;
 
 use crate::fusion::invalid_to_zero;
+use crate::fusion::reproject::{COEFFICIENTS, SourceMap, reproject_sources};
 use crate::fusion::resample::{resize_linear, resize_linear_channels, sample_bilinear_zero};
 use crate::scene::{DEPTH_MAP, DepthMap, POINT_CLOUD, PointCloud, VIEW_SET, View, ViewSet};
 
@@ -479,6 +481,23 @@ impl<'a> Pair<'a> {
         })
     }
 
+    /// The pair as the f32 numbers of the reprojection kernel
+    /// (`reproject.rs`: A row-major, a, B, b, c, c0).
+    fn coefficients(&self) -> [f32; COEFFICIENTS] {
+        let mut k = [0.0f32; COEFFICIENTS];
+        for r in 0..3 {
+            for c in 0..3 {
+                k[r * 3 + c] = self.a[(r, c)] as f32;
+                k[12 + r * 3 + c] = self.b[(r, c)] as f32;
+            }
+            k[9 + r] = self.a0[r] as f32;
+            k[21 + r] = self.b0[r] as f32;
+            k[24 + r] = self.c[r] as f32;
+        }
+        k[27] = self.c0 as f32;
+        k
+    }
+
     #[inline]
     fn reproject(&self, x: f64, y: f64, depth: f64) -> Reprojection {
         let v = Vector3::new(x, y, 1.0);
@@ -497,6 +516,48 @@ impl<'a> Pair<'a> {
     }
 }
 
+/// Where the stitch computes the reprojections.
+#[derive(Clone, Debug, Default)]
+pub enum Geometry {
+    /// On the CPU in f64, the reference's decisions bit for bit (default).
+    #[default]
+    Exact,
+    /// With the f32 reprojection kernel on this burn device (wgpu on a
+    /// GPU; `reproject.rs`); the bisection and the fusion stay on the CPU.
+    Kernel(Device),
+}
+
+/// A reference view's reprojections into its sources: computed per pixel
+/// (exact) or read from the kernel's planes.
+enum Reprojections<'p> {
+    Exact(&'p [Pair<'p>]),
+    Planes(&'p [Vec<f32>]),
+}
+
+impl Reprojections<'_> {
+    /// Pixel `i` at (x, y) with depth `d`, into every source.
+    #[inline]
+    fn fill(&self, i: usize, x: f64, y: f64, d: f64, reps: &mut [Reprojection]) {
+        match self {
+            Reprojections::Exact(pairs) => {
+                for (rep, pair) in reps.iter_mut().zip(pairs.iter()) {
+                    *rep = pair.reproject(x, y, d);
+                }
+            }
+            Reprojections::Planes(planes) => {
+                for (rep, p) in reps.iter_mut().zip(planes.iter()) {
+                    let n = p.len() / 3;
+                    *rep = Reprojection {
+                        dist: p[i] as f64,
+                        rel: p[n + i] as f64,
+                        depth: p[2 * n + i] as f64,
+                    };
+                }
+            }
+        }
+    }
+}
+
 /// A view's histogram over the bisection grid and its pixels' first failing
 /// grid index minus one (see [`Prepared::grid_histograms`]).
 type ViewHistogram = (Vec<u64>, Vec<u16>);
@@ -505,11 +566,13 @@ type ViewHistogram = (Vec<u64>, Vec<u16>);
 struct Prepared<'a> {
     inputs: &'a [StitchInput<'a>],
     frames: Vec<Frame>,
+    geometry: Geometry,
 }
 
 fn prepare<'a>(
     inputs: &'a [StitchInput<'a>],
     params: &StitchParams,
+    geometry: Geometry,
 ) -> Result<Prepared<'a>, String> {
     let mut frames = Vec::with_capacity(inputs.len());
     for inp in inputs {
@@ -527,16 +590,20 @@ fn prepare<'a>(
             ));
         }
     }
-    Ok(Prepared { inputs, frames })
+    Ok(Prepared {
+        inputs,
+        frames,
+        geometry,
+    })
 }
 
 impl Prepared<'_> {
-    /// The source pairs of reference view `r`, with the source maps at
-    /// stitching resolution (held only while `r` is processed).
-    fn with_pairs<T>(
+    /// The reprojections of reference view `r` into its sources, with the
+    /// maps at stitching resolution (held only while `r` is processed).
+    fn with_reprojections<T>(
         &self,
         r: usize,
-        run: impl FnOnce(&[f32], &[Pair]) -> Result<T, String>,
+        run: impl FnOnce(&[f32], &Reprojections) -> Result<T, String>,
     ) -> Result<T, String> {
         let inp = &self.inputs[r];
         let ref_map = stitch_depth(inp.depth, &self.frames[r]);
@@ -558,7 +625,24 @@ impl Prepared<'_> {
                 )
             })
             .collect::<Result<Vec<_>, _>>()?;
-        run(&ref_map, &pairs)
+        match &self.geometry {
+            Geometry::Exact => run(&ref_map, &Reprojections::Exact(&pairs)),
+            Geometry::Kernel(device) => {
+                let f = &self.frames[r];
+                let sources: Vec<SourceMap> = pairs
+                    .iter()
+                    .map(|p| SourceMap {
+                        map: p.map,
+                        width: p.width,
+                        height: p.height,
+                        coefficients: p.coefficients(),
+                    })
+                    .collect();
+                let planes = reproject_sources(device, &ref_map, f.width, f.height, &sources)
+                    .map_err(|e| format!("view `{}`: {e}", inp.view.name))?;
+                run(&ref_map, &Reprojections::Planes(&planes))
+            }
+        }
     }
 
     fn pixels(&self, r: usize) -> usize {
@@ -581,18 +665,17 @@ impl Prepared<'_> {
                 if self.inputs[r].sources.is_empty() {
                     return Ok((hist, Vec::new()));
                 }
-                self.with_pairs(r, |ref_map, pairs| {
+                let n_src = self.inputs[r].sources.len();
+                self.with_reprojections(r, |ref_map, reprojections| {
                     let w = self.frames[r].width;
-                    let mut reps = vec![Reprojection::default(); pairs.len()];
-                    let mut scratch = Vec::with_capacity(pairs.len());
+                    let mut reps = vec![Reprojection::default(); n_src];
+                    let mut scratch = Vec::with_capacity(n_src);
                     let mut first = Vec::with_capacity(ref_map.len());
                     for (i, &d) in ref_map.iter().enumerate() {
                         let mut c = 1;
                         if d > 0.0 {
                             let (x, y) = ((i % w) as f64, (i / w) as f64);
-                            for (rep, pair) in reps.iter_mut().zip(pairs) {
-                                *rep = pair.reproject(x, y, d as f64);
-                            }
+                            reprojections.fill(i, x, y, d as f64, &mut reps);
                             c = first_failing(&reps, &tables, grid, &mut scratch);
                         }
                         hist[c] += 1;
@@ -625,8 +708,9 @@ impl Prepared<'_> {
                 if self.inputs[r].sources.is_empty() {
                     return Ok(out);
                 }
-                self.with_pairs(r, |ref_map, pairs| {
-                    let mut reps = vec![Reprojection::default(); pairs.len()];
+                let n_src = self.inputs[r].sources.len();
+                self.with_reprojections(r, |ref_map, reprojections| {
+                    let mut reps = vec![Reprojection::default(); n_src];
                     let mut kept_pixels = Vec::new();
                     let first = known.map(|(f, j)| (&f[r], j));
                     for (i, &d) in ref_map.iter().enumerate() {
@@ -639,9 +723,7 @@ impl Prepared<'_> {
                             continue;
                         }
                         let (x, y) = ((i % f.width) as f64, (i / f.width) as f64);
-                        for (rep, pair) in reps.iter_mut().zip(pairs) {
-                            *rep = pair.reproject(x, y, d as f64);
-                        }
+                        reprojections.fill(i, x, y, d as f64, &mut reps);
                         if first.is_some() || kept(&reps, &t) {
                             kept_pixels.push((i, fused_depth(d as f64, &reps, &t)));
                         }
@@ -740,7 +822,16 @@ fn fraction(kept: usize, pixels: usize) -> f64 {
 /// The stitch: bisection (or the fixed exponent), then the points of the
 /// final exponent, cropped to the bounding box.
 pub fn dcc_stitch(inputs: &[StitchInput], params: &StitchParams) -> Result<Stitched, String> {
-    let prep = prepare(inputs, params)?;
+    dcc_stitch_with(inputs, params, Geometry::Exact)
+}
+
+/// [`dcc_stitch`] with the reprojections computed as `geometry` says.
+pub fn dcc_stitch_with(
+    inputs: &[StitchInput],
+    params: &StitchParams,
+    geometry: Geometry,
+) -> Result<Stitched, String> {
+    let prep = prepare(inputs, params, geometry)?;
     let has_sources: Vec<bool> = inputs.iter().map(|i| !i.sources.is_empty()).collect();
     let mut steps = Vec::new();
     let mut firsts: Vec<Vec<u16>> = Vec::new();
@@ -846,7 +937,7 @@ pub fn dcc_stitch_reference(
     inputs: &[StitchInput],
     params: &StitchParams,
 ) -> Result<Stitched, String> {
-    let prep = prepare(inputs, params)?;
+    let prep = prepare(inputs, params, Geometry::Exact)?;
     let maps: Vec<Vec<f32>> = (0..inputs.len())
         .map(|r| stitch_depth(inputs[r].depth, &prep.frames[r]).into_owned())
         .collect();
@@ -986,6 +1077,7 @@ impl NodeFactory for Factory {
             NodeKind::Gather,
             "Stitch all views' depth maps into one coloured point cloud (CER-MVS dynamic consistency check)",
         )
+        .with_gpu()
         .input(PortSpec::new(
             "depth",
             DEPTH_MAP,
@@ -1048,7 +1140,20 @@ impl NodeFactory for Factory {
         ))
     }
 
-    fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+    fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        // On a GPU the reprojections run in the f32 kernel there; the CPU
+        // keeps the exact f64 path.
+        let geometry = match ctx.placement {
+            Placement::Gpu(_) => {
+                let device = crate::net::device::burn_device(ctx.placement);
+                if crate::net::sampled_dot::on_cpu(&device) {
+                    Geometry::Exact
+                } else {
+                    Geometry::Kernel(device)
+                }
+            }
+            Placement::Cpu => Geometry::Exact,
+        };
         let bbox = params.float_list("bbox")?;
         let bbox = match bbox.len() {
             0 => None,
@@ -1079,6 +1184,7 @@ impl NodeFactory for Factory {
                 keep_maps: false,
             },
             sources: params.usize("sources")?,
+            geometry,
         })))
     }
 }
@@ -1086,6 +1192,7 @@ impl NodeFactory for Factory {
 struct DccStitch {
     params: StitchParams,
     sources: usize,
+    geometry: Geometry,
 }
 
 /// The node's work on gathered items: map pair lists to views, clean the
@@ -1097,6 +1204,7 @@ pub fn stitch_views(
     depths: &[&DepthMap],
     sources: usize,
     params: &StitchParams,
+    geometry: Geometry,
 ) -> Result<(Stitched, Vec<String>), NodeError> {
     let fail = |m: String| NodeError::msg(format!("{node}: {m}"));
     let mut warnings = Vec::new();
@@ -1151,7 +1259,7 @@ pub fn stitch_views(
             sources: srcs,
         });
     }
-    let out = dcc_stitch(&inputs, params).map_err(fail)?;
+    let out = dcc_stitch_with(&inputs, params, geometry).map_err(fail)?;
     if out.cloud.is_empty() {
         warnings.push(format!(
             "{node}: no point passed the consistency check (e = {}); kept fractions: {}; \
@@ -1184,7 +1292,14 @@ impl GatherNode for DccStitch {
             sets.push(item.get::<ViewSet>("views")?);
             depths.push(item.get::<DepthMap>("depth")?);
         }
-        let (out, warnings) = stitch_views(node, &sets, &depths, self.sources, &self.params)?;
+        let (out, warnings) = stitch_views(
+            node,
+            &sets,
+            &depths,
+            self.sources,
+            &self.params,
+            self.geometry.clone(),
+        )?;
         for w in &warnings {
             tracing::warn!("{w}");
         }
@@ -1506,7 +1621,14 @@ mod tests {
     fn run(sets: &[ViewSet], depths: &[DepthMap]) -> Result<(Stitched, Vec<String>), NodeError> {
         let s: Vec<&ViewSet> = sets.iter().collect();
         let d: Vec<&DepthMap> = depths.iter().collect();
-        stitch_views("stitch", &s, &d, 10, &StitchParams::default())
+        stitch_views(
+            "stitch",
+            &s,
+            &d,
+            10,
+            &StitchParams::default(),
+            Geometry::Exact,
+        )
     }
 
     #[test]

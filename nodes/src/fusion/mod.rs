@@ -10,6 +10,7 @@ pub mod backproject;
 pub mod dcc_stitch;
 pub mod multires;
 pub mod parity;
+pub mod reproject;
 pub mod resample;
 
 /// `depth` with every value that is not a depth (NaN, ±inf, negative) set

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use image::RgbImage;
 use nalgebra::{Matrix3, Matrix4};
 
-use crate::fusion::dcc_stitch::{StitchInput, StitchParams, dcc_stitch};
+use crate::fusion::dcc_stitch::{Geometry, StitchInput, StitchParams, dcc_stitch_with};
 use crate::fusion::multires::multires;
 use crate::fusion::resample::resize_linear;
 use crate::net::parity::{Recorded, Vectors, compare};
@@ -274,8 +274,9 @@ pub fn stitch_case(dir: &Path) -> Result<StitchCase, String> {
     })
 }
 
-/// Every fusion comparison on the vectors in `dir`.
-pub fn check_fusion(dir: &Path) -> Result<Vec<Line>, String> {
+/// Every fusion comparison on the vectors in `dir`, the stitch's
+/// reprojections computed as `geometry` says.
+pub fn check_fusion(dir: &Path, geometry: Geometry) -> Result<Vec<Line>, String> {
     let v = Vectors::read(&dir.join("fusion.safetensors"))?;
     let meta = read_meta(&dir.join("meta.json"))?;
     let mut lines = Vec::new();
@@ -356,7 +357,7 @@ pub fn check_fusion(dir: &Path) -> Result<Vec<Line>, String> {
         keep_maps: true,
         ..StitchParams::default()
     };
-    let out = dcc_stitch(&inputs, &params)?;
+    let out = dcc_stitch_with(&inputs, &params, geometry)?;
     for (k, ((e, fractions, raised), step)) in meta.steps.iter().zip(&out.steps).enumerate() {
         let got: Vec<f64> = step
             .fractions
@@ -497,7 +498,34 @@ mod tests {
         let Some(dir) = parity_dir() else {
             return;
         };
-        let lines = check_fusion(&dir).unwrap_or_else(|e| panic!("{e}"));
+        assert_parity(&dir, Geometry::Exact);
+    }
+
+    /// The same with the stitch's f32 reprojection kernel on the CPU (its
+    /// host loop): the README's fp32 tolerances, the same decisions.
+    #[test]
+    fn fusion_matches_reference_with_f32_kernel() {
+        let Some(dir) = parity_dir() else {
+            return;
+        };
+        assert_parity(&dir, Geometry::Kernel(burn::tensor::Device::flex()));
+    }
+
+    /// The same with the kernel on wgpu (lavapipe on CI).
+    #[cfg(feature = "gpu")]
+    #[test]
+    fn fusion_matches_reference_on_wgpu() {
+        let Some(dir) = parity_dir() else {
+            return;
+        };
+        match crate::net::device::gpu_burn_device() {
+            Ok(device) => assert_parity(&dir, Geometry::Kernel(device)),
+            Err(e) => eprintln!("SKIPPED fusion parity on wgpu: {e}"),
+        }
+    }
+
+    fn assert_parity(dir: &Path, geometry: Geometry) {
+        let lines = check_fusion(dir, geometry).unwrap_or_else(|e| panic!("{e}"));
         for l in &lines {
             eprintln!(
                 "parity {}: max_abs_err {:.3e}, max_rel_err {:.3e} (tol {:.0e}) {}; {}",
