@@ -518,7 +518,7 @@ fn training_starts_from_a_pth_checkpoint() {
 /// a wide margin, as the README's table says.
 #[test]
 fn bundled_model_beats_random_weights_on_held_out_scenes() {
-    let score = |weights: Option<&str>| -> (f64, f64) {
+    let score = |weights: Option<&str>| -> (Option<f64>, Option<f64>) {
         let out = tempfile::tempdir().unwrap();
         let mut args = vec![
             "run",
