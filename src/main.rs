@@ -115,6 +115,9 @@ enum Command {
         /// Observation mask file: DTU's ObsMask .mat (ObsMask, BB, Res).
         #[arg(long, value_name = "MAT")]
         mask_mat: Option<PathBuf>,
+        /// DTU table plane (`Plane{scan}.mat`): GT points below it leave completeness and recall.
+        #[arg(long, value_name = "MAT")]
+        plane_mat: Option<PathBuf>,
         /// T&T alignment of the prediction: a 4x4 matrix in text (`<scene>_trans.txt`).
         #[arg(long, value_name = "FILE")]
         align: Option<PathBuf>,
@@ -295,6 +298,7 @@ fn main() -> ExitCode {
             decimation,
             mask_box,
             mask_mat,
+            plane_mat,
             align,
             crop,
             json,
@@ -314,14 +318,19 @@ fn main() -> ExitCode {
                 mask.bounds = Some(([b[0], b[1], b[2]], [b[3], b[4], b[5]]));
             }
             let files = (|| -> Result<_, mvsflow_core::NodeError> {
-                use mvsflow_nodes::eval::{pointcloud::ObsGrid, tnt};
+                use mvsflow_nodes::eval::pointcloud::{GroundPlane, ObsGrid};
+                use mvsflow_nodes::eval::tnt;
                 Ok((
                     mask_mat.as_deref().map(ObsGrid::from_mat).transpose()?,
+                    plane_mat
+                        .as_deref()
+                        .map(GroundPlane::from_mat)
+                        .transpose()?,
                     align.as_deref().map(tnt::read_alignment).transpose()?,
                     crop.as_deref().map(tnt::CropVolume::read).transpose()?,
                 ))
             })();
-            let (grid, alignment, crop) = match files {
+            let (grid, plane, alignment, crop) = match files {
                 Ok(f) => f,
                 Err(e) => {
                     eprintln!("error: {}", error_chain(&e));
@@ -344,6 +353,7 @@ fn main() -> ExitCode {
                 },
                 tau,
                 mask,
+                plane,
                 alignment,
                 crop,
             };

@@ -143,6 +143,22 @@ fn eval_cli_names_missing_and_bad_files() {
     let err = expect_clean_failure(&o);
     assert!(err.contains("--tau"), "{err}");
     assert_eq!(o.status.code(), Some(2));
+    // A DTU plane file that is not a MAT file.
+    std::fs::write(dir.path().join("Plane1.mat"), "not a mat file").unwrap();
+    let o = mvsflow_in(
+        dir.path(),
+        &[
+            "eval",
+            "--pred",
+            "gt.ply",
+            "--gt",
+            "gt.ply",
+            "--plane-mat",
+            "Plane1.mat",
+        ],
+    );
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("Plane1.mat"), "{err}");
 }
 
 #[test]

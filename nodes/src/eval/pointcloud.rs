@@ -13,7 +13,10 @@
 //! 3. Prediction points outside the observation mask are left out: an
 //!    axis-aligned box, DTU's `ObsMask{scan}_10.mat` grid (indexed as
 //!    `BaseEvalMain_web.m` does), and/or the voxels (side `mask_voxel`) that
-//!    hold a point of a mask cloud. The GT is not masked.
+//!    hold a point of a mask cloud. GT points on or below DTU's table plane
+//!    (`Plane{scan}.mat`, P·[x y z 1] <= 0) are left out of completeness
+//!    and recall (`BaseEvalMain_web.m` `StlAbovePlane`); they still count
+//!    as the GT the prediction is measured against.
 //! 4. Nearest-neighbour distances, prediction → GT and GT → prediction
 //!    (KD-tree, queries in parallel).
 //! 5. accuracy = mean prediction → GT distance, completeness = mean GT →
@@ -154,6 +157,51 @@ impl ObsGrid {
     }
 }
 
+/// DTU's table plane `P` (`Plane{scan}.mat`): GT points with
+/// `P·[x y z 1] > 0` are above it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GroundPlane(pub [f64; 4]);
+
+impl GroundPlane {
+    /// Read the 4-vector `P` from a DTU plane MAT file.
+    pub fn from_mat(path: &Path) -> Result<GroundPlane, NodeError> {
+        let arrays = crate::io::matlab::read_mat(path)?;
+        let p = arrays.iter().find(|a| a.name == "P").ok_or_else(|| {
+            let names: Vec<&str> = arrays.iter().map(|a| a.name.as_str()).collect();
+            NodeError::file(
+                path,
+                format!(
+                    "no numeric variable `P` (a DTU plane file holds the 4-vector P; found: {})",
+                    if names.is_empty() {
+                        "none".to_string()
+                    } else {
+                        names.join(", ")
+                    }
+                ),
+            )
+        })?;
+        if p.data.len() != 4 {
+            return Err(NodeError::file(
+                path,
+                format!("`P` is {:?}, expected 4 numbers", p.dims),
+            ));
+        }
+        let plane = [p.data.get(0), p.data.get(1), p.data.get(2), p.data.get(3)];
+        if plane.iter().any(|v| !v.is_finite()) || plane[..3].iter().all(|v| *v == 0.0) {
+            return Err(NodeError::file(
+                path,
+                format!("`P` = {plane:?} is not a plane"),
+            ));
+        }
+        Ok(GroundPlane(plane))
+    }
+
+    pub fn above(&self, p: &Point) -> bool {
+        let [a, b, c, d] = self.0;
+        a * p[0] + b * p[1] + c * p[2] + d > 0.0
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct VoxelSet {
     pub voxel: f64,
@@ -212,6 +260,8 @@ pub struct CloudEvalParams {
     /// The precision/recall threshold τ.
     pub tau: f64,
     pub mask: ObservationMask,
+    /// DTU: only GT points above this plane count for completeness and recall.
+    pub plane: Option<GroundPlane>,
     /// T&T: the prediction's alignment to the GT, applied first.
     pub alignment: Option<crate::eval::tnt::Alignment>,
     /// T&T: both clouds cropped to this volume after alignment.
@@ -228,6 +278,7 @@ impl Default for CloudEvalParams {
             outliers: Outliers::Exclude,
             tau: 1.0,
             mask: ObservationMask::default(),
+            plane: None,
             alignment: None,
             crop: None,
         }
@@ -251,7 +302,7 @@ pub struct CloudMetrics {
     pub pred_points_input: usize,
     pub pred_points_decimated: usize,
     pub pred_points_scored: usize,
-    /// GT points as given and after decimation.
+    /// GT points as given and after decimation (and above the plane).
     pub gt_points_input: usize,
     pub gt_points_scored: usize,
     /// Points dropped for a non-finite coordinate (prediction, GT).
@@ -438,8 +489,12 @@ pub fn evaluate_clouds(
             .filter(|p| params.mask.contains(p))
             .collect()
     };
+    let gt_scored: Vec<Point> = match &params.plane {
+        None => gt_dec.clone(),
+        Some(plane) => gt_dec.iter().copied().filter(|p| plane.above(p)).collect(),
+    };
     let to_gt = nearest_distances(&pred_scored, &gt_dec)?;
-    let to_pred = nearest_distances(&gt_dec, &pred_scored)?;
+    let to_pred = nearest_distances(&gt_scored, &pred_scored)?;
     let (accuracy, accuracy_outliers) = capped_mean(&to_gt, params.max_dist, params.outliers);
     let (completeness, completeness_outliers) =
         capped_mean(&to_pred, params.max_dist, params.outliers);
@@ -463,7 +518,7 @@ pub fn evaluate_clouds(
         pred_points_decimated: pred_dec.len(),
         pred_points_scored: pred_scored.len(),
         gt_points_input: gt.len(),
-        gt_points_scored: gt_dec.len(),
+        gt_points_scored: gt_scored.len(),
         non_finite_points: (pred_dropped, gt_dropped),
         tau: params.tau,
         max_dist: params.max_dist,
@@ -578,6 +633,11 @@ impl NodeFactory for Factory {
                 .range(1e-12, 1e300),
         )
         .param(ParamSpec::optional_input_path(
+            "plane_file",
+            PathKind::InputFile,
+            "DTU table plane (`Plane{scan}.mat`, variable P): GT points below it are left out of completeness and recall",
+        ))
+        .param(ParamSpec::optional_input_path(
             "align_file",
             PathKind::InputFile,
             "T&T alignment: a 4x4 matrix in text (`<scene>_trans.txt`) applied to the prediction first",
@@ -641,6 +701,10 @@ impl NodeFactory for Factory {
             },
             tau: params.float("tau")?,
             mask,
+            plane: params
+                .opt_path("plane_file")?
+                .map(GroundPlane::from_mat)
+                .transpose()?,
             alignment: params
                 .opt_path("align_file")?
                 .map(crate::eval::tnt::read_alignment)
@@ -937,6 +1001,82 @@ mod tests {
         .unwrap();
         let e = ObsGrid::from_mat(&path).unwrap_err().to_string();
         assert!(e.contains("`BB` is [1, 3], expected 2x3"), "{e}");
+    }
+
+    /// DTU's table plane from a MAT file: GT points below it leave
+    /// completeness and recall, not accuracy.
+    #[test]
+    fn dtu_plane_mat_file() {
+        use crate::io::matlab::write::{compressed, doubles, file, matrix};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("Plane1.mat");
+        // z > 1.5: the two upper layers of a 4x4x4 grid (z = 2, 3).
+        let plane = [0.0, 0.0, 2.0, -3.0];
+        std::fs::write(
+            &path,
+            file(&[compressed(&matrix(
+                "P",
+                &[4, 1],
+                6,
+                false,
+                9,
+                &doubles(&plane),
+            ))]),
+        )
+        .unwrap();
+        let gp = GroundPlane::from_mat(&path).unwrap();
+        assert_eq!(gp, GroundPlane(plane));
+        assert!(gp.above(&[0.0, 0.0, 2.0]) && !gp.above(&[0.0, 0.0, 1.5]));
+
+        // The prediction covers only the upper half: complete above the
+        // plane, incomplete without it; accuracy is the same either way.
+        let gt = grid(4);
+        let mut pred = PointCloud::default();
+        for (p, c) in gt.positions.iter().zip(&gt.colors) {
+            if p[2] >= 2.0 {
+                pred.positions.push(*p);
+                pred.colors.push(*c);
+            }
+        }
+        let without = evaluate_clouds(&pred, &gt, &no_decimation()).unwrap();
+        assert!(without.completeness > 0.4 && without.recall < 0.6);
+        let p = CloudEvalParams {
+            plane: Some(gp),
+            ..no_decimation()
+        };
+        let with = evaluate_clouds(&pred, &gt, &p).unwrap();
+        assert_eq!(with.completeness, 0.0);
+        assert_eq!(with.recall, 1.0);
+        assert_eq!(with.gt_points_scored, 32);
+        assert_eq!(with.accuracy, without.accuracy);
+
+        // Wrong files say what they hold.
+        std::fs::write(
+            &path,
+            file(&[matrix("Q", &[1, 1], 6, false, 9, &doubles(&[2.0]))]),
+        )
+        .unwrap();
+        let e = GroundPlane::from_mat(&path).unwrap_err().to_string();
+        assert!(
+            e.contains("Plane1.mat")
+                && e.contains("no numeric variable `P`")
+                && e.contains("found: Q"),
+            "{e}"
+        );
+        std::fs::write(
+            &path,
+            file(&[matrix(
+                "P",
+                &[3, 1],
+                6,
+                false,
+                9,
+                &doubles(&[0.0, 0.0, 1.0]),
+            )]),
+        )
+        .unwrap();
+        let e = GroundPlane::from_mat(&path).unwrap_err().to_string();
+        assert!(e.contains("expected 4 numbers"), "{e}");
     }
 
     #[test]
