@@ -124,6 +124,10 @@ enum Command {
         /// T&T crop of both clouds: an Open3D SelectionPolygonVolume JSON (`<scene>.json`).
         #[arg(long, value_name = "JSON")]
         crop: Option<PathBuf>,
+        /// T&T: refine the alignment (from --align, or the identity) by the
+        /// evaluation script's three ICP passes at --tau.
+        #[arg(long)]
+        refine: bool,
         /// Also write the metrics as JSON to this file.
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
@@ -301,6 +305,7 @@ fn main() -> ExitCode {
             plane_mat,
             align,
             crop,
+            refine,
             json,
         } => {
             use mvsflow_nodes::eval::pointcloud::{
@@ -356,6 +361,7 @@ fn main() -> ExitCode {
                 plane,
                 alignment,
                 crop,
+                refine,
             };
             eval(&pred, &gt, &params, json.as_deref())
         }

@@ -281,6 +281,29 @@ fn eval_cli_aligns_and_crops_like_tanks_and_temples() {
     assert_eq!(m["accuracy"], 0.0, "{m}");
     assert_eq!(m["fscore"], 1.0, "{m}");
     assert_eq!(m["gt_points_scored"], 30, "{m}");
+    // An alignment 0.3 off: --refine (the script's ICP passes) recovers it.
+    std::fs::write(
+        dir.path().join("off_trans.txt"),
+        "1 0 0 -9.7\n0 1 0 0\n0 0 1 0\n0 0 0 1\n",
+    )
+    .unwrap();
+    let score = |extra: &[&'static str]| {
+        let mut a = vec!["--align", "off_trans.txt", "--crop", "scene.json"];
+        a.extend_from_slice(extra);
+        let o = mvsflow_in(dir.path(), &args(&a));
+        assert!(o.status.success(), "{}", crate::common::stderr(&o));
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("m.json")).unwrap())
+                .unwrap();
+        (m, crate::common::stdout(&o))
+    };
+    let (off, _) = score(&[]);
+    assert!((off["accuracy"].as_f64().unwrap() - 0.3).abs() < 1e-6, "{off}");
+    let (refined, text) = score(&["--refine"]);
+    assert!(refined["accuracy"].as_f64().unwrap() < 1e-6, "{refined}");
+    let tx = refined["alignment"][0][3].as_f64().unwrap();
+    assert!((tx + 10.0).abs() < 1e-6, "{refined}");
+    assert!(text.contains("alignment applied to the prediction"), "{text}");
     // A bad alignment file names itself.
     std::fs::write(dir.path().join("bad.txt"), "1 0 0\n").unwrap();
     let o = mvsflow_in(dir.path(), &args(&["--align", "bad.txt"]));

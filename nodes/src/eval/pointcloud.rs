@@ -266,6 +266,9 @@ pub struct CloudEvalParams {
     pub alignment: Option<crate::eval::tnt::Alignment>,
     /// T&T: both clouds cropped to this volume after alignment.
     pub crop: Option<crate::eval::tnt::CropVolume>,
+    /// T&T: refine the alignment (identity when none is given) with the
+    /// script's three ICP passes at τ before scoring.
+    pub refine: bool,
 }
 
 impl Default for CloudEvalParams {
@@ -281,6 +284,7 @@ impl Default for CloudEvalParams {
             plane: None,
             alignment: None,
             crop: None,
+            refine: false,
         }
     }
 }
@@ -312,6 +316,8 @@ pub struct CloudMetrics {
     pub spacing: f64,
     pub decimation: Decimation,
     pub outliers: Outliers,
+    /// The alignment applied to the prediction (after refinement), if any.
+    pub alignment: Option<crate::eval::tnt::Alignment>,
 }
 
 impl CloudMetrics {
@@ -461,8 +467,21 @@ pub fn evaluate_clouds(
 ) -> Result<CloudMetrics, NodeError> {
     let (mut pred_pts, pred_dropped) = finite_points(pred);
     let (mut gt_pts, gt_dropped) = finite_points(gt);
-    // T&T order: align the prediction, crop both, then decimate.
-    if let Some(t) = &params.alignment {
+    // T&T order: align the prediction (refined first when asked), crop
+    // both, then decimate.
+    let alignment = if params.refine {
+        let init = params.alignment.unwrap_or(crate::eval::tnt::IDENTITY);
+        Some(crate::eval::tnt::refine_alignment(
+            &pred_pts,
+            &gt_pts,
+            &init,
+            params.crop.as_ref(),
+            params.tau,
+        )?)
+    } else {
+        params.alignment
+    };
+    if let Some(t) = &alignment {
         for p in &mut pred_pts {
             *p = crate::eval::tnt::apply(t, p);
         }
@@ -525,6 +544,7 @@ pub fn evaluate_clouds(
         spacing: params.spacing,
         decimation: params.decimation,
         outliers: params.outliers,
+        alignment,
     })
 }
 
@@ -545,6 +565,15 @@ pub fn render_report(m: &CloudMetrics, title: &str) -> String {
         100.0 * m.accuracy_outliers,
         100.0 * m.completeness_outliers
     ));
+    if let Some(t) = &m.alignment {
+        s.push_str("  alignment applied to the prediction:\n");
+        for row in t {
+            s.push_str(&format!(
+                "    {:>12.6} {:>12.6} {:>12.6} {:>12.6}\n",
+                row[0], row[1], row[2], row[3]
+            ));
+        }
+    }
     s
 }
 
@@ -642,6 +671,11 @@ impl NodeFactory for Factory {
             PathKind::InputFile,
             "T&T alignment: a 4x4 matrix in text (`<scene>_trans.txt`) applied to the prediction first",
         ))
+        .param(ParamSpec::bool(
+            "refine",
+            false,
+            "T&T: refine the alignment by the evaluation script's three ICP passes at `tau` (from `align_file` or the identity)",
+        ))
         .param(ParamSpec::optional_input_path(
             "crop_file",
             PathKind::InputFile,
@@ -713,6 +747,7 @@ impl NodeFactory for Factory {
                 .opt_path("crop_file")?
                 .map(crate::eval::tnt::CropVolume::read)
                 .transpose()?,
+            refine: params.bool("refine")?,
         };
         Ok(NodeImpl::Map(Box::new(EvalPointcloud {
             eval,
