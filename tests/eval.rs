@@ -298,12 +298,18 @@ fn eval_cli_aligns_and_crops_like_tanks_and_temples() {
         (m, crate::common::stdout(&o))
     };
     let (off, _) = score(&[]);
-    assert!((off["accuracy"].as_f64().unwrap() - 0.3).abs() < 1e-6, "{off}");
+    assert!(
+        (off["accuracy"].as_f64().unwrap() - 0.3).abs() < 1e-6,
+        "{off}"
+    );
     let (refined, text) = score(&["--refine"]);
     assert!(refined["accuracy"].as_f64().unwrap() < 1e-6, "{refined}");
     let tx = refined["alignment"][0][3].as_f64().unwrap();
     assert!((tx + 10.0).abs() < 1e-6, "{refined}");
-    assert!(text.contains("alignment applied to the prediction"), "{text}");
+    assert!(
+        text.contains("alignment applied to the prediction"),
+        "{text}"
+    );
     // A bad alignment file names itself.
     std::fs::write(dir.path().join("bad.txt"), "1 0 0\n").unwrap();
     let o = mvsflow_in(dir.path(), &args(&["--align", "bad.txt"]));

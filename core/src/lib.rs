@@ -11,6 +11,7 @@ pub mod node;
 pub mod output;
 pub mod param;
 pub mod plugin;
+pub mod process;
 pub mod registry;
 pub mod shard;
 pub mod train;

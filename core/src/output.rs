@@ -138,7 +138,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let target = dir.path().join("a.bin");
         fs::write(&target, b"old").unwrap();
-        let err = write_atomic(&target, &mut |w: &mut dyn Write| {
+        let err = write_atomic(&target, |w: &mut dyn Write| {
             w.write_all(b"partial")?;
             Err(io::Error::other("disk full"))
         });

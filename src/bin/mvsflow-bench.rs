@@ -33,6 +33,7 @@ use std::time::Instant;
 
 use burn::tensor::{Device, Tensor};
 use clap::Parser;
+use mvsflow_core::process::peak_rss_bytes;
 use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
 use mvsflow_nodes::net::correlation::{
     Hypotheses, correlation_volume, correlation_volume_composed, pair_projections,
@@ -105,13 +106,6 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
             .ok_or_else(|| format!("size `{s}`: sides must be multiples of 8, at least 32"))
     };
     Ok((parse(h)?, parse(w)?))
-}
-
-fn peak_rss_bytes() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -13,6 +13,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use mvsflow_core::executor::{self, TrainOptions};
+use mvsflow_core::process::peak_rss_bytes;
 use mvsflow_nodes::train::trainer::BurnTrainer;
 
 #[derive(Parser, Debug)]
@@ -30,13 +31,6 @@ struct Args {
     /// Override a graph parameter (repeatable).
     #[arg(long = "set", value_name = "NAME=VALUE")]
     sets: Vec<String>,
-}
-
-fn peak_rss_bytes() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
 }
 
 fn main() -> ExitCode {

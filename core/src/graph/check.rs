@@ -14,6 +14,11 @@ use crate::node::{NodeKind, ParamSpec};
 use crate::param::{ParamType, ParamValue, Params, PathKind, quoted_list};
 use crate::registry::Registry;
 
+/// An input of a node waiting to be resolved: port, where, reference.
+type PendingInput = (String, Loc, Ref);
+/// A name and where it is written.
+type NamedLoc = (String, Loc);
+
 fn did_you_mean(d: Diagnostic, name: &str, candidates: &[&str]) -> Diagnostic {
     match suggest(name, candidates.iter().copied()) {
         Some(s) => d.help(format!("did you mean `{s}`?")),
@@ -24,7 +29,7 @@ fn did_you_mean(d: Diagnostic, name: &str, candidates: &[&str]) -> Diagnostic {
 pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> Option<Graph> {
     let mut nodes = Vec::new();
     let mut index: HashMap<String, usize> = HashMap::new();
-    let mut pending_inputs: Vec<(usize, Vec<(String, Loc, Ref)>)> = Vec::new();
+    let mut pending_inputs: Vec<(usize, Vec<PendingInput>)> = Vec::new();
     let type_names: Vec<&str> = registry.names().collect();
 
     let mut flat = flat;
@@ -190,7 +195,7 @@ fn resolve(
     nodes: &[GraphNode],
     what: &str,
     diags: &mut Diagnostics,
-) -> Option<(usize, String, Vec<(String, Loc)>)> {
+) -> Option<(usize, String, Vec<NamedLoc>)> {
     let mut r = source.clone();
     let mut declared = Vec::new();
     for _ in 0..64 {

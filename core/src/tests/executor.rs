@@ -119,7 +119,7 @@ fn back_pressure_bounds_items_in_flight() {
         .filter(|e| e.starts_with("end b"))
         .count();
     assert!(
-        done >= 6 - 3 + 1,
+        done > 6 - 3,
         "item 6 loaded before enough items retired: {ev:?}"
     );
 }

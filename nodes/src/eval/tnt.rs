@@ -112,7 +112,8 @@ pub fn umeyama(source: &[Point], target: &[Point]) -> Option<Alignment> {
     }
     cov /= n as f64;
     var /= n as f64;
-    if !(var > 0.0) {
+    // NaN counts as no spread.
+    if var.is_nan() || var <= 0.0 {
         return None;
     }
     let svd = cov.svd(true, true);

@@ -361,7 +361,7 @@ impl SyntheticScene {
         params.width = params.width.max(1);
         params.height = params.height.max(1);
         params.views = params.views.max(1);
-        let mut rng = SplitMix64::new(mix64(params.seed ^ 0x6D76_7366_6C6F_77));
+        let mut rng = SplitMix64::new(mix64(params.seed ^ 0x006D_7673_666C_6F77));
         let mut surfaces = vec![
             Surface {
                 shape: Shape::Plane {
@@ -816,7 +816,7 @@ struct TrainStream {
 
 impl TrainStream {
     fn sample(&self, k: usize) -> Result<(ViewSet, Arc<DepthMap>), NodeError> {
-        let mut rng = SplitMix64::new(mix64(self.base.seed ^ mix64(k as u64 ^ 0x7472_6169_6e)));
+        let mut rng = SplitMix64::new(mix64(self.base.seed ^ mix64(k as u64 ^ 0x0074_7261_696e)));
         let params = SceneParams {
             seed: rng.next_u64(),
             objects: 2 + (rng.next_u64() % 9) as usize,

@@ -598,12 +598,15 @@ mod tests {
         t.into_data().try_into_vec::<f32>().expect("f32")
     }
 
+    /// (x dims, c_out, kernel, stride, pad, dilation, bias)
+    type ConvCase = ([usize; 4], usize, usize, usize, usize, usize, bool);
+
     /// The fast path against burn's convolution over kernel sizes, strides,
     /// padding, dilation, bias and batch, including a tiled case.
     #[test]
     fn fast_conv_matches_burn() {
         let device = Device::flex();
-        let cases: &[([usize; 4], usize, usize, usize, usize, usize, bool)] = &[
+        let cases: &[ConvCase] = &[
             // (x dims, c_out, kernel, stride, pad, dilation, bias)
             ([2, 3, 17, 23], 5, 7, 2, 3, 1, true),
             ([1, 8, 12, 10], 6, 3, 1, 1, 1, true),
@@ -648,7 +651,7 @@ mod tests {
     #[test]
     fn autodiff_conv_gradients_match_burn() {
         let device = Device::flex().autodiff();
-        let cases: &[([usize; 4], usize, usize, usize, usize, usize, bool)] = &[
+        let cases: &[ConvCase] = &[
             ([2, 3, 17, 23], 5, 7, 2, 3, 1, true),
             ([1, 8, 12, 10], 6, 3, 1, 1, 1, true),
             ([1, 8, 12, 10], 6, 3, 2, 1, 1, false),

@@ -191,6 +191,7 @@ pub fn check(name: &str, got: &[f32], expected: &Recorded, tol: f32) {
     let mut worst = (0usize, 0f32);
     for (i, (a, b)) in got.iter().zip(&expected.data).enumerate() {
         let d = (a - b).abs();
+        #[allow(clippy::neg_cmp_op_on_partial_ord)] // NaN counts as the worst
         if !(d <= worst.1) {
             worst = (i, if d.is_nan() { f32::INFINITY } else { d });
         }

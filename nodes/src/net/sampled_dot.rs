@@ -18,6 +18,9 @@
 //! corner outside the map contributes 0; a non-finite position contributes 0.
 //! Gradients flow into both feature maps, never into the positions.
 
+// The kernels take their geometry and buffers flat, as the CUDA kernel does.
+#![allow(clippy::too_many_arguments)]
+
 use burn::backend::autodiff::{
     checkpoint::{base::Checkpointer, strategy::CheckpointStrategy},
     grads::Gradients,

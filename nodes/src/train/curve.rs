@@ -26,7 +26,7 @@ fn line(img: &mut RgbImage, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 
 
 /// Format an axis value compactly (`1e-3`, `0.25`, `12`).
 fn tick(v: f64) -> String {
-    if v >= 1000.0 || v < 0.01 {
+    if !(0.01..1000.0).contains(&v) {
         format!("{v:.0e}")
     } else if v >= 10.0 {
         format!("{v:.0}")

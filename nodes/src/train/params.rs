@@ -45,6 +45,9 @@ pub struct NamedTensor {
     pub values: Vec<f32>,
 }
 
+/// A parameter's name and its gradient (`None`: it did not take part).
+pub type NamedGradient = (String, Option<Vec<f32>>);
+
 /// A trainable module seen by the trainer: full checkpoint keys
 /// (`module.fnet.conv1.weight`), values, gradients, updates.
 pub trait Trainable: Send + Sync {
@@ -53,7 +56,7 @@ pub trait Trainable: Send + Sync {
     /// Every parameter with its current values, in a fixed order.
     fn values(&self) -> Result<Vec<NamedTensor>, NodeError>;
     /// The gradient of every parameter (`None`: it did not take part).
-    fn gradients(&self, grads: &Gradients) -> Result<Vec<(String, Option<Vec<f32>>)>, NodeError>;
+    fn gradients(&self, grads: &Gradients) -> Result<Vec<NamedGradient>, NodeError>;
     /// Replace the values of the named parameters.
     fn set(&self, values: &HashMap<String, Vec<f32>>) -> Result<(), NodeError>;
 }
@@ -153,7 +156,7 @@ impl<M: Module + Clone + Send + Sync + 'static> Trainable for Cell<M> {
         }
     }
 
-    fn gradients(&self, grads: &Gradients) -> Result<Vec<(String, Option<Vec<f32>>)>, NodeError> {
+    fn gradients(&self, grads: &Gradients) -> Result<Vec<NamedGradient>, NodeError> {
         let module = self.shared.get();
         let mut out = Vec::new();
         let mut err = None;

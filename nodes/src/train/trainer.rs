@@ -188,6 +188,7 @@ impl Trainer for BurnTrainer {
                         m: vec![0.0; g.len()],
                         v: vec![0.0; g.len()],
                     });
+                #[allow(clippy::needless_range_loop)] // four arrays in step, as the formula reads
                 for i in 0..t.values.len() {
                     let gi = g[i] * coef;
                     let w = t.values[i] * decay;
@@ -312,7 +313,7 @@ impl Trainer for BurnTrainer {
             }
         }
         for name in st.names() {
-            if !name.starts_with("optimizer.") && !expected.contains(&name[..]) {
+            if !name.starts_with("optimizer.") && !expected.contains(name) {
                 problems.push(format!(
                     "unexpected `{name}` (not a parameter of this graph)"
                 ));
