@@ -271,13 +271,16 @@ fn eval_cli_aligns_and_crops_like_tanks_and_temples() {
         v.extend_from_slice(extra);
         v
     };
-    let o = mvsflow_in(
-        dir.path(),
-        &args(&["--align", "scene_trans.txt", "--crop", "scene.json"]),
-    );
-    assert!(o.status.success(), "{}", crate::common::stderr(&o));
-    let m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("m.json")).unwrap()).unwrap();
+    // Runs with these arguments: the JSON report and stdout.
+    let score = |extra: &[&'static str]| {
+        let o = mvsflow_in(dir.path(), &args(extra));
+        assert!(o.status.success(), "{}", crate::common::stderr(&o));
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("m.json")).unwrap())
+                .unwrap();
+        (m, crate::common::stdout(&o))
+    };
+    let (m, _) = score(&["--align", "scene_trans.txt", "--crop", "scene.json"]);
     assert_eq!(m["accuracy"], 0.0, "{m}");
     assert_eq!(m["fscore"], 1.0, "{m}");
     assert_eq!(m["gt_points_scored"], 30, "{m}");
@@ -287,22 +290,13 @@ fn eval_cli_aligns_and_crops_like_tanks_and_temples() {
         "1 0 0 -9.7\n0 1 0 0\n0 0 1 0\n0 0 0 1\n",
     )
     .unwrap();
-    let score = |extra: &[&'static str]| {
-        let mut a = vec!["--align", "off_trans.txt", "--crop", "scene.json"];
-        a.extend_from_slice(extra);
-        let o = mvsflow_in(dir.path(), &args(&a));
-        assert!(o.status.success(), "{}", crate::common::stderr(&o));
-        let m: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.path().join("m.json")).unwrap())
-                .unwrap();
-        (m, crate::common::stdout(&o))
-    };
-    let (off, _) = score(&[]);
+    let off_args = ["--align", "off_trans.txt", "--crop", "scene.json"];
+    let (off, _) = score(&off_args);
     assert!(
         (off["accuracy"].as_f64().unwrap() - 0.3).abs() < 1e-6,
         "{off}"
     );
-    let (refined, text) = score(&["--refine"]);
+    let (refined, text) = score(&[&off_args[..], &["--refine"]].concat());
     assert!(refined["accuracy"].as_f64().unwrap() < 1e-6, "{refined}");
     let tx = refined["alignment"][0][3].as_f64().unwrap();
     assert!((tx + 10.0).abs() < 1e-6, "{refined}");

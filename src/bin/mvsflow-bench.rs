@@ -282,34 +282,48 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
     Ok(json)
 }
 
+/// The JSON line of a configuration run in this process, or its error.
+fn report(result: Result<serde_json::Value, String>) -> ExitCode {
+    match result {
+        Ok(json) => {
+            println!("{json}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Run one configuration in a child process of this executable (so that its
+/// peak memory is its own) and pass its JSON line on; `Err` holds why it
+/// failed (the last line of its stderr).
+fn run_child(exe: &std::path::Path, args: &[&str], threads: usize) -> Result<(), String> {
+    let out = Command::new(exe)
+        .args(args)
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .output()
+        .map_err(|e| e.to_string())?;
+    if out.status.success() {
+        print!("{}", String::from_utf8_lossy(&out.stdout));
+        Ok(())
+    } else {
+        let err = String::from_utf8_lossy(&out.stderr);
+        Err(err.lines().last().unwrap_or("no output").to_string())
+    }
+}
+
 fn main() -> ExitCode {
     let args = Args::parse();
     if let Some(spec) = &args.single_stitch {
-        return match stitch_bench::run_single(spec, args.repeats, args.threads) {
-            Ok(json) => {
-                println!("{json}");
-                ExitCode::SUCCESS
-            }
-            Err(e) => {
-                eprintln!("error: {e}");
-                ExitCode::FAILURE
-            }
-        };
+        return report(stitch_bench::run_single(spec, args.repeats, args.threads));
     }
     if args.stitch {
         return stitch_bench::run_all(&args);
     }
     if let Some(spec) = &args.single {
-        return match run_single(spec, args.repeats) {
-            Ok(json) => {
-                println!("{json}");
-                ExitCode::SUCCESS
-            }
-            Err(e) => {
-                eprintln!("error: {e}");
-                ExitCode::FAILURE
-            }
-        };
+        return report(run_single(spec, args.repeats));
     }
     for s in &args.sizes {
         if let Err(e) = parse_size(s) {
@@ -326,24 +340,18 @@ fn main() -> ExitCode {
         for size in &args.sizes {
             let spec = format!("{size}:{}:{device}", args.neighbours);
             eprintln!("running {spec} ...");
-            let out = Command::new(&exe)
-                .args(["--single", &spec, "--repeats", &args.repeats.to_string()])
-                .env("RAYON_NUM_THREADS", args.threads.to_string())
-                .output();
-            match out {
-                Ok(o) if o.status.success() => print!("{}", String::from_utf8_lossy(&o.stdout)),
-                Ok(o) => {
-                    let err = String::from_utf8_lossy(&o.stderr);
-                    let reason = err.lines().last().unwrap_or("no output").to_string();
-                    if device == "gpu" && reason.contains("GPU") {
-                        eprintln!("skipped {spec}: {reason}");
-                    } else {
-                        eprintln!("failed {spec}: {reason}");
-                        failed = true;
-                    }
+            let repeats = args.repeats.to_string();
+            match run_child(
+                &exe,
+                &["--single", &spec, "--repeats", &repeats],
+                args.threads,
+            ) {
+                Ok(()) => {}
+                Err(reason) if device == "gpu" && reason.contains("GPU") => {
+                    eprintln!("skipped {spec}: {reason}");
                 }
-                Err(e) => {
-                    eprintln!("failed {spec}: {e}");
+                Err(reason) => {
+                    eprintln!("failed {spec}: {reason}");
                     failed = true;
                 }
             }
@@ -689,33 +697,18 @@ mod stitch_bench {
                     continue;
                 }
                 eprintln!("running stitch {spec} ...");
-                let out = Command::new(&exe)
-                    .args([
-                        "--single-stitch",
-                        &spec,
-                        "--repeats",
-                        &args.repeats.to_string(),
-                        "--threads",
-                        &args.threads.to_string(),
-                    ])
-                    .env("RAYON_NUM_THREADS", args.threads.to_string())
-                    .output();
-                match out {
-                    Ok(o) if o.status.success() => {
-                        print!("{}", String::from_utf8_lossy(&o.stdout))
-                    }
-                    Ok(o) => {
-                        let err = String::from_utf8_lossy(&o.stderr);
-                        eprintln!(
-                            "failed {spec}: {}",
-                            err.lines().last().unwrap_or("no output")
-                        );
-                        failed = true;
-                    }
-                    Err(e) => {
-                        eprintln!("failed {spec}: {e}");
-                        failed = true;
-                    }
+                let (repeats, threads) = (args.repeats.to_string(), args.threads.to_string());
+                let child = [
+                    "--single-stitch",
+                    &spec,
+                    "--repeats",
+                    &repeats,
+                    "--threads",
+                    &threads,
+                ];
+                if let Err(reason) = super::run_child(&exe, &child, args.threads) {
+                    eprintln!("failed {spec}: {reason}");
+                    failed = true;
                 }
             }
         }

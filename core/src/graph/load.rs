@@ -221,15 +221,7 @@ impl<'a> Loader<'a> {
         }
         let params = self.instantiate(&raw, "", &overrides, &HashMap::new());
         if !raw.train.is_empty() {
-            let train = raw
-                .train
-                .iter()
-                .map(|e| Entry {
-                    key: e.key.clone(),
-                    key_loc: e.key_loc.clone(),
-                    value: self.subst(&e.value, &params),
-                })
-                .collect();
+            let train = self.subst_entries(&raw.train, &params);
             self.out.train = Some(train);
         }
         Some(self.out)
@@ -482,14 +474,7 @@ impl<'a> Loader<'a> {
                 );
                 continue;
             }
-            let table: Vec<Entry> = table
-                .iter()
-                .map(|e| Entry {
-                    key: e.key.clone(),
-                    key_loc: e.key_loc.clone(),
-                    value: self.subst(&e.value, &params),
-                })
-                .collect();
+            let table = self.subst_entries(table, &params);
             let flat_id = format!("{prefix}{id}");
             let type_name = match tv::entry(&table, "type") {
                 Some(e) => match e.value.as_str() {
@@ -926,20 +911,23 @@ impl<'a> Loader<'a> {
                 loc: value.loc.clone(),
             },
             TvKind::Table(entries) => Tv {
-                kind: TvKind::Table(
-                    entries
-                        .iter()
-                        .map(|e| Entry {
-                            key: e.key.clone(),
-                            key_loc: e.key_loc.clone(),
-                            value: self.subst(&e.value, params),
-                        })
-                        .collect(),
-                ),
+                kind: TvKind::Table(self.subst_entries(entries, params)),
                 loc: value.loc.clone(),
             },
             _ => value.clone(),
         }
+    }
+
+    /// [`Self::subst`] on every value of a table.
+    fn subst_entries(&mut self, entries: &[Entry], params: &HashMap<String, Tv>) -> Vec<Entry> {
+        entries
+            .iter()
+            .map(|e| Entry {
+                key: e.key.clone(),
+                key_loc: e.key_loc.clone(),
+                value: self.subst(&e.value, params),
+            })
+            .collect()
     }
 
     fn unknown_param(&mut self, name: &str, loc: &Loc, params: &HashMap<String, Tv>) {

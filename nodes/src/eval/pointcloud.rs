@@ -32,6 +32,7 @@
 //! or `max_dist` when clamped), accuracy and precision are undefined (NaN,
 //! `null` in JSON), F = 0.
 
+use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
@@ -97,16 +98,12 @@ impl ObsGrid {
     pub fn from_mat(path: &Path) -> Result<ObsGrid, NodeError> {
         let arrays = crate::io::matlab::read_mat(path)?;
         let find = |name: &str| {
-            arrays.iter().find(|a| a.name == name).ok_or_else(|| {
-                let names: Vec<&str> = arrays.iter().map(|a| a.name.as_str()).collect();
-                NodeError::file(
-                    path,
-                    format!(
-                        "no numeric variable `{name}` (a DTU observation mask holds ObsMask, BB and Res; found: {})",
-                        if names.is_empty() { "none".to_string() } else { names.join(", ") }
-                    ),
-                )
-            })
+            crate::io::matlab::variable(
+                &arrays,
+                path,
+                name,
+                "a DTU observation mask holds ObsMask, BB and Res",
+            )
         };
         let (mask, bb, res) = (find("ObsMask")?, find("BB")?, find("Res")?);
         let bad = |m: String| NodeError::file(path, m);
@@ -166,20 +163,12 @@ impl GroundPlane {
     /// Read the 4-vector `P` from a DTU plane MAT file.
     pub fn from_mat(path: &Path) -> Result<GroundPlane, NodeError> {
         let arrays = crate::io::matlab::read_mat(path)?;
-        let p = arrays.iter().find(|a| a.name == "P").ok_or_else(|| {
-            let names: Vec<&str> = arrays.iter().map(|a| a.name.as_str()).collect();
-            NodeError::file(
-                path,
-                format!(
-                    "no numeric variable `P` (a DTU plane file holds the 4-vector P; found: {})",
-                    if names.is_empty() {
-                        "none".to_string()
-                    } else {
-                        names.join(", ")
-                    }
-                ),
-            )
-        })?;
+        let p = crate::io::matlab::variable(
+            &arrays,
+            path,
+            "P",
+            "a DTU plane file holds the 4-vector P",
+        )?;
         if p.data.len() != 4 {
             return Err(NodeError::file(
                 path,
@@ -499,8 +488,8 @@ pub fn evaluate_clouds(
         || decimate(&pred_pts, params.spacing, params.decimation),
         || decimate(&gt_pts, params.spacing, params.decimation),
     );
-    let pred_scored: Vec<Point> = if params.mask.is_empty() {
-        pred_dec.clone()
+    let pred_scored: Cow<[Point]> = if params.mask.is_empty() {
+        Cow::Borrowed(&pred_dec)
     } else {
         pred_dec
             .iter()
@@ -508,8 +497,8 @@ pub fn evaluate_clouds(
             .filter(|p| params.mask.contains(p))
             .collect()
     };
-    let gt_scored: Vec<Point> = match &params.plane {
-        None => gt_dec.clone(),
+    let gt_scored: Cow<[Point]> = match &params.plane {
+        None => Cow::Borrowed(&gt_dec),
         Some(plane) => gt_dec.iter().copied().filter(|p| plane.above(p)).collect(),
     };
     let to_gt = nearest_distances(&pred_scored, &gt_dec)?;

@@ -136,13 +136,12 @@ pub fn umeyama(source: &[Point], target: &[Point]) -> Option<Alignment> {
     out.iter().flatten().all(|x| x.is_finite()).then_some(out)
 }
 
-/// Correspondences of `source` points with their nearest `target` point
-/// within `max_dist`: pairs, fitness (share of source points paired) and
+/// Correspondences of `source` points with their nearest point of the
+/// target cloud in `tree` within `max_dist` (index pairs): pairs, fitness (share of source points paired) and
 /// inlier RMSE (Open3D `GetRegistrationResultAndCorrespondences`).
 fn correspondences(
     tree: &ImmutableKdTree<f64, 3>,
     source: &[Point],
-    target: &[Point],
     max_dist: f64,
 ) -> (Vec<(usize, usize)>, f64, f64) {
     let found: Vec<Option<(usize, f64)>> = source
@@ -159,7 +158,7 @@ fn correspondences(
     let mut sq = 0.0;
     for (i, f) in found.into_iter().enumerate() {
         if let Some((j, d)) = f {
-            pairs.push((i, j.min(target.len() - 1)));
+            pairs.push((i, j));
             sq += d;
         }
     }
@@ -193,7 +192,7 @@ pub fn icp(
         .map_err(|e| NodeError::msg(format!("cannot build the KD-tree: {e:?}")))?;
     let mut moved = source.to_vec();
     let mut total = IDENTITY;
-    let (mut pairs, mut fitness, mut rmse) = correspondences(&tree, &moved, target, max_dist);
+    let (mut pairs, mut fitness, mut rmse) = correspondences(&tree, &moved, max_dist);
     for _ in 0..max_iterations {
         let (xs, ys): (Vec<Point>, Vec<Point>) =
             pairs.iter().map(|&(i, j)| (moved[i], target[j])).unzip();
@@ -205,7 +204,7 @@ pub fn icp(
         }
         total = compose(&update, &total);
         let before = (fitness, rmse);
-        (pairs, fitness, rmse) = correspondences(&tree, &moved, target, max_dist);
+        (pairs, fitness, rmse) = correspondences(&tree, &moved, max_dist);
         if (before.0 - fitness).abs() < relative_fitness && (before.1 - rmse).abs() < relative_rmse
         {
             break;

@@ -12,7 +12,7 @@ use image::RgbImage;
 use nalgebra::{Matrix3, Matrix4};
 
 use crate::fusion::dcc_stitch::{Geometry, StitchInput, StitchParams, dcc_stitch_with};
-use crate::fusion::multires::multires;
+use crate::fusion::multires::{Multires, multires};
 use crate::fusion::resample::resize_linear;
 use crate::net::parity::{Recorded, Vectors, compare};
 use crate::scene::{Camera, DepthMap, View};
@@ -243,49 +243,81 @@ pub struct StitchCase {
     pub params: StitchParams,
 }
 
-pub fn stitch_case(dir: &Path) -> Result<StitchCase, String> {
-    let v = Vectors::read(&dir.join("fusion.safetensors"))?;
+/// The vectors in `dir` read once: the recorded tensors, `meta.json`, our
+/// multires of the recorded maps and the recorded views, one pair list per
+/// view.
+struct Loaded {
+    vectors: Vectors,
+    meta: Meta,
+    multires: Vec<Multires>,
+    views: Vec<View>,
+}
+
+fn load(dir: &Path) -> Result<Loaded, String> {
+    let vectors = Vectors::read(&dir.join("fusion.safetensors"))?;
     let meta = read_meta(&dir.join("meta.json"))?;
-    let (low, high) = (maps(v.get("multires.im1"))?, maps(v.get("multires.im2"))?);
-    let depths = low
+    let (low, high) = (
+        maps(vectors.get("multires.im1"))?,
+        maps(vectors.get("multires.im2"))?,
+    );
+    let multires = low
         .iter()
         .zip(&high)
-        .map(|(l, h)| multires(l, h, 0.02).map(|o| o.depth))
+        .map(|(l, h)| multires(l, h, 0.02))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| e.to_string())?;
-    let views = views(&v)?;
-    if meta.pairs.len() != views.len() || depths.len() != views.len() {
+    let views = views(&vectors)?;
+    if meta.pairs.len() != views.len() || multires.len() != views.len() {
         return Err(format!(
             "meta.json lists {} pair lists for {} views",
             meta.pairs.len(),
             views.len()
         ));
     }
-    Ok(StitchCase {
+    Ok(Loaded {
+        vectors,
+        meta,
+        multires,
         views,
-        depths,
-        pairs: meta.pairs,
-        params: StitchParams {
-            rescale: meta.rescale,
-            keep_fraction: meta.keep_fraction,
-            steps: meta.steps.len(),
+    })
+}
+
+impl Meta {
+    /// The reference's stitch parameters.
+    fn params(&self) -> StitchParams {
+        StitchParams {
+            rescale: self.rescale,
+            keep_fraction: self.keep_fraction,
+            steps: self.steps.len(),
             ..StitchParams::default()
-        },
+        }
+    }
+}
+
+pub fn stitch_case(dir: &Path) -> Result<StitchCase, String> {
+    let l = load(dir)?;
+    Ok(StitchCase {
+        views: l.views,
+        depths: l.multires.into_iter().map(|m| m.depth).collect(),
+        params: l.meta.params(),
+        pairs: l.meta.pairs,
     })
 }
 
 /// Every fusion comparison on the vectors in `dir`, the stitch's
 /// reprojections computed as `geometry` says.
 pub fn check_fusion(dir: &Path, geometry: Geometry) -> Result<Vec<Line>, String> {
-    let v = Vectors::read(&dir.join("fusion.safetensors"))?;
-    let meta = read_meta(&dir.join("meta.json"))?;
+    let Loaded {
+        vectors: v,
+        meta,
+        multires,
+        views,
+    } = load(dir)?;
     let mut lines = Vec::new();
 
     // Multires, view by view.
-    let (low, high) = (maps(v.get("multires.im1"))?, maps(v.get("multires.im2"))?);
     let (mut resized, mut took, mut fused_flat, mut fused) = (vec![], vec![], vec![], vec![]);
-    for (l, h) in low.iter().zip(&high) {
-        let out = multires(l, h, 0.02).map_err(|e| e.to_string())?;
+    for out in multires {
         resized.extend(out.low_resized);
         took.extend(out.took_high);
         fused_flat.extend_from_slice(&out.depth.data);
@@ -332,14 +364,6 @@ pub fn check_fusion(dir: &Path, geometry: Geometry) -> Result<Vec<Line>, String>
     ));
 
     // The stitch, on our multires output.
-    let views = views(&v)?;
-    if meta.pairs.len() != views.len() || fused.len() != views.len() {
-        return Err(format!(
-            "meta.json lists {} pair lists for {} views",
-            meta.pairs.len(),
-            views.len()
-        ));
-    }
     let inputs: Vec<StitchInput> = views
         .iter()
         .zip(&fused)
@@ -351,11 +375,8 @@ pub fn check_fusion(dir: &Path, geometry: Geometry) -> Result<Vec<Line>, String>
         })
         .collect();
     let params = StitchParams {
-        rescale: meta.rescale,
-        keep_fraction: meta.keep_fraction,
-        steps: meta.steps.len(),
         keep_maps: true,
-        ..StitchParams::default()
+        ..meta.params()
     };
     let out = dcc_stitch_with(&inputs, &params, geometry)?;
     for (k, ((e, fractions, raised), step)) in meta.steps.iter().zip(&out.steps).enumerate() {

@@ -64,6 +64,31 @@ pub struct MatArray {
     pub data: MatData,
 }
 
+/// The numeric variable `name` of `arrays` (read from `path`), or an error
+/// naming the file, what it should hold (`holds`, e.g. "ObsMask, BB and
+/// Res") and the variables it has.
+pub fn variable<'a>(
+    arrays: &'a [MatArray],
+    path: &Path,
+    name: &str,
+    holds: &str,
+) -> Result<&'a MatArray, NodeError> {
+    arrays.iter().find(|a| a.name == name).ok_or_else(|| {
+        let names: Vec<&str> = arrays.iter().map(|a| a.name.as_str()).collect();
+        NodeError::file(
+            path,
+            format!(
+                "no numeric variable `{name}` ({holds}; found: {})",
+                if names.is_empty() {
+                    "none".to_string()
+                } else {
+                    names.join(", ")
+                }
+            ),
+        )
+    })
+}
+
 /// Every numeric array of the MAT file at `path`, in file order; other
 /// variables (cells, structs, ...) are skipped with a debug message.
 pub fn read_mat(path: &Path) -> Result<Vec<MatArray>, NodeError> {
