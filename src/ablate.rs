@@ -69,7 +69,7 @@ fn fail(msg: String) -> ExitCode {
     ExitCode::FAILURE
 }
 
-pub fn run(a: &AblateArgs) -> ExitCode {
+pub fn run(a: &AblateArgs, registry: &mvsflow_core::Registry) -> ExitCode {
     if a.graphs.is_empty() {
         return fail("give the training graphs of the ablation set".into());
     }
@@ -82,7 +82,7 @@ pub fn run(a: &AblateArgs) -> ExitCode {
     }
     let mut rows = Vec::new();
     for path in &a.graphs {
-        let Some(g) = crate::load(path, &a.sets, &crate::registry()) else {
+        let Some(g) = crate::load(path, &a.sets, registry) else {
             return ExitCode::FAILURE;
         };
         let Some(settings) = g.train.clone() else {
@@ -139,7 +139,7 @@ pub fn run(a: &AblateArgs) -> ExitCode {
             }
         }
         sets.extend(a.eval_sets.iter().cloned());
-        let Some(eg) = crate::load(&a.eval, &sets, &crate::registry()) else {
+        let Some(eg) = crate::load(&a.eval, &sets, registry) else {
             return ExitCode::FAILURE;
         };
         let eval_dir = dir.join("eval");

@@ -227,6 +227,6 @@ fn stitch_with_no_consistent_point_writes_an_empty_cloud() {
         "{err}"
     );
     assert!(err.contains("view `00000001` has one source view"), "{err}");
-    let cloud = mvsflow_nodes::io::ply::read_ply(dir.path().join("out/points.ply")).unwrap();
+    let cloud = mvsflow_nodes::formats::ply::read_ply(dir.path().join("out/points.ply")).unwrap();
     assert!(cloud.is_empty());
 }

@@ -5,8 +5,8 @@
 use std::process::Command;
 
 use mvsflow_nodes::eval::pointcloud::{CloudEvalParams, evaluate_clouds};
-use mvsflow_nodes::io::colmap_model::ColmapModel;
-use mvsflow_nodes::io::ply::read_ply;
+use mvsflow_nodes::formats::colmap::ColmapModel;
+use mvsflow_nodes::formats::ply::read_ply;
 
 use crate::common::{mvsflow_in, stderr, stdout, write_graph};
 

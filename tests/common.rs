@@ -5,8 +5,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
 use mvsflow_nodes::scene::Camera;
+use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 pub fn project_root() -> PathBuf {

@@ -1,6 +1,6 @@
 //! `mvsflow eval` on PLY files, and the evaluators inside graphs.
 
-use mvsflow_nodes::io::ply::write_ply;
+use mvsflow_nodes::formats::ply::write_ply;
 use mvsflow_nodes::scene::PointCloud;
 
 use crate::common::{expect_clean_failure, mvsflow_in, stdout};

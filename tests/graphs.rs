@@ -1,6 +1,6 @@
 //! Every graph in graphs/ validates and runs end to end on a tiny scene.
 
-use mvsflow_nodes::io::{pfm, ply};
+use mvsflow_nodes::formats::{pfm, ply};
 
 use crate::common::{
     mvsflow, mvsflow_in, project_root, small_scene, stderr, stdout, write_colmap, write_graph,
@@ -250,7 +250,7 @@ fn colmap_graph_runs_on_a_colmap_workspace() {
         );
     }
     let model =
-        mvsflow_nodes::io::colmap_model::ColmapModel::read(&out.path().join("colmap/sparse"))
+        mvsflow_nodes::formats::colmap::ColmapModel::read(&out.path().join("colmap/sparse"))
             .unwrap();
     assert_eq!(model.cameras.values().next().unwrap().width, 32);
 }

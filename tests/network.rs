@@ -6,12 +6,12 @@
 use std::path::PathBuf;
 
 use burn::tensor::Device;
-use mvsflow_nodes::io::pfm;
-use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
+use mvsflow_nodes::formats::pfm;
 use mvsflow_nodes::net::forward::{NetConfig, forward};
 use mvsflow_nodes::net::inputs::prepare;
 use mvsflow_nodes::net::weights::load_cer_mvs;
 use mvsflow_nodes::scene::ViewSet;
+use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
 use crate::common::{mvsflow, stderr};
 
@@ -73,7 +73,7 @@ fn network_graph_equals_network_function() {
             .map(|&j| std::sync::Arc::new(scene.render(j).unwrap()))
             .collect();
         // The scene's scale rule (`scale = "auto"`, the default).
-        let scale = mvsflow_nodes::io::synthetic_scene::auto_scale(&reference);
+        let scale = mvsflow_nodes::synthetic::auto_scale(&reference);
         let views = ViewSet {
             reference,
             neighbours,

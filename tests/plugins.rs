@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use mvsflow_nodes::io::pfm;
-use mvsflow_nodes::io::synthetic_scene::{SceneParams, SyntheticScene};
+use mvsflow_nodes::formats::pfm;
 use mvsflow_nodes::scene::DepthMap;
+use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
 use crate::common::{
     expect_clean_failure, mvsflow, mvsflow_bin, mvsflow_in, project_root, stderr, stdout,

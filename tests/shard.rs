@@ -144,7 +144,7 @@ fn two_shards_and_a_gather_write_what_one_run_writes() {
         );
         assert!(x == y, "{f} differs between the single and the sharded run");
     }
-    let cloud = mvsflow_nodes::io::ply::read_ply(multi.join("fused.ply")).unwrap();
+    let cloud = mvsflow_nodes::formats::ply::read_ply(multi.join("fused.ply")).unwrap();
     assert!(cloud.len() > 100, "a real cloud: {} points", cloud.len());
 }
 

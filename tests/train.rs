@@ -34,8 +34,7 @@ seed = 3
 checkpoint_every = 2
 
 [nodes.samples]
-type = "io.synthetic_scene"
-mode = "stream"
+type = "io.synthetic_stream"
 samples = "${{samples}}"
 width = 40
 height = 32
@@ -397,7 +396,7 @@ fn training_reads_mvsnet_folders_with_gt_depth() {
     for i in 0..3 {
         let depth = scene.render(i).unwrap().gt_depth.unwrap();
         let mut f = std::fs::File::create(scene_dir.join(format!("depths/{i:08}.pfm"))).unwrap();
-        mvsflow_nodes::io::pfm::write_pfm(&mut f, &depth).unwrap();
+        mvsflow_nodes::formats::pfm::write_pfm(&mut f, &depth).unwrap();
     }
     let net = project_root().join("graphs/cer-mvs-net.toml");
     let graph = |depth: &str| {
@@ -468,7 +467,7 @@ inputs = {{ state = "net.state", gt = "aug.depth" }}
 /// parity vectors keep them also as .safetensors, same keys).
 #[test]
 fn training_starts_from_a_pth_checkpoint() {
-    let Some(dir) = mvsflow_nodes::net::parity::parity_dir() else {
+    let Some(dir) = mvsflow_nodes::tensor::parity::parity_dir() else {
         return;
     };
     let tmp = tempfile::tempdir().unwrap();

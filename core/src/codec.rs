@@ -12,8 +12,8 @@ use std::any::Any;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use crate::plugin::{DType, HostData, TensorBuf, TensorData, TensorPort};
 use crate::registry::Registry;
+use crate::tensor::{DType, HostData, TensorBuf, TensorData, TensorPort};
 use crate::value::{PortType, Scalar, Value};
 
 /// How values of one port type are written and read.

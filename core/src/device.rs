@@ -1,6 +1,6 @@
-//! Devices: where a node runs. There is one wgpu device per process,
-//! created on first use and shared by every GPU node (and, once the network
-//! nodes arrive, handed to burn so there is one device and one wgpu).
+//! Devices: where a node runs. The GPU comes from the registry's
+//! [`GpuProvider`], created on first use and shared by every GPU node of
+//! the runs that use that registry.
 
 use std::fmt;
 use std::sync::{Arc, OnceLock};
@@ -72,31 +72,40 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
 }
 
-static GPU: OnceLock<Result<Arc<GpuContext>, String>> = OnceLock::new();
-
-/// Creates the GPU context. A node crate whose tensor library must own the
-/// device (burn needs device features its compiler chooses) installs its own
-/// creator before the first `gpu()` call; the handles it returns are then
-/// shared by every GPU node, so one device and one wgpu exist.
-pub type GpuCreator = fn() -> Result<GpuContext, String>;
-static CREATOR: OnceLock<GpuCreator> = OnceLock::new();
-
-/// Install the GPU creator; `false` if one was installed already (the first wins).
-pub fn set_gpu_creator(creator: GpuCreator) -> bool {
-    CREATOR.set(creator).is_ok()
+/// Makes the GPU that the nodes placed on one share. The registry holds
+/// one (`Registry::set_gpu_provider`): a node crate whose tensor library
+/// must own the device (burn needs device features its compiler chooses)
+/// provides its own, so one device and one wgpu exist.
+pub trait GpuProvider: Send + Sync {
+    /// The GPU, or why there is none.
+    fn gpu(&self) -> Result<Arc<GpuContext>, String>;
 }
 
-/// The shared GPU, created on the first call; `Err` says why there is none.
 /// `MVSFLOW_NO_GPU=1` hides any adapter (to test the CPU fallback).
-pub fn gpu() -> Result<Arc<GpuContext>, String> {
-    GPU.get_or_init(|| {
-        if std::env::var_os("MVSFLOW_NO_GPU").is_some_and(|v| v != "0") {
-            return Err("GPU disabled by MVSFLOW_NO_GPU".into());
-        }
-        let create = CREATOR.get().copied().unwrap_or(create_gpu);
-        create().map(Arc::new)
-    })
-    .clone()
+pub fn gpu_disabled_by_env() -> Result<(), String> {
+    if std::env::var_os("MVSFLOW_NO_GPU").is_some_and(|v| v != "0") {
+        Err("GPU disabled by MVSFLOW_NO_GPU".into())
+    } else {
+        Ok(())
+    }
+}
+
+/// wgpu's high-performance adapter, created on the first request and kept
+/// by this provider (and the registries that share it).
+#[derive(Default)]
+pub struct WgpuProvider {
+    context: OnceLock<Result<Arc<GpuContext>, String>>,
+}
+
+impl GpuProvider for WgpuProvider {
+    fn gpu(&self) -> Result<Arc<GpuContext>, String> {
+        self.context
+            .get_or_init(|| {
+                gpu_disabled_by_env()?;
+                create_gpu().map(Arc::new)
+            })
+            .clone()
+    }
 }
 
 #[cfg(feature = "gpu")]

@@ -85,6 +85,22 @@ pub struct Diagnostic {
     pub notes: Vec<String>,
 }
 
+/// The candidate closest to `name`, when one is close enough to be a typo.
+pub fn suggest<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<String> {
+    let mut best: Option<(f64, &str)> = None;
+    for c in candidates {
+        // Jaro-Winkler catches shared prefixes; edit distance catches
+        // transpositions in short names (`cre` for `cer`).
+        let edits = strsim::damerau_levenshtein(name, c);
+        let close = edits <= (name.len().max(c.len()) / 3).max(1);
+        let score = strsim::jaro_winkler(name, c).max(if close { 0.81 } else { 0.0 });
+        if score > 0.8 && best.is_none_or(|(s, _)| score > s) {
+            best = Some((score, c));
+        }
+    }
+    best.map(|(_, c)| c.to_string())
+}
+
 impl Diagnostic {
     pub fn error(message: impl Into<String>) -> Self {
         Diagnostic {
@@ -119,6 +135,14 @@ impl Diagnostic {
         self.notes.push(n.into());
         self
     }
+    /// Add "did you mean `x`?" when a candidate is close to `name`.
+    pub fn did_you_mean(self, name: &str, candidates: &[&str]) -> Self {
+        match suggest(name, candidates.iter().copied()) {
+            Some(s) => self.help(format!("did you mean `{s}`?")),
+            None => self,
+        }
+    }
+
     pub fn help(self, h: impl Into<String>) -> Self {
         let h = h.into();
         self.note(format!("help: {h}"))

@@ -11,9 +11,13 @@ pub mod node;
 pub mod output;
 pub mod param;
 pub mod plugin;
+pub mod port;
 pub mod process;
 pub mod registry;
+pub mod resources;
+pub mod rng;
 pub mod shard;
+pub mod tensor;
 pub mod train;
 pub mod value;
 
@@ -25,10 +29,13 @@ pub use shard::Shard;
 
 pub use node::{
     BuildCtx, GatherInputs, GatherNode, Inputs, ItemKey, MapNode, NodeDescriptor, NodeError,
-    NodeFactory, NodeImpl, NodeKind, Outputs, ParamSpec, PortSpec, RunCtx, SourceNode,
+    NodeFactory, NodeImpl, NodeKind, Outputs, ParamSpec, PortSpec, Problem, RunCtx, SourceNode,
+    Upstream, ValidateCtx,
 };
 pub use param::{ParamType, ParamValue, Params, PathKind};
+pub use port::{Port, TypedValue};
 pub use registry::Registry;
+pub use resources::Resources;
 pub use train::{TrainProgress, TrainSettings, Trainer};
 pub use value::{PortType, PortValue, Value};
 #[cfg(test)]

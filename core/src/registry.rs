@@ -5,8 +5,9 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use crate::codec::PortCodec;
+use crate::device::{GpuProvider, WgpuProvider};
 use crate::node::{NodeDescriptor, NodeFactory};
-use crate::plugin::TensorPort;
+use crate::tensor::TensorPort;
 
 #[derive(Clone)]
 pub struct RegisteredNode {
@@ -15,17 +16,40 @@ pub struct RegisteredNode {
 }
 
 /// Cloning is cheap (descriptors and shared factories): a graph that loads
-/// plugins extends a copy of the registry it was given.
-#[derive(Default, Clone)]
+/// plugins extends a copy of the registry it was given. The GPU provider
+/// travels with the registry, so copies share one GPU.
+#[derive(Clone)]
 pub struct Registry {
     nodes: BTreeMap<String, RegisteredNode>,
     tensor_ports: BTreeMap<&'static str, Arc<dyn TensorPort>>,
     codecs: BTreeMap<&'static str, Arc<dyn PortCodec>>,
+    gpu: Arc<dyn GpuProvider>,
+}
+
+impl Default for Registry {
+    fn default() -> Self {
+        Registry {
+            nodes: BTreeMap::new(),
+            tensor_ports: BTreeMap::new(),
+            codecs: BTreeMap::new(),
+            gpu: Arc::new(WgpuProvider::default()),
+        }
+    }
 }
 
 impl Registry {
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// The GPU that nodes placed on one share (wgpu's default adapter
+    /// unless a node crate provides its own).
+    pub fn gpu_provider(&self) -> Arc<dyn GpuProvider> {
+        self.gpu.clone()
+    }
+
+    pub fn set_gpu_provider(&mut self, provider: Arc<dyn GpuProvider>) {
+        self.gpu = provider;
     }
 
     /// Add a node type. A second type under the same name replaces the first

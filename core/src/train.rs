@@ -5,11 +5,13 @@
 //! gradient is, and how parameters change, is the trainer's business.
 
 use std::path::Path;
+use std::sync::Arc;
 
+use crate::diag::suggest;
 use crate::diag::{Diagnostic, Diagnostics};
-use crate::graph::load::suggest;
 use crate::graph::tv::{Entry, TvKind};
 use crate::node::NodeError;
+use crate::resources::Resources;
 use crate::value::{PortType, Value};
 
 /// The port type of a training loss (a node with such an output is a loss node).
@@ -312,9 +314,14 @@ pub struct StepStats {
 /// The executor calls `begin` before it builds the nodes, `accumulate` for
 /// every sample's loss, `step` after every batch, and `save` at checkpoints.
 pub trait Trainer {
-    /// Prepare a session: nodes built with `BuildCtx::training == Some(session)`
-    /// register their parameters with it.
-    fn begin(&mut self, settings: &TrainSettings, session: u64) -> Result<(), NodeError>;
+    /// Prepare a session. Nodes built with `BuildCtx::training` register
+    /// their parameters in the run's `resources`, where the trainer finds
+    /// them; the resources live as long as the run.
+    fn begin(
+        &mut self,
+        settings: &TrainSettings,
+        resources: Arc<Resources>,
+    ) -> Result<(), NodeError>;
     /// Back-propagate one sample's loss (a `Loss` value) and add the
     /// gradients to the accumulated ones; returns the loss value.
     fn accumulate(&mut self, loss: &Value) -> Result<f64, NodeError>;

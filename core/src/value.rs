@@ -85,10 +85,8 @@ impl fmt::Debug for Value {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Scalar(pub f64);
 
-impl PortValue for Scalar {
-    fn port_type(&self) -> PortType {
-        PortType("Scalar")
-    }
+impl crate::port::TypedValue for Scalar {
+    const PORT_TYPE: PortType = PortType("Scalar");
     fn bytes(&self) -> usize {
         8
     }

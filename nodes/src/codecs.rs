@@ -8,12 +8,12 @@ use std::sync::Arc;
 
 use image::RgbImage;
 use mvsflow_core::codec::{Decoder, Encoder, PortCodec, ScalarCodec};
-use mvsflow_core::{PortType, Registry, Value};
+use mvsflow_core::{PortType, Registry, TypedValue, Value};
 use nalgebra::{Matrix3, Matrix4};
 
 use crate::eval::depth::{DepthMetrics, ErrorMap};
-use crate::eval::{DEPTH_METRICS, ERROR_MAP, METRICS, Metric, Metrics, Unit};
-use crate::scene::{Camera, DEPTH_MAP, DepthMap, POINT_CLOUD, PointCloud, VIEW_SET, View, ViewSet};
+use crate::eval::{Metric, Metrics, Unit};
+use crate::scene::{Camera, DepthMap, PointCloud, View, ViewSet};
 
 /// Register the codec of every storable port type of this crate.
 pub fn register(registry: &mut Registry) {
@@ -194,10 +194,10 @@ pub struct ViewSetCodec;
 
 impl PortCodec for ViewSetCodec {
     fn port_type(&self) -> PortType {
-        VIEW_SET
+        ViewSet::PORT_TYPE
     }
     fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
-        let s: &ViewSet = get(value, VIEW_SET)?;
+        let s: &ViewSet = get(value, ViewSet::PORT_TYPE)?;
         encode_view(&s.reference, enc)?;
         enc.usize(s.neighbours.len());
         for n in &s.neighbours {
@@ -225,10 +225,10 @@ pub struct DepthMapCodec;
 
 impl PortCodec for DepthMapCodec {
     fn port_type(&self) -> PortType {
-        DEPTH_MAP
+        DepthMap::PORT_TYPE
     }
     fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
-        encode_depth(get(value, DEPTH_MAP)?, enc);
+        encode_depth(get(value, DepthMap::PORT_TYPE)?, enc);
         Ok(())
     }
     fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
@@ -240,10 +240,10 @@ pub struct ErrorMapCodec;
 
 impl PortCodec for ErrorMapCodec {
     fn port_type(&self) -> PortType {
-        ERROR_MAP
+        ErrorMap::PORT_TYPE
     }
     fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
-        let e: &ErrorMap = get(value, ERROR_MAP)?;
+        let e: &ErrorMap = get(value, ErrorMap::PORT_TYPE)?;
         enc.u32(e.width);
         enc.u32(e.height);
         enc.f32s(&e.data);
@@ -263,10 +263,10 @@ pub struct PointCloudCodec;
 
 impl PortCodec for PointCloudCodec {
     fn port_type(&self) -> PortType {
-        POINT_CLOUD
+        PointCloud::PORT_TYPE
     }
     fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
-        let c: &PointCloud = get(value, POINT_CLOUD)?;
+        let c: &PointCloud = get(value, PointCloud::PORT_TYPE)?;
         let flat: Vec<f32> = c.positions.iter().flatten().copied().collect();
         enc.f32s(&flat);
         let colors: Vec<u8> = c.colors.iter().flatten().copied().collect();
@@ -290,10 +290,10 @@ pub struct DepthMetricsCodec;
 
 impl PortCodec for DepthMetricsCodec {
     fn port_type(&self) -> PortType {
-        DEPTH_METRICS
+        DepthMetrics::PORT_TYPE
     }
     fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
-        let m: &DepthMetrics = get(value, DEPTH_METRICS)?;
+        let m: &DepthMetrics = get(value, DepthMetrics::PORT_TYPE)?;
         enc.str(&m.view);
         enc.u64(m.gt_pixels);
         enc.u64(m.evaluated_pixels);
@@ -330,10 +330,10 @@ pub struct MetricsCodec;
 
 impl PortCodec for MetricsCodec {
     fn port_type(&self) -> PortType {
-        METRICS
+        Metrics::PORT_TYPE
     }
     fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
-        let m: &Metrics = get(value, METRICS)?;
+        let m: &Metrics = get(value, Metrics::PORT_TYPE)?;
         enc.str(&m.title);
         enc.usize(m.entries.len());
         for e in &m.entries {
@@ -369,7 +369,7 @@ impl PortCodec for MetricsCodec {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::synthetic_scene::{SceneParams, SyntheticScene};
+    use crate::synthetic::{SceneParams, SyntheticScene};
     use mvsflow_core::codec::{MemoryShared, SharedCache, round_trip};
 
     #[test]

@@ -8,19 +8,23 @@ use mvsflow_core::Registry;
 
 pub mod codecs;
 pub mod eval;
+pub mod formats;
 pub mod fusion;
 pub mod io;
 pub mod net;
 pub mod scene;
+pub mod synthetic;
+pub mod tensor;
 pub mod tensor_ports;
 pub mod train;
 
 /// Add every built-in node type to `registry`.
 pub fn register_builtin(registry: &mut Registry) {
-    net::device::install();
+    registry.set_gpu_provider(Arc::new(tensor::device::BurnGpu));
     tensor_ports::register(registry);
     codecs::register(registry);
     registry.register(Arc::new(io::synthetic_scene::Factory));
+    registry.register(Arc::new(io::synthetic_stream::Factory));
     registry.register(Arc::new(io::mvsnet_scene::Factory));
     registry.register(Arc::new(io::colmap_scene::Factory));
     registry.register(Arc::new(io::pfm_writer::Factory));

@@ -7,12 +7,8 @@
 use std::sync::Arc;
 
 use image::RgbImage;
-use mvsflow_core::{PortType, PortValue};
+use mvsflow_core::{PortType, PortValue, TypedValue};
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
-
-pub const VIEW_SET: PortType = PortType("ViewSet");
-pub const DEPTH_MAP: PortType = PortType("DepthMap");
-pub const POINT_CLOUD: PortType = PortType("PointCloud");
 
 /// A pinhole camera: intrinsics in pixels and a world-to-camera pose.
 #[derive(Clone, Debug, PartialEq)]
@@ -139,10 +135,8 @@ pub struct ViewSet {
     pub scale: f64,
 }
 
-impl PortValue for ViewSet {
-    fn port_type(&self) -> PortType {
-        VIEW_SET
-    }
+impl TypedValue for ViewSet {
+    const PORT_TYPE: PortType = PortType("ViewSet");
     fn bytes(&self) -> usize {
         // Neighbour images are shared with other items (Arc), so only the
         // reference view is counted as this item's memory.
@@ -189,10 +183,8 @@ impl DepthMap {
     }
 }
 
-impl PortValue for DepthMap {
-    fn port_type(&self) -> PortType {
-        DEPTH_MAP
-    }
+impl TypedValue for DepthMap {
+    const PORT_TYPE: PortType = PortType("DepthMap");
     fn bytes(&self) -> usize {
         self.data.len() * 4
     }
@@ -215,12 +207,41 @@ impl PointCloud {
     }
 }
 
-impl PortValue for PointCloud {
-    fn port_type(&self) -> PortType {
-        POINT_CLOUD
-    }
+impl TypedValue for PointCloud {
+    const PORT_TYPE: PortType = PortType("PointCloud");
     fn bytes(&self) -> usize {
         self.positions.len() * 15
+    }
+}
+
+mvsflow_core::param_enum! {
+    /// How a scene loader chooses the scene scale `s` of an item
+    /// (cer-mvs-reference.md "Input preparation"): 1, or Tanks and Temples'
+    /// `400 / depth_min` of the reference view.
+    pub enum ScaleRule {
+        Unit = "unit",
+        TanksAndTemples = "tnt",
+    }
+}
+
+/// An axis-aligned box written as `[xmin, ymin, zmin, xmax, ymax, zmax]`
+/// (a `bbox` or `mask_box` parameter): `None` for `[]`, else (min, max),
+/// each minimum at most its maximum.
+pub fn axis_box(list: &[f64]) -> Result<Option<([f64; 3], [f64; 3])>, String> {
+    match *list {
+        [] => Ok(None),
+        [x0, y0, z0, x1, y1, z1] => {
+            let (lo, hi) = ([x0, y0, z0], [x1, y1, z1]);
+            if (0..3).any(|a| lo[a].is_nan() || hi[a].is_nan() || lo[a] > hi[a]) {
+                Err(format!("a minimum exceeds its maximum in {list:?}"))
+            } else {
+                Ok(Some((lo, hi)))
+            }
+        }
+        _ => Err(format!(
+            "needs 6 numbers [xmin, ymin, zmin, xmax, ymax, zmax], got {}",
+            list.len()
+        )),
     }
 }
 

@@ -1,18 +1,18 @@
 //! The port types plugins may use, and how each crosses the plugin
 //! boundary as a tensor (core's plugin host knows none of them).
 
-use mvsflow_core::Value;
-use mvsflow_core::plugin::{DType, HostData, HostTensor, TensorBuf, TensorData, TensorPort};
+use mvsflow_core::tensor::{DType, HostData, HostTensor, TensorBuf, TensorData, TensorPort};
 use mvsflow_core::{PortType, Registry};
+use mvsflow_core::{TypedValue, Value};
 
-use crate::scene::{DEPTH_MAP, DepthMap};
+use crate::scene::DepthMap;
 
 /// A depth map is an H×W f32 tensor, row-major, top row first, 0 = no depth.
 pub struct DepthMapPort;
 
 impl TensorPort for DepthMapPort {
     fn port_type(&self) -> PortType {
-        DEPTH_MAP
+        DepthMap::PORT_TYPE
     }
     fn dtype(&self) -> DType {
         DType::F32

@@ -22,8 +22,8 @@ use mvsflow_nodes::fusion::dcc_stitch::Geometry;
 use mvsflow_nodes::fusion::parity::check_fusion;
 use mvsflow_nodes::net::encoder::normalize_images;
 use mvsflow_nodes::net::forward::{ForwardOutput, NetConfig, forward};
-use mvsflow_nodes::net::parity::{Recorded, Vectors, compare, host_f32};
 use mvsflow_nodes::net::weights::load_cer_mvs;
+use mvsflow_nodes::tensor::parity::{Recorded, Vectors, compare, host_f32};
 
 struct Report {
     failed: bool,
@@ -193,7 +193,7 @@ fn devices(choice: &str) -> Result<Vec<(&'static str, Device)>, String> {
         out.push(("cpu", Device::flex()));
     }
     if choice != "cpu" {
-        match mvsflow_nodes::net::device::gpu_burn_device() {
+        match mvsflow_nodes::tensor::device::gpu_burn_device() {
             Ok(d) => out.push(("gpu", d)),
             Err(e) if choice == "all" => eprintln!("note: no GPU run: {e}"),
             Err(e) => return Err(e),

@@ -10,8 +10,8 @@ pub(crate) mod tv;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+pub use crate::diag::suggest;
 pub use load::WeightsRef;
-pub use load::suggest;
 pub use tv::Loc;
 
 use crate::device::DeviceChoice;
@@ -37,6 +37,8 @@ pub struct Graph {
     pub order: Vec<usize>,
     /// The `[train]` table, when the graph has one (`mvsflow train`).
     pub train: Option<crate::train::TrainSettings>,
+    /// The GPU of the registry the graph was checked against.
+    pub gpu: Arc<dyn crate::device::GpuProvider>,
 }
 
 pub struct GraphNode {
@@ -106,12 +108,15 @@ fn check_checkpoints(graph: &Graph, diagnostics: &mut Diagnostics) {
         if weights.path.as_os_str().is_empty() {
             continue; // random initialisation
         }
+        // Resources of the check alone: what it loads is dropped with it.
+        let resources = crate::resources::Resources::new();
         let ctx = crate::node::BuildCtx {
             node_id: &n.id,
             weights: Some(weights),
             graph_dir: &n.graph_dir,
             placement: &crate::device::Placement::Cpu,
-            training: None,
+            training: false,
+            resources: &resources,
         };
         if let Err(e) = n.factory.build(&n.params, &ctx) {
             let loc = n.weights_loc.as_ref().unwrap_or(&n.loc);

@@ -72,7 +72,7 @@ impl SourceNode for Source {
     }
     fn load(&self, _ctx: &RunCtx, item: &ItemKey) -> Result<Outputs, NodeError> {
         record(&self.tag, format!("load {}", item.index));
-        Ok(Outputs::new().with(
+        Ok(Outputs::new().with_named(
             "n",
             Num {
                 x: item.index as f64,
@@ -113,7 +113,7 @@ struct Map {
 }
 impl MapNode for Map {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let x = inputs.get::<Num>("x")?;
+        let x = inputs.get_named::<Num>("x")?;
         let item = ctx.item.map(|i| i.index as i64).unwrap_or(-1);
         record(&self.tag, format!("start {} {item}", ctx.node_id));
         if self.meet > 0 && !rendezvous(&self.tag, self.meet, Duration::from_secs(10)) {
@@ -129,7 +129,7 @@ impl MapNode for Map {
             panic!("test panic on item {item}");
         }
         record(&self.tag, format!("end {} {item}", ctx.node_id));
-        Ok(Outputs::new().with(
+        Ok(Outputs::new().with_named(
             "y",
             Num {
                 x: x.x + self.add,
@@ -186,9 +186,9 @@ impl GatherNode for Gather {
         let mut sum = 0.0;
         for (key, i) in &inputs.items {
             record(&self.tag, format!("gather {}", key.index));
-            sum += i.get::<Num>("x")?.x;
+            sum += i.get_named::<Num>("x")?.x;
         }
-        Ok(Outputs::new().with(
+        Ok(Outputs::new().with_named(
             "sum",
             Num {
                 x: sum,
@@ -226,7 +226,7 @@ impl Write {
 }
 impl MapNode for Write {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let x = inputs.get::<Num>("x")?.x;
+        let x = inputs.get_named::<Num>("x")?.x;
         ctx.write_atomic(&self.rel(ctx), |w| writeln!(w, "{x}"))?;
         Ok(Outputs::new())
     }

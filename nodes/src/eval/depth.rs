@@ -25,12 +25,29 @@
 
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, PortType, PortValue, RunCtx,
+    ParamSpec, Params, Port, PortSpec, PortType, PortValue, RunCtx, TypedValue,
 };
 use serde::Serialize;
 
-use crate::eval::{DEPTH_METRICS, ERROR_MAP, Metrics, Unit};
-use crate::scene::{DEPTH_MAP, DepthMap};
+use crate::eval::{Metrics, Unit};
+use crate::scene::DepthMap;
+
+const DEPTH: Port<DepthMap> = Port::new(
+    "depth",
+    "Predicted depth; 0 = no prediction (NaN/inf/negative: counted as invalid, no prediction)",
+);
+const GT: Port<DepthMap> = Port::new(
+    "gt",
+    "Ground-truth depth (any resolution with the same field of view); finite > 0 = valid",
+);
+const METRICS: Port<DepthMetrics> = Port::new(
+    "metrics",
+    "Pixel counts and error sums of the view (pooled by eval.depth_summary)",
+);
+const ERROR: Port<ErrorMap> = Port::new(
+    "error",
+    "|pred - gt| / gt per prediction pixel; NaN = no valid GT, inf = no prediction",
+);
 
 /// The default relative-error thresholds (1%, 2%, 5%).
 pub const DEFAULT_THRESHOLDS: [f64; 3] = [0.01, 0.02, 0.05];
@@ -137,10 +154,8 @@ impl DepthMetrics {
     }
 }
 
-impl PortValue for DepthMetrics {
-    fn port_type(&self) -> PortType {
-        DEPTH_METRICS
-    }
+impl TypedValue for DepthMetrics {
+    const PORT_TYPE: PortType = PortType("DepthMetrics");
     fn bytes(&self) -> usize {
         128 + self.view.len() + 16 * self.thresholds.len()
     }
@@ -156,10 +171,8 @@ pub struct ErrorMap {
     pub data: Vec<f32>,
 }
 
-impl PortValue for ErrorMap {
-    fn port_type(&self) -> PortType {
-        ERROR_MAP
-    }
+impl TypedValue for ErrorMap {
+    const PORT_TYPE: PortType = PortType("ErrorMap");
     fn bytes(&self) -> usize {
         self.data.len() * 4
     }
@@ -241,6 +254,14 @@ pub fn evaluate_depth(
     Ok((m, error))
 }
 
+mvsflow_core::node_params! {
+    /// Parameters of `eval.depth`.
+    pub struct EvalDepthParams {
+        /// Relative-error thresholds t of the `within t` shares (|pred - gt| / gt < t)
+        pub thresholds: Vec<f64> = DEFAULT_THRESHOLDS;
+    }
+}
+
 pub struct Factory;
 
 impl NodeFactory for Factory {
@@ -250,35 +271,16 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Depth metrics of each view against GT: abs-rel, RMSE, within 1/2/5%, completeness (GT valid = finite > 0; metrics over pixels with valid GT and a prediction > 0)",
         )
-        .input(PortSpec::new(
-            "depth",
-            DEPTH_MAP,
-            "Predicted depth; 0 = no prediction (NaN/inf/negative: counted as invalid, no prediction)",
-        ))
-        .input(PortSpec::new(
-            "gt",
-            DEPTH_MAP,
-            "Ground-truth depth (any resolution with the same field of view); finite > 0 = valid",
-        ))
-        .output(PortSpec::new(
-            "metrics",
-            DEPTH_METRICS,
-            "Pixel counts and error sums of the view (pooled by eval.depth_summary)",
-        ))
-        .output(PortSpec::new(
-            "error",
-            ERROR_MAP,
-            "|pred - gt| / gt per prediction pixel; NaN = no valid GT, inf = no prediction",
-        ))
-        .param(ParamSpec::float_list(
-            "thresholds",
-            &DEFAULT_THRESHOLDS,
-            "Relative-error thresholds t of the `within t` shares (|pred - gt| / gt < t)",
-        ))
+        .input(DEPTH.spec())
+        .input(GT.spec())
+        .output(METRICS.spec())
+        .output(ERROR.spec())
+        .params(EvalDepthParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
-        let thresholds = params.float_list("thresholds")?.to_vec();
+        let p = EvalDepthParams::from_params(params)?;
+        let thresholds = p.thresholds.as_slice().to_vec();
         if thresholds.iter().any(|t| !(t.is_finite() && *t > 0.0))
             || thresholds.windows(2).any(|w| w[0] >= w[1])
         {
@@ -296,8 +298,8 @@ struct EvalDepth {
 
 impl MapNode for EvalDepth {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let pred = inputs.get::<DepthMap>("depth")?;
-        let gt = inputs.get::<DepthMap>("gt")?;
+        let pred = inputs.get(DEPTH)?;
+        let gt = inputs.get(GT)?;
         let view = ctx.item.map_or("scene", |k| k.name.as_str());
         let (metrics, error) = evaluate_depth(view, pred, gt, &self.thresholds)?;
         if metrics.invalid_predictions > 0 {
@@ -313,7 +315,7 @@ impl MapNode for EvalDepth {
                 "view `{view}`: the ground truth has no valid pixel; nothing to evaluate"
             );
         }
-        Ok(Outputs::new().with("metrics", metrics).with("error", error))
+        Ok(Outputs::new().with(METRICS, metrics).with(ERROR, error))
     }
 }
 

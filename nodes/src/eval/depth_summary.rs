@@ -5,14 +5,18 @@
 
 use std::path::PathBuf;
 
+use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, GatherInputs, GatherNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind,
-    Outputs, ParamSpec, Params, PortSpec, RunCtx,
+    Outputs, ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 use serde::Serialize;
 
+use crate::eval::Metrics;
 use crate::eval::depth::DepthMetrics;
-use crate::eval::{DEPTH_METRICS, METRICS};
+
+const IN_METRICS: Port<DepthMetrics> = Port::new("metrics", "Per-view metrics from eval.depth");
+const OUT_METRICS: Port<Metrics> = Port::new("metrics", "The scene summary (for io.metrics_png)");
 
 /// The JSON document `eval.depth_summary` writes.
 #[derive(Serialize)]
@@ -70,6 +74,16 @@ pub fn summarize(views: &[&DepthMetrics]) -> Result<DepthMetrics, NodeError> {
     Ok(all)
 }
 
+mvsflow_core::node_params! {
+    /// Parameters of `eval.depth_summary`.
+    pub struct DepthSummaryParams {
+        /// JSON report (summary and per-view rows); "" = do not write
+        pub file: OutputPath = "eval/depth.json";
+        /// Print the summary on standard output
+        pub print: bool = true;
+    }
+}
+
 pub struct Factory;
 
 impl NodeFactory for Factory {
@@ -79,32 +93,16 @@ impl NodeFactory for Factory {
             NodeKind::Gather,
             "Pool every view's depth metrics into a scene summary (all GT-valid pixels weigh the same); print it and write JSON",
         )
-        .input(PortSpec::new(
-            "metrics",
-            DEPTH_METRICS,
-            "Per-view metrics from eval.depth",
-        ))
-        .output(PortSpec::new(
-            "metrics",
-            METRICS,
-            "The scene summary (for io.metrics_png)",
-        ))
-        .param(ParamSpec::output_path(
-            "file",
-            "eval/depth.json",
-            "JSON report (summary and per-view rows); \"\" = do not write",
-        ))
-        .param(ParamSpec::bool(
-            "print",
-            true,
-            "Print the summary on standard output",
-        ))
+        .input(IN_METRICS.spec())
+        .output(OUT_METRICS.spec())
+        .params(DepthSummaryParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = DepthSummaryParams::from_params(params)?;
         Ok(NodeImpl::Gather(Box::new(DepthSummary {
-            file: params.opt_path("file")?.map(|p| p.to_path_buf()),
-            print: params.bool("print")?,
+            file: p.file.given().map(|p| p.to_path_buf()),
+            print: p.print,
         })))
     }
 }
@@ -119,7 +117,7 @@ impl GatherNode for DepthSummary {
         let views = inputs
             .items
             .iter()
-            .map(|(_, item)| item.get::<DepthMetrics>("metrics"))
+            .map(|(_, item)| item.get(IN_METRICS))
             .collect::<Result<Vec<_>, _>>()?;
         let all = summarize(&views)?;
         let metrics = all.to_metrics(format!("depth evaluation ({} views)", views.len()));
@@ -138,7 +136,7 @@ impl GatherNode for DepthSummary {
         if self.print {
             print!("{}", metrics.render_text());
         }
-        Ok(Outputs::new().with("metrics", metrics))
+        Ok(Outputs::new().with(OUT_METRICS, metrics))
     }
 }
 

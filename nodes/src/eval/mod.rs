@@ -5,17 +5,14 @@
 
 use std::fmt::Write as _;
 
-use mvsflow_core::{PortType, PortValue};
+use mvsflow_core::{PortType, PortValue, TypedValue};
 use serde::Serialize;
 
+pub mod cloud;
 pub mod depth;
 pub mod depth_summary;
 pub mod pointcloud;
 pub mod tnt;
-
-pub const DEPTH_METRICS: PortType = PortType("DepthMetrics");
-pub const ERROR_MAP: PortType = PortType("ErrorMap");
-pub const METRICS: PortType = PortType("Metrics");
 
 /// What a metric's number is, so printers and figures scale it right.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -97,10 +94,8 @@ pub fn format_value(value: f64, unit: Unit) -> String {
     }
 }
 
-impl PortValue for Metrics {
-    fn port_type(&self) -> PortType {
-        METRICS
-    }
+impl TypedValue for Metrics {
+    const PORT_TYPE: PortType = PortType("Metrics");
     fn bytes(&self) -> usize {
         self.entries.len() * 48
     }

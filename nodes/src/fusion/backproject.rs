@@ -4,11 +4,16 @@
 
 use mvsflow_core::{
     BuildCtx, GatherInputs, GatherNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind,
-    Outputs, ParamSpec, Params, PortSpec, RunCtx,
+    Outputs, ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 use rayon::prelude::*;
 
-use crate::scene::{DEPTH_MAP, DepthMap, POINT_CLOUD, PointCloud, VIEW_SET, View, ViewSet};
+use crate::scene::{DepthMap, PointCloud, View, ViewSet};
+
+const DEPTH: Port<DepthMap> = Port::new("depth", "Depth map of the reference view");
+const VIEWS: Port<ViewSet> = Port::new("views", "Reference view (camera and colours)");
+const POINTS: Port<PointCloud> =
+    Port::new("points", "World points, coloured from the reference images");
 
 /// Back-project each (depth, reference view) pair, taking every `stride`-th
 /// pixel in each direction. Depths that are not finite or not > 0 are
@@ -100,6 +105,14 @@ pub fn backproject(items: &[(&DepthMap, &View)], stride: usize) -> Result<PointC
     Ok(cloud)
 }
 
+mvsflow_core::node_params! {
+    /// Parameters of `fusion.backproject`.
+    pub struct BackprojectParams {
+        /// Take every stride-th pixel in each direction
+        pub stride: usize = 1, in [1.0, 64.0];
+    }
+}
+
 pub struct Factory;
 
 impl NodeFactory for Factory {
@@ -109,30 +122,16 @@ impl NodeFactory for Factory {
             NodeKind::Gather,
             "Back-project every valid depth pixel of every view into one coloured point cloud",
         )
-        .input(PortSpec::new(
-            "depth",
-            DEPTH_MAP,
-            "Depth map of the reference view",
-        ))
-        .input(PortSpec::new(
-            "views",
-            VIEW_SET,
-            "Reference view (camera and colours)",
-        ))
-        .output(PortSpec::new(
-            "points",
-            POINT_CLOUD,
-            "World points, coloured from the reference images",
-        ))
-        .param(
-            ParamSpec::int("stride", 1, "Take every stride-th pixel in each direction")
-                .range(1.0, 64.0),
-        )
+        .input(DEPTH.spec())
+        .input(VIEWS.spec())
+        .output(POINTS.spec())
+        .params(BackprojectParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = BackprojectParams::from_params(params)?;
         Ok(NodeImpl::Gather(Box::new(Backproject {
-            stride: params.usize("stride")?.max(1),
+            stride: p.stride.max(1),
         })))
     }
 }
@@ -145,8 +144,8 @@ impl GatherNode for Backproject {
     fn run(&self, ctx: &RunCtx, inputs: &GatherInputs) -> Result<Outputs, NodeError> {
         let mut pairs = Vec::with_capacity(inputs.items.len());
         for (_key, item) in &inputs.items {
-            let depth = item.get::<DepthMap>("depth")?;
-            let views = item.get::<ViewSet>("views")?;
+            let depth = item.get(DEPTH)?;
+            let views = item.get(VIEWS)?;
             pairs.push((depth, views.reference.as_ref()));
         }
         let cloud = backproject(&pairs, self.stride)?;
@@ -156,14 +155,14 @@ impl GatherNode for Backproject {
             views = pairs.len(),
             "back-projected"
         );
-        Ok(Outputs::new().with("points", cloud))
+        Ok(Outputs::new().with(POINTS, cloud))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::synthetic_scene::{SceneParams, SyntheticScene};
+    use crate::synthetic::{SceneParams, SyntheticScene};
 
     #[test]
     fn synthetic_gt_reprojects_consistently() {

@@ -9,6 +9,7 @@ use crate::scene::DepthMap;
 pub mod backproject;
 pub mod dcc_stitch;
 pub mod multires;
+#[cfg(any(test, feature = "parity"))]
 pub mod parity;
 pub mod reproject;
 pub mod resample;

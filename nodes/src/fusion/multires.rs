@@ -6,12 +6,22 @@
 
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
 use crate::fusion::invalid_to_zero;
 use crate::fusion::resample::resize_linear;
-use crate::scene::{DEPTH_MAP, DepthMap};
+use crate::scene::DepthMap;
+
+const LOW: Port<DepthMap> = Port::new(
+    "low",
+    "Depth from the network at rescale 1 (1/4 resolution)",
+);
+const HIGH: Port<DepthMap> = Port::new(
+    "high",
+    "Depth from the network at rescale 2 (1/2 resolution)",
+);
+const DEPTH: Port<DepthMap> = Port::new("depth", "Fused depth at the high-resolution map's size");
 
 /// What [`multires`] computed, with the intermediates the parity test reads.
 #[derive(Clone, Debug)]
@@ -66,6 +76,14 @@ pub fn multires(low: &DepthMap, high: &DepthMap, threshold: f32) -> Result<Multi
     })
 }
 
+mvsflow_core::node_params! {
+    /// Parameters of `fusion.multires`.
+    pub struct MultiresParams {
+        /// Take the high-resolution depth where |low - high| < threshold · low (paper t)
+        pub threshold: f64 = 0.02, in [0.0, 1.0];
+    }
+}
+
 pub struct Factory;
 
 impl NodeFactory for Factory {
@@ -75,34 +93,16 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Fuse a view's low- and high-resolution depth maps (CER-MVS multi-resolution fusion)",
         )
-        .input(PortSpec::new(
-            "low",
-            DEPTH_MAP,
-            "Depth from the network at rescale 1 (1/4 resolution)",
-        ))
-        .input(PortSpec::new(
-            "high",
-            DEPTH_MAP,
-            "Depth from the network at rescale 2 (1/2 resolution)",
-        ))
-        .output(PortSpec::new(
-            "depth",
-            DEPTH_MAP,
-            "Fused depth at the high-resolution map's size",
-        ))
-        .param(
-            ParamSpec::float(
-                "threshold",
-                0.02,
-                "Take the high-resolution depth where |low - high| < threshold · low (paper t)",
-            )
-            .range(0.0, 1.0),
-        )
+        .input(LOW.spec())
+        .input(HIGH.spec())
+        .output(DEPTH.spec())
+        .params(MultiresParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = MultiresParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(MultiresNode {
-            threshold: params.float("threshold")? as f32,
+            threshold: p.threshold as f32,
         })))
     }
 }
@@ -115,27 +115,28 @@ impl MapNode for MultiresNode {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
         let view = ctx.item.map_or("scene", |k| k.name.as_str());
         let mut clean = Vec::with_capacity(2);
-        for port in ["low", "high"] {
-            let (map, bad) = invalid_to_zero(inputs.get::<DepthMap>(port)?);
+        for port in [LOW, HIGH] {
+            let (map, bad) = invalid_to_zero(inputs.get(port)?);
             if bad > 0 {
                 tracing::warn!(
-                    "{}: view `{view}`: {bad} values of the `{port}` depth map are NaN, infinite \
+                    "{}: view `{view}`: {bad} values of the `{}` depth map are NaN, infinite \
                      or negative; treated as no depth",
-                    ctx.node_id
+                    ctx.node_id,
+                    port.name()
                 );
             }
             clean.push(map);
         }
         let fused = multires(&clean[0], &clean[1], self.threshold)
             .map_err(|e| NodeError::msg(format!("view `{view}`: {e}")))?;
-        Ok(Outputs::new().with("depth", fused.depth))
+        Ok(Outputs::new().with(DEPTH, fused.depth))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::net::parity::{Vectors, check};
+    use crate::tensor::parity::{Vectors, check};
 
     fn map(width: u32, height: u32, data: Vec<f32>) -> DepthMap {
         DepthMap {

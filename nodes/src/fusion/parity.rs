@@ -14,8 +14,8 @@ use nalgebra::{Matrix3, Matrix4};
 use crate::fusion::dcc_stitch::{Geometry, StitchInput, StitchParams, dcc_stitch_with};
 use crate::fusion::multires::{Multires, multires};
 use crate::fusion::resample::resize_linear;
-use crate::net::parity::{Recorded, Vectors, compare};
 use crate::scene::{Camera, DepthMap, View};
+use crate::tensor::parity::{Recorded, Vectors, compare};
 
 /// Tolerances (parity README 4.1). Masks: share of differing pixels.
 pub const TOL_RESIZE: f64 = 1e-6;
@@ -511,7 +511,7 @@ pub fn check_fusion(dir: &Path, geometry: Geometry) -> Result<Vec<Line>, String>
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::net::parity::parity_dir;
+    use crate::tensor::parity::parity_dir;
 
     /// The whole fusion parity: every line within tolerance.
     #[test]
@@ -539,7 +539,7 @@ mod tests {
         let Some(dir) = parity_dir() else {
             return;
         };
-        match crate::net::device::gpu_burn_device() {
+        match crate::tensor::device::gpu_burn_device() {
             Ok(device) => assert_parity(&dir, Geometry::Kernel(device)),
             Err(e) => eprintln!("SKIPPED fusion parity on wgpu: {e}"),
         }

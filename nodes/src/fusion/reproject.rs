@@ -21,7 +21,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::net::sampled_dot::{contiguous_f32, slice};
+use crate::tensor::flex::{contiguous_f32, slice};
 
 /// Numbers per (reference, source) pair: A (9), a (3), B (9), b (3), c (3), c0.
 pub const COEFFICIENTS: usize = 28;
@@ -344,7 +344,7 @@ mod tests {
     #[cfg(feature = "gpu")]
     #[test]
     fn gpu_kernel_matches_host_loop() {
-        let dev = match crate::net::device::gpu_burn_device() {
+        let dev = match crate::tensor::device::gpu_burn_device() {
             Ok(d) => d,
             Err(e) => {
                 eprintln!("SKIPPED wgpu reprojection: {e}");

@@ -2,82 +2,25 @@
 //! Turbo colormap (Mikhailov 2019, polynomial fit by Ruofei Du), near = blue,
 //! far = red, stretched over the valid depths of each map; no depth = black.
 
-use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 
-use image::codecs::png::PngEncoder;
-use image::{ExtendedColorType, ImageEncoder, RgbImage};
+use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
-use crate::scene::{DEPTH_MAP, DepthMap};
+use crate::formats::colormap::{colorize_depth, write_png};
+use crate::scene::DepthMap;
 
-/// Turbo at `t` in [0, 1] (clamped), as 8-bit RGB.
-pub fn turbo(t: f32) -> [u8; 3] {
-    let x = t.clamp(0.0, 1.0) as f64;
-    let (x2, x3) = (x * x, x * x * x);
-    let (x4, x5) = (x2 * x2, x2 * x3);
-    let poly = |c: [f64; 6]| c[0] + c[1] * x + c[2] * x2 + c[3] * x3 + c[4] * x4 + c[5] * x5;
-    let r = poly([
-        0.13572138,
-        4.61539260,
-        -42.66032258,
-        132.13108234,
-        -152.94239396,
-        59.28637943,
-    ]);
-    let g = poly([
-        0.09140261,
-        2.19418839,
-        4.84296658,
-        -14.18503333,
-        4.27729857,
-        2.82956604,
-    ]);
-    let b = poly([
-        0.10667330,
-        12.64194608,
-        -60.58204836,
-        110.36276771,
-        -89.90310912,
-        27.34824973,
-    ]);
-    let q = |v: f64| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
-    [q(r), q(g), q(b)]
-}
+const DEPTH: Port<DepthMap> = Port::new("depth", "Depth map to preview");
 
-/// The preview image: valid (finite, > 0) depths mapped linearly from the
-/// map's own min..max onto turbo, everything else black.
-pub fn colorize_depth(depth: &DepthMap) -> RgbImage {
-    let mut img = RgbImage::new(depth.width, depth.height);
-    let Some((lo, hi)) = depth.valid_range() else {
-        return img;
-    };
-    let span = hi - lo;
-    for (px, &d) in img.pixels_mut().zip(&depth.data) {
-        if !(d.is_finite() && d > 0.0) {
-            continue;
-        }
-        let t = if span > 0.0 { (d - lo) / span } else { 0.5 };
-        // Turbo's ends are near-black; keep valid pixels off them so they
-        // never read as "no depth".
-        px.0 = turbo(0.04 + 0.92 * t);
+mvsflow_core::node_params! {
+    /// Parameters of `io.depth_png`.
+    pub struct DepthPngParams {
+        /// Output directory; files are `{item}.png` (`depth.png` for a scene-level run)
+        pub dir: OutputPath = "depth_png";
     }
-    img
-}
-
-/// Encode `img` as PNG; needs only `Write` (no `Seek`).
-pub fn write_png(w: &mut dyn Write, img: &RgbImage) -> io::Result<()> {
-    PngEncoder::new(w)
-        .write_image(
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            ExtendedColorType::Rgb8,
-        )
-        .map_err(io::Error::other)
 }
 
 pub struct Factory;
@@ -89,17 +32,14 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Write colour-mapped PNG previews of depth maps",
         )
-        .input(PortSpec::new("depth", DEPTH_MAP, "Depth map to preview"))
-        .param(ParamSpec::output_path(
-            "dir",
-            "depth_png",
-            "Output directory; files are `{item}.png` (`depth.png` for a scene-level run)",
-        ))
+        .input(DEPTH.spec())
+        .params(DepthPngParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = DepthPngParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(DepthPng {
-            dir: params.path("dir")?.to_path_buf(),
+            dir: p.dir.path().to_path_buf(),
         })))
     }
 }
@@ -114,7 +54,7 @@ fn rel_path(dir: &Path, ctx: &RunCtx) -> PathBuf {
 
 impl MapNode for DepthPng {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let depth = inputs.get::<DepthMap>("depth")?;
+        let depth = inputs.get(DEPTH)?;
         if depth.width == 0
             || depth.height == 0
             || depth.data.len() != depth.width as usize * depth.height as usize
@@ -133,58 +73,5 @@ impl MapNode for DepthPng {
 
     fn outputs_exist(&self, ctx: &RunCtx) -> bool {
         ctx.output_path(&rel_path(&self.dir, ctx)).exists()
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn turbo_endpoints_and_middle() {
-        let lo = turbo(0.0);
-        let hi = turbo(1.0);
-        let mid = turbo(0.5);
-        // Dark at both ends, bright green-yellow in the middle.
-        assert!(lo.iter().all(|&c| c < 60), "{lo:?}");
-        assert!(hi[0] > 100 && hi[1] < 40 && hi[2] < 40, "{hi:?}");
-        assert!(mid[1] > 200, "{mid:?}");
-        // Blue end is bluer than red, red end redder than blue.
-        assert!(turbo(0.1)[2] > turbo(0.1)[0]);
-        assert!(turbo(0.9)[0] > turbo(0.9)[2]);
-        assert_eq!(turbo(-3.0), lo);
-        assert_eq!(turbo(2.0), hi);
-    }
-
-    #[test]
-    fn invalid_pixels_are_black_and_range_is_valid_only() {
-        let mut d = DepthMap::new(4, 1);
-        d.data = vec![0.0, 2.0, f32::INFINITY, 4.0];
-        let img = colorize_depth(&d);
-        assert_eq!(img.get_pixel(0, 0).0, [0, 0, 0]);
-        assert_eq!(img.get_pixel(2, 0).0, [0, 0, 0]);
-        assert_eq!(img.get_pixel(1, 0).0, turbo(0.04));
-        assert_eq!(img.get_pixel(3, 0).0, turbo(0.96));
-        assert_ne!(img.get_pixel(1, 0).0, [0, 0, 0]);
-        assert!(
-            colorize_depth(&DepthMap::new(3, 2))
-                .pixels()
-                .all(|p| p.0 == [0, 0, 0])
-        );
-    }
-
-    #[test]
-    fn png_round_trip() {
-        let mut d = DepthMap::new(7, 5);
-        for (i, v) in d.data.iter_mut().enumerate() {
-            *v = i as f32;
-        }
-        let img = colorize_depth(&d);
-        let mut buf = Vec::new();
-        write_png(&mut buf, &img).unwrap();
-        let back = image::load_from_memory_with_format(&buf, image::ImageFormat::Png)
-            .unwrap()
-            .to_rgb8();
-        assert_eq!(back, img);
     }
 }

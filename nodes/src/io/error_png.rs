@@ -7,15 +7,17 @@
 use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
+use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
-use crate::eval::ERROR_MAP;
 use crate::eval::depth::ErrorMap;
-use crate::io::depth_png::{turbo, write_png};
-use crate::io::figure::{BLACK, GLYPH, WHITE, draw_text, fill_rect};
+use crate::formats::colormap::{turbo, write_png};
+use crate::formats::figure::{BLACK, GLYPH, WHITE, draw_text, fill_rect};
+
+const ERROR: Port<ErrorMap> = Port::new("error", "Relative error map from eval.depth");
 
 /// Maps narrower than this are enlarged by an integer factor.
 const MIN_WIDTH: u32 = 320;
@@ -53,7 +55,7 @@ pub fn render_error_map(error: &ErrorMap, max_error: f32) -> RgbImage {
     };
     let x0 = draw_text(&mut img, 4, key_top, "0", 1, WHITE) + 4;
     let right = pct(max_error) + "+";
-    let x1 = width.saturating_sub(4 + crate::io::figure::text_width(&right, 1) + 4);
+    let x1 = width.saturating_sub(4 + crate::formats::figure::text_width(&right, 1) + 4);
     for x in x0..x1.max(x0 + 1) {
         let t = (x - x0) as f32 / (x1.saturating_sub(x0).max(1)) as f32;
         fill_rect(&mut img, x, key_top, 1, GLYPH, turbo(0.04 + 0.92 * t));
@@ -68,6 +70,16 @@ pub fn render_error_map(error: &ErrorMap, max_error: f32) -> RgbImage {
     img
 }
 
+mvsflow_core::node_params! {
+    /// Parameters of `io.error_png`.
+    pub struct ErrorPngParams {
+        /// Output directory; files are `{item}.png` (`error.png` for a scene-level run)
+        pub dir: OutputPath = "error_png";
+        /// Relative error at the red end of the colour scale (larger errors saturate)
+        pub max_error: f64 = 0.05, in [1e-9, 1e9];
+    }
+}
+
 pub struct Factory;
 
 impl NodeFactory for Factory {
@@ -77,26 +89,15 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Write each view's relative depth error as a colour-mapped PNG with a key (black: no GT, white: no prediction)",
         )
-        .input(PortSpec::new("error", ERROR_MAP, "Relative error map from eval.depth"))
-        .param(ParamSpec::output_path(
-            "dir",
-            "error_png",
-            "Output directory; files are `{item}.png` (`error.png` for a scene-level run)",
-        ))
-        .param(
-            ParamSpec::float(
-                "max_error",
-                0.05,
-                "Relative error at the red end of the colour scale (larger errors saturate)",
-            )
-            .range(1e-9, 1e9),
-        )
+        .input(ERROR.spec())
+        .params(ErrorPngParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = ErrorPngParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(ErrorPng {
-            dir: params.path("dir")?.to_path_buf(),
-            max_error: params.float("max_error")? as f32,
+            dir: p.dir.path().to_path_buf(),
+            max_error: p.max_error as f32,
         })))
     }
 }
@@ -112,7 +113,7 @@ fn rel_path(dir: &Path, ctx: &RunCtx) -> PathBuf {
 
 impl MapNode for ErrorPng {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let error = inputs.get::<ErrorMap>("error")?;
+        let error = inputs.get(ERROR)?;
         if error.data.len() != error.width as usize * error.height as usize {
             return Err(NodeError::msg(format!(
                 "error map is {}x{} with {} values",

@@ -6,14 +6,20 @@
 use std::path::PathBuf;
 
 use image::{Rgb, RgbImage};
+use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
-use crate::eval::{METRICS, Metrics, Unit, format_value};
-use crate::io::depth_png::write_png;
-use crate::io::figure::{BLACK, GLYPH, GREY, draw_text, fill_rect, text_width};
+use crate::eval::{Metrics, Unit, format_value};
+use crate::formats::colormap::write_png;
+use crate::formats::figure::{BLACK, GLYPH, GREY, draw_text, fill_rect, text_width};
+
+const METRICS: Port<Metrics> = Port::new(
+    "metrics",
+    "Metrics from eval.depth_summary or eval.pointcloud",
+);
 
 const MARGIN: u32 = 12;
 const ROW: u32 = 28;
@@ -96,6 +102,14 @@ pub fn render_metrics(metrics: &Metrics) -> RgbImage {
     img
 }
 
+mvsflow_core::node_params! {
+    /// Parameters of `io.metrics_png`.
+    pub struct MetricsPngParams {
+        /// Output file; per-item runs write `{stem}_{item}.png` beside it
+        pub file: OutputPath = "eval/metrics.png";
+    }
+}
+
 pub struct Factory;
 
 impl NodeFactory for Factory {
@@ -105,21 +119,14 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Write an evaluation's metrics as a labelled bar plot (PNG)",
         )
-        .input(PortSpec::new(
-            "metrics",
-            METRICS,
-            "Metrics from eval.depth_summary or eval.pointcloud",
-        ))
-        .param(ParamSpec::output_path(
-            "file",
-            "eval/metrics.png",
-            "Output file; per-item runs write `{stem}_{item}.png` beside it",
-        ))
+        .input(METRICS.spec())
+        .params(MetricsPngParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = MetricsPngParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(MetricsPng {
-            file: params.path("file")?.to_path_buf(),
+            file: p.file.path().to_path_buf(),
         })))
     }
 }
@@ -147,7 +154,7 @@ impl MetricsPng {
 
 impl MapNode for MetricsPng {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let metrics = inputs.get::<Metrics>("metrics")?;
+        let metrics = inputs.get(METRICS)?;
         let img = render_metrics(metrics);
         ctx.write_atomic(&self.rel_path(ctx), |w| write_png(w, &img))?;
         Ok(Outputs::new())

@@ -1,20 +1,17 @@
-//! Scene loaders (MVSNet folder, COLMAP model, synthetic scene), file
-//! readers and writers (PFM, PLY, depth previews).
+//! Nodes that read scenes (MVSNet folder, COLMAP model, synthetic scene)
+//! and write results (PFM, PLY, previews, COLMAP workspace); the file
+//! formats themselves live in `crate::formats`.
 
-pub mod colmap_model;
 pub mod colmap_scene;
 pub mod colmap_workspace;
 pub mod depth_png;
 pub mod error_png;
-pub mod figure;
-pub mod matlab;
 pub mod metrics_png;
 pub mod mvsnet_scene;
-pub mod pfm;
 pub mod pfm_writer;
-pub mod ply;
 pub mod ply_writer;
 pub mod synthetic_scene;
+pub mod synthetic_stream;
 pub mod view_select;
 
 /// Where a per-item writer puts an item's file: `dir/<item name>.<ext>`, or

@@ -1,15 +1,26 @@
 //! `io.pfm_writer`: writes each item's depth map as `{dir}/{item}.pfm`
-//! (MVSNet layout: `Pf`, little-endian, rows bottom-to-top; see `io::pfm`).
+//! (MVSNet layout: `Pf`, little-endian, rows bottom-to-top; see `formats::pfm`).
 
 use std::path::{Path, PathBuf};
 
+use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
-use crate::io::pfm::write_pfm;
-use crate::scene::{DEPTH_MAP, DepthMap};
+use crate::formats::pfm::write_pfm;
+use crate::scene::DepthMap;
+
+const DEPTH: Port<DepthMap> = Port::new("depth", "Depth map to write");
+
+mvsflow_core::node_params! {
+    /// Parameters of `io.pfm_writer`.
+    pub struct PfmWriterParams {
+        /// Output directory; files are `{item}.pfm` (`depth.pfm` for a scene-level run)
+        pub dir: OutputPath = "depth";
+    }
+}
 
 pub struct Factory;
 
@@ -20,17 +31,14 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Write depth maps as PFM files, one per item",
         )
-        .input(PortSpec::new("depth", DEPTH_MAP, "Depth map to write"))
-        .param(ParamSpec::output_path(
-            "dir",
-            "depth",
-            "Output directory; files are `{item}.pfm` (`depth.pfm` for a scene-level run)",
-        ))
+        .input(DEPTH.spec())
+        .params(PfmWriterParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = PfmWriterParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(PfmWriter {
-            dir: params.path("dir")?.to_path_buf(),
+            dir: p.dir.path().to_path_buf(),
         })))
     }
 }
@@ -46,7 +54,7 @@ fn rel_path(dir: &Path, ctx: &RunCtx) -> PathBuf {
 
 impl MapNode for PfmWriter {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let depth = inputs.get::<DepthMap>("depth")?;
+        let depth = inputs.get(DEPTH)?;
         ctx.write_atomic(&rel_path(&self.dir, ctx), |w| write_pfm(w, depth))?;
         Ok(Outputs::new())
     }

@@ -1,15 +1,26 @@
 //! `io.ply_writer`: writes a point cloud as a binary little-endian PLY with
-//! true-RGB colours (formats.md "PLY"; see `io::ply`), usually once per scene.
+//! true-RGB colours (formats.md "PLY"; see `formats::ply`), usually once per scene.
 
 use std::path::{Path, PathBuf};
 
+use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
-use crate::io::ply::write_ply;
-use crate::scene::{POINT_CLOUD, PointCloud};
+use crate::formats::ply::write_ply;
+use crate::scene::PointCloud;
+
+const POINTS: Port<PointCloud> = Port::new("points", "Point cloud to write");
+
+mvsflow_core::node_params! {
+    /// Parameters of `io.ply_writer`.
+    pub struct PlyWriterParams {
+        /// Output file; per-item runs write `{stem}_{item}.{ext}` beside it
+        pub file: OutputPath = "points.ply";
+    }
+}
 
 pub struct Factory;
 
@@ -20,17 +31,14 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Write a point cloud as a binary PLY file",
         )
-        .input(PortSpec::new("points", POINT_CLOUD, "Point cloud to write"))
-        .param(ParamSpec::output_path(
-            "file",
-            "points.ply",
-            "Output file; per-item runs write `{stem}_{item}.{ext}` beside it",
-        ))
+        .input(POINTS.spec())
+        .params(PlyWriterParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = PlyWriterParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(PlyWriter {
-            file: params.path("file")?.to_path_buf(),
+            file: p.file.path().to_path_buf(),
         })))
     }
 }
@@ -60,7 +68,7 @@ fn rel_path(file: &Path, ctx: &RunCtx) -> PathBuf {
 
 impl MapNode for PlyWriter {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let cloud = inputs.get::<PointCloud>("points")?;
+        let cloud = inputs.get(POINTS)?;
         let path = ctx.write_atomic(&rel_path(&self.file, ctx), |w| write_ply(w, cloud))?;
         tracing::info!(node = ctx.node_id, points = cloud.len(), path = %path.display(), "wrote point cloud");
         Ok(Outputs::new())

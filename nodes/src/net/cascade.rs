@@ -6,11 +6,29 @@
 
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
 use crate::net::correlation::Hypotheses;
-use crate::net::values::{FEATURES, Features, GRU_STATE, GruState, HYPOTHESES, StagePlan};
+use crate::net::values::{Features, GruState, StagePlan};
+
+const FEATURES: Port<Features> = Port::new("features", "Feature maps (their size and device)");
+const STATE: Port<GruState> =
+    Port::new("state", "Previous stage's GRU state; absent for stage 1").optional();
+const HYPOTHESES: Port<StagePlan> = Port::new(
+    "hypotheses",
+    "Origin, count and increment of the hypotheses",
+);
+
+mvsflow_core::node_params! {
+    /// Parameters of `net.cascade`.
+    pub struct CascadeParams {
+        /// Hypotheses D (stage 1: 64; later: (2R+1)·2^(L-1) = 44)
+        pub hypothesis_count: usize = 64, in [2.0, 4096.0];
+        /// Disparity step between hypotheses (stage 1: 0.0025/64; stage 2: 0.0025/320)
+        pub increment: f64 = crate::net::correlation::FIRST_STAGE_INCREMENT, in [1e-12, 1.0];
+    }
+}
 
 pub struct Factory;
 
@@ -21,46 +39,17 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Disparity hypotheses of one cascade stage",
         )
-        .input(PortSpec::new(
-            "features",
-            FEATURES,
-            "Feature maps (their size and device)",
-        ))
-        .input(
-            PortSpec::new(
-                "state",
-                GRU_STATE,
-                "Previous stage's GRU state; absent for stage 1",
-            )
-            .optional(),
-        )
-        .output(PortSpec::new(
-            "hypotheses",
-            HYPOTHESES,
-            "Origin, count and increment of the hypotheses",
-        ))
-        .param(
-            ParamSpec::int(
-                "hypothesis_count",
-                64,
-                "Hypotheses D (stage 1: 64; later: (2R+1)·2^(L-1) = 44)",
-            )
-            .range(2.0, 4096.0),
-        )
-        .param(
-            ParamSpec::float(
-                "increment",
-                0.0025 / 64.0,
-                "Disparity step between hypotheses (stage 1: 0.0025/64; stage 2: 0.0025/320)",
-            )
-            .range(1e-12, 1.0),
-        )
+        .input(FEATURES.spec())
+        .input(STATE.spec())
+        .output(HYPOTHESES.spec())
+        .params(CascadeParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = CascadeParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(Cascade {
-            count: params.usize("hypothesis_count")?,
-            increment: params.float("increment")?,
+            count: p.hypothesis_count,
+            increment: p.increment,
         })))
     }
 }
@@ -72,14 +61,14 @@ struct Cascade {
 
 impl MapNode for Cascade {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let features = inputs.get::<Features>("features")?;
-        let hypotheses = if inputs.has("state") {
-            let state = inputs.get::<GruState>("state")?;
+        let features = inputs.get(FEATURES)?;
+        let hypotheses = if inputs.has(STATE.name()) {
+            let state = inputs.get(STATE)?;
             Hypotheses::around(state.disparity.clone(), self.count, self.increment)
         } else {
             let [b, _, _, h, w] = features.maps.dims();
             Hypotheses::first_stage(&features.maps.device(), b, h, w, self.count, self.increment)
         };
-        Ok(Outputs::new().with("hypotheses", StagePlan { hypotheses }))
+        Ok(Outputs::new().with(HYPOTHESES, StagePlan { hypotheses }))
     }
 }

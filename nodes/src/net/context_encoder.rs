@@ -4,13 +4,29 @@
 
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, Outputs, Params,
-    PortSpec, RunCtx,
+    Port, PortSpec, RunCtx,
 };
 
-use crate::net::encoder::{CONTEXT_DIM, split_context};
+use crate::net::encoder::{CONTEXT_DIM, Norm, split_context};
 use crate::net::feature_encoder::EncoderNode;
-use crate::net::values::{CONTEXT, Context};
+use crate::net::values::Context;
 use crate::scene::ViewSet;
+
+const VIEWS: Port<ViewSet> = Port::new("views", "Reference view (neighbours are ignored)");
+const CONTEXT_OUT: Port<Context> = Port::new(
+    "context",
+    "net = tanh(first 64 ch.), inp = relu(last 64 ch.), at 1/4 resolution",
+);
+
+mvsflow_core::node_params! {
+    /// Parameters of `net.context_encoder`.
+    pub struct ContextEncoderParams {
+        /// Resize the images by this factor first (multi-resolution inference: 1 and 2)
+        pub rescale: f64 = 1.0, in [0.125, 8.0];
+        /// Normalisation after each convolution (published cnet: none)
+        pub norm: Norm = Norm::None;
+    }
+}
 
 pub struct Factory;
 
@@ -19,22 +35,19 @@ impl NodeFactory for Factory {
         EncoderNode::descriptor(
             "net.context_encoder",
             "Context of the reference view: initial GRU state and context input (RAFT `cnet`)",
-            "Reference view (neighbours are ignored)",
-            PortSpec::new(
-                "context",
-                CONTEXT,
-                "net = tanh(first 64 ch.), inp = relu(last 64 ch.), at 1/4 resolution",
-            ),
-            "none",
-            "Normalisation after each convolution (published cnet: none)",
+            VIEWS,
+            CONTEXT_OUT.spec(),
+            ContextEncoderParams::specs(),
         )
     }
 
     fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = ContextEncoderParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(ContextEncoder(EncoderNode::build(
-            params,
             ctx,
             CONTEXT_DIM,
+            p.norm,
+            p.rescale,
         )?))))
     }
 }
@@ -43,7 +56,7 @@ struct ContextEncoder(EncoderNode);
 
 impl MapNode for ContextEncoder {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let views = inputs.get::<ViewSet>("views")?;
+        let views = inputs.get(VIEWS)?;
         let reference_only = ViewSet {
             reference: views.reference.clone(),
             neighbours: vec![],
@@ -51,6 +64,6 @@ impl MapNode for ContextEncoder {
         };
         let (context, _) = self.0.encode(&reference_only)?;
         let (net, inp) = split_context(context);
-        Ok(Outputs::new().with("context", Context { net, inp }))
+        Ok(Outputs::new().with(CONTEXT_OUT, Context { net, inp }))
     }
 }

@@ -23,13 +23,14 @@ const INSTANCE_NORM_EPS: f64 = 1e-5;
 
 /// The normalisation after each convolution. Neither kind has parameters,
 /// so it is not part of the module tree and is chosen per call.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Norm {
-    /// InstanceNorm2d without affine and running statistics (eps 1e-5,
-    /// biased variance): the feature encoder.
-    Instance,
-    /// No normalisation: the context encoder.
-    None,
+mvsflow_core::param_enum! {
+    pub enum Norm {
+        /// InstanceNorm2d without affine and running statistics (eps 1e-5,
+        /// biased variance): the feature encoder.
+        Instance = "instance",
+        /// No normalisation: the context encoder.
+        None = "none",
+    }
 }
 
 impl Norm {
@@ -159,8 +160,8 @@ pub fn split_context(out: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::net::parity::{Recorded, Vectors, check};
     use crate::net::weights::load_checkpoint_prefix;
+    use crate::tensor::parity::{Recorded, Vectors, check};
     use burn::tensor::TensorData;
 
     fn tensor4(r: &Recorded, shape: [usize; 4], device: &Device) -> Tensor<4> {
@@ -179,7 +180,7 @@ mod tests {
     }
 
     fn encoders(device: &Device) -> (BasicEncoder, BasicEncoder) {
-        let dir = crate::net::parity::parity_dir().expect("vectors were found");
+        let dir = crate::tensor::parity::parity_dir().expect("vectors were found");
         let path = dir.join("weights.safetensors");
         let mut fnet = BasicEncoder::new(device, FEATURE_DIM);
         let mut cnet = BasicEncoder::new(device, CONTEXT_DIM);
@@ -298,7 +299,7 @@ mod tests {
     #[test]
     fn parity_encoders_wgpu() {
         use burn::tensor::DeviceKind;
-        if crate::net::parity::parity_dir().is_none() {
+        if crate::tensor::parity::parity_dir().is_none() {
             return;
         }
         let device = match Device::wgpu_options()

@@ -4,17 +4,32 @@
 //! neighbour aggregations the lookup will use (paper ablation: mean, max,
 //! std, stacked as extra 33-channel blocks).
 
-use std::str::FromStr;
-
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
 use crate::net::correlation::{Aggregation, CorrelationPyramid, Neighbours, pair_projections};
-use crate::net::values::{COST_VOLUME, CostVolume, FEATURES, Features, HYPOTHESES, StagePlan};
+use crate::net::values::{CostVolume, Features, StagePlan};
 
-pub const AGGREGATIONS: [&str; 3] = ["mean", "max", "std"];
+const FEATURES: Port<Features> = Port::new("features", "Feature maps and cameras of every view");
+const HYPOTHESES: Port<StagePlan> = Port::new("hypotheses", "The stage's hypotheses (net.cascade)");
+const VOLUME: Port<CostVolume> = Port::new(
+    "volume",
+    "Pyramid levels (1, N, D_l, H/4, W/4), N = 1 when the mean of the neighbours is all the lookup needs, and the aggregations",
+);
+
+mvsflow_core::node_params! {
+    /// Parameters of `net.epipolar_volume`.
+    pub struct EpipolarVolumeParams {
+        /// Pyramid levels L (average-pooled by 2 along the hypotheses)
+        pub pyramid_levels: usize = 3, in [1, 8];
+        /// Lookup radius R: 2R+1 samples per level
+        pub lookup_radius: usize = 5, in [0, 32];
+        /// How lookups combine over neighbours; each adds L·(2R+1) channels
+        pub aggregation: Vec<Aggregation> = vec![Aggregation::Mean];
+    }
+}
 
 pub struct Factory;
 
@@ -25,55 +40,18 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Correlation pyramid of one cascade stage over all neighbours",
         )
-        .input(PortSpec::new(
-            "features",
-            FEATURES,
-            "Feature maps and cameras of every view",
-        ))
-        .input(PortSpec::new(
-            "hypotheses",
-            HYPOTHESES,
-            "The stage's hypotheses (net.cascade)",
-        ))
-        .output(PortSpec::new(
-            "volume",
-            COST_VOLUME,
-            "Pyramid levels (1, N, D_l, H/4, W/4), N = 1 when the mean of the neighbours is all the lookup needs, and the aggregations",
-        ))
-        .param(
-            ParamSpec::int(
-                "pyramid_levels",
-                3,
-                "Pyramid levels L (average-pooled by 2 along the hypotheses)",
-            )
-            .range(1.0, 8.0),
-        )
-        .param(
-            ParamSpec::int(
-                "lookup_radius",
-                5,
-                "Lookup radius R: 2R+1 samples per level",
-            )
-            .range(0.0, 32.0),
-        )
-        .param(ParamSpec::str_list(
-            "aggregation",
-            Some(&AGGREGATIONS),
-            &["mean"],
-            "How lookups combine over neighbours; each adds L·(2R+1) channels",
-        ))
+        .input(FEATURES.spec())
+        .input(HYPOTHESES.spec())
+        .output(VOLUME.spec())
+        .params(EpipolarVolumeParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
-        let aggregations = params
-            .str_list("aggregation")?
-            .iter()
-            .map(|a| Aggregation::from_str(a).map_err(|e| NodeError::msg(e.to_string())))
-            .collect::<Result<Vec<_>, _>>()?;
+        let p = EpipolarVolumeParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(EpipolarVolume {
-            levels: params.usize("pyramid_levels")?,
-            radius: params.usize("lookup_radius")?,
-            aggregations,
+            levels: p.pyramid_levels,
+            radius: p.lookup_radius,
+            aggregations: p.aggregation,
         })))
     }
 }
@@ -86,14 +64,14 @@ struct EpipolarVolume {
 
 impl MapNode for EpipolarVolume {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let features = inputs.get::<Features>("features")?;
-        let plan = inputs.get::<StagePlan>("hypotheses")?;
+        let features = inputs.get(FEATURES)?;
+        let plan = inputs.get(HYPOTHESES)?;
         if features.maps.dims()[1] < 2 {
             return Err(NodeError::msg(
                 "the view set has no neighbour view: a cost volume needs at least one",
             ));
         }
-        let err = |e: crate::net::correlation::CorrelationError| NodeError::msg(e.to_string());
+        let err = |e: crate::net::correlation::CorrelationError| NodeError::from_source(e);
         let projections = pair_projections(
             features.cam_from_world.clone(),
             features.pixel_from_cam.clone(),
@@ -109,7 +87,7 @@ impl MapNode for EpipolarVolume {
         )
         .map_err(err)?;
         Ok(Outputs::new().with(
-            "volume",
+            VOLUME,
             CostVolume {
                 pyramid,
                 aggregations: self.aggregations.clone(),

@@ -5,23 +5,29 @@
 use burn::tensor::{Device, Tensor};
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
-use crate::net::device::node_device;
 use crate::net::encoder::{BasicEncoder, FEATURE_DIM, Norm};
 use crate::net::inputs;
-use crate::net::values::{FEATURES, Features};
-use crate::scene::{VIEW_SET, ViewSet};
+use crate::net::values::Features;
+use crate::scene::ViewSet;
+use crate::tensor::device::node_device;
 use crate::train::params::{Shared, node_module};
 
-pub const NORMS: [&str; 2] = ["instance", "none"];
+const VIEWS: Port<ViewSet> = Port::new("views", "Reference view and neighbours");
+const FEATURES_OUT: Port<Features> = Port::new(
+    "features",
+    "(1, V, 64, H/4, W/4) features and the cameras of the feature maps",
+);
 
-pub fn parse_norm(s: &str) -> Result<Norm, NodeError> {
-    match s {
-        "instance" => Ok(Norm::Instance),
-        "none" => Ok(Norm::None),
-        other => Err(NodeError::msg(format!("unknown norm `{other}`"))),
+mvsflow_core::node_params! {
+    /// Parameters of `net.feature_encoder`.
+    pub struct FeatureEncoderParams {
+        /// Resize the images by this factor first (multi-resolution inference: 1 and 2)
+        pub rescale: f64 = 1.0, in [0.125, 8.0];
+        /// Normalisation after each convolution (published fnet: instance)
+        pub norm: Norm = Norm::Instance;
     }
 }
 
@@ -46,27 +52,19 @@ pub struct EncoderNode {
 
 impl EncoderNode {
     /// The descriptor of an encoder node: `views` in, `output` out, the
-    /// `rescale` and `norm` parameters, weights, GPU when built with it.
+    /// `rescale` and `norm` parameters (`params`), weights, GPU when built
+    /// with it.
     pub fn descriptor(
         name: &str,
         summary: &str,
-        views_doc: &str,
+        views: Port<ViewSet>,
         output: PortSpec,
-        default_norm: &str,
-        norm_doc: &str,
+        params: Vec<ParamSpec>,
     ) -> NodeDescriptor {
         let d = NodeDescriptor::new(name, NodeKind::Map, summary)
-            .input(PortSpec::new("views", VIEW_SET, views_doc))
+            .input(views.spec())
             .output(output)
-            .param(
-                ParamSpec::float(
-                    "rescale",
-                    1.0,
-                    "Resize the images by this factor first (multi-resolution inference: 1 and 2)",
-                )
-                .range(0.125, 8.0),
-            )
-            .param(ParamSpec::choice("norm", &NORMS, default_norm, norm_doc))
+            .params(params)
             .with_weights();
         if cfg!(feature = "gpu") {
             d.with_gpu()
@@ -75,12 +73,17 @@ impl EncoderNode {
         }
     }
 
-    pub fn build(params: &Params, ctx: &BuildCtx, output_dim: usize) -> Result<Self, NodeError> {
+    pub fn build(
+        ctx: &BuildCtx,
+        output_dim: usize,
+        norm: Norm,
+        rescale: f64,
+    ) -> Result<Self, NodeError> {
         let device = node_device(ctx);
         Ok(EncoderNode {
             encoder: encoder(ctx, &device, output_dim)?,
-            norm: parse_norm(params.str("norm")?)?,
-            rescale: params.float("rescale")?,
+            norm,
+            rescale,
             device,
         })
     }
@@ -102,22 +105,19 @@ impl NodeFactory for Factory {
         EncoderNode::descriptor(
             "net.feature_encoder",
             "Feature maps of every view at 1/4 resolution (RAFT BasicEncoder `fnet`)",
-            "Reference view and neighbours",
-            PortSpec::new(
-                "features",
-                FEATURES,
-                "(1, V, 64, H/4, W/4) features and the cameras of the feature maps",
-            ),
-            "instance",
-            "Normalisation after each convolution (published fnet: instance)",
+            VIEWS,
+            FEATURES_OUT.spec(),
+            FeatureEncoderParams::specs(),
         )
     }
 
     fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
+        let p = FeatureEncoderParams::from_params(params)?;
         Ok(NodeImpl::Map(Box::new(FeatureEncoder(EncoderNode::build(
-            params,
             ctx,
             FEATURE_DIM,
+            p.norm,
+            p.rescale,
         )?))))
     }
 }
@@ -126,10 +126,10 @@ struct FeatureEncoder(EncoderNode);
 
 impl MapNode for FeatureEncoder {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let views = inputs.get::<ViewSet>("views")?;
+        let views = inputs.get(VIEWS)?;
         let (maps, input) = self.0.encode(views)?;
         let [v, c, h, w] = maps.dims();
         let features = Features::new(maps.reshape([1, v, c, h, w]), &input, &self.0.device);
-        Ok(Outputs::new().with("features", features))
+        Ok(Outputs::new().with(FEATURES_OUT, features))
     }
 }

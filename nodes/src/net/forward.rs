@@ -7,16 +7,12 @@
 use burn::tensor::{Device, Tensor};
 
 use crate::net::correlation::{
-    Aggregation, CorrelationError, CorrelationPyramid, Hypotheses, Neighbours, aggregate,
-    cascade_hypothesis_count, pair_projections,
+    Aggregation, CorrelationError, CorrelationPyramid, Hypotheses, MAX_DISPARITY, Neighbours,
+    aggregate, cascade_hypothesis_count, pair_projections,
 };
 use crate::net::encoder::{Norm, split_context};
 use crate::net::model::CerMvs;
 use crate::net::update::UpdateBlock;
-
-/// The largest disparity of stage 1: `d_max = 0.0025` (minimum depth 400
-/// scene units).
-pub const MAX_DISPARITY: f64 = 0.0025;
 
 /// One cascade stage: hypothesis count D, increment between hypotheses and
 /// GRU iterations.
@@ -182,8 +178,8 @@ pub fn forward(
 mod tests {
 
     use super::*;
-    use crate::net::parity::{Recorded, Vectors, check, host_f32, parity_dir};
     use crate::net::weights::load_checkpoint_prefix;
+    use crate::tensor::parity::{Recorded, Vectors, check, host_f32, parity_dir};
 
     fn tensor<const D: usize>(r: &Recorded, device: &Device) -> Tensor<D> {
         r.try_tensor(device).expect("rank of the recorded tensor")

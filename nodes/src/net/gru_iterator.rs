@@ -3,22 +3,49 @@
 //! current disparity, shared correlation encoder and ConvGRU, the stage's
 //! disparity head, disparity detached before every iteration.
 
-use std::str::FromStr;
-
 use burn::tensor::Tensor;
+use mvsflow_core::param::ParamField;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, Problem, RunCtx, ValidateCtx,
 };
 
 use crate::net::correlation::Aggregation;
-use crate::net::device::{host_values, node_device};
-use crate::net::epipolar_volume::AGGREGATIONS;
+use crate::net::epipolar_volume::EpipolarVolumeParams;
 use crate::net::forward::iterate_stage;
 use crate::net::update::UpdateBlock;
-use crate::net::values::{CONTEXT, COST_VOLUME, Context, CostVolume, GRU_STATE, GruState};
-use crate::scene::{DEPTH_MAP, DepthMap};
+use crate::net::values::{Context, CostVolume, GruState};
+use crate::scene::DepthMap;
+use crate::tensor::device::{host_values, node_device};
 use crate::train::params::{Shared, node_module};
+
+const VOLUME: Port<CostVolume> = Port::new("volume", "The stage's correlation pyramid");
+const CONTEXT: Port<Context> = Port::new("context", "Context of the reference view");
+const IN_STATE: Port<GruState> = Port::new(
+    "state",
+    "Previous stage's state; absent for stage 1 (disparity 0, state from the context)",
+)
+.optional();
+const OUT_STATE: Port<GruState> = Port::new(
+    "state",
+    "Hidden state, disparity and every iteration's prediction",
+);
+const DEPTH: Port<DepthMap> = Port::new(
+    "depth",
+    "Depth at 1/4 resolution in scene units (1 / (disparity · s); 0 where disparity <= 0)",
+);
+
+mvsflow_core::node_params! {
+    /// Parameters of `net.gru_iterator`.
+    pub struct GruIteratorParams {
+        /// GRU iterations of this stage
+        pub iterations: usize = 8, in [1, 256];
+        /// Disparity head: 0 = `delta0` (stage 1), 1 = `delta1` (later stages)
+        pub head: usize = 0, in [0, 1];
+        /// The volume's `aggregation` list (sizes the update block: 33 channels each)
+        pub aggregation: Vec<Aggregation> = vec![Aggregation::Mean];
+    }
+}
 
 pub struct Factory;
 
@@ -29,49 +56,12 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "GRU update iterations of one cascade stage",
         )
-        .input(PortSpec::new(
-            "volume",
-            COST_VOLUME,
-            "The stage's correlation pyramid",
-        ))
-        .input(PortSpec::new(
-            "context",
-            CONTEXT,
-            "Context of the reference view",
-        ))
-        .input(
-            PortSpec::new(
-                "state",
-                GRU_STATE,
-                "Previous stage's state; absent for stage 1 (disparity 0, state from the context)",
-            )
-            .optional(),
-        )
-        .output(PortSpec::new(
-            "state",
-            GRU_STATE,
-            "Hidden state, disparity and every iteration's prediction",
-        ))
-        .output(PortSpec::new(
-            "depth",
-            DEPTH_MAP,
-            "Depth at 1/4 resolution in scene units (1 / (disparity · s); 0 where disparity <= 0)",
-        ))
-        .param(ParamSpec::int("iterations", 8, "GRU iterations of this stage").range(1.0, 256.0))
-        .param(
-            ParamSpec::int(
-                "head",
-                0,
-                "Disparity head: 0 = `delta0` (stage 1), 1 = `delta1` (later stages)",
-            )
-            .range(0.0, 1.0),
-        )
-        .param(ParamSpec::str_list(
-            "aggregation",
-            Some(&AGGREGATIONS),
-            &["mean"],
-            "The volume's `aggregation` list (sizes the update block: 33 channels each)",
-        ))
+        .input(VOLUME.spec())
+        .input(CONTEXT.spec())
+        .input(IN_STATE.spec())
+        .output(OUT_STATE.spec())
+        .output(DEPTH.spec())
+        .params(GruIteratorParams::specs())
         .with_weights();
         if cfg!(feature = "gpu") {
             d.with_gpu()
@@ -80,21 +70,50 @@ impl NodeFactory for Factory {
         }
     }
 
+    /// The update block is sized by the volume's aggregations, so the list
+    /// must be the one of the `net.epipolar_volume` that builds the volume.
+    fn validate(&self, params: &Params, ctx: &ValidateCtx) -> Vec<Problem> {
+        let Some(up) = ctx.upstream(VOLUME.name()) else {
+            return vec![];
+        };
+        let (Ok(mine), Ok(theirs)) = (
+            GruIteratorParams::from_params(params),
+            EpipolarVolumeParams::from_params(up.params),
+        ) else {
+            return vec![];
+        };
+        if up.type_name != "net.epipolar_volume" || mine.aggregation == theirs.aggregation {
+            return vec![];
+        }
+        vec![
+            Problem::param(
+                "aggregation",
+                format!(
+                    "{} differs from the `aggregation` of `{}`, which builds the volume ({})",
+                    mine.aggregation.to_param(),
+                    up.node_id,
+                    theirs.aggregation.to_param()
+                ),
+            )
+            .help("give both nodes the same list"),
+        ]
+    }
+
     fn build(&self, params: &Params, ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
         let device = node_device(ctx);
-        let aggregation = params
-            .str_list("aggregation")?
-            .iter()
-            .map(|a| Aggregation::from_str(a).map_err(|e| NodeError::msg(e.to_string())))
-            .collect::<Result<Vec<_>, _>>()?;
+        let GruIteratorParams {
+            iterations,
+            head,
+            aggregation,
+        } = GruIteratorParams::from_params(params)?;
         let aggregations = aggregation.len();
         let update = node_module(ctx, &device, "update block", |d| {
             UpdateBlock::new(d, aggregations)
         })?;
         Ok(NodeImpl::Map(Box::new(GruIterator {
             update,
-            iterations: params.usize("iterations")?,
-            head: params.usize("head")?,
+            iterations,
+            head,
             aggregation,
         })))
     }
@@ -109,16 +128,16 @@ struct GruIterator {
 
 impl MapNode for GruIterator {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let volume = inputs.get::<CostVolume>("volume")?;
-        let context = inputs.get::<Context>("context")?;
+        let volume = inputs.get(VOLUME)?;
+        let context = inputs.get(CONTEXT)?;
         if volume.aggregations != self.aggregation {
             return Err(NodeError::msg(format!(
                 "the volume aggregates {:?} but this node's `aggregation` is {:?}: give both nodes the same list",
                 volume.aggregations, self.aggregation
             )));
         }
-        let (net, disparity, mut predictions, scale) = if inputs.has("state") {
-            let s = inputs.get::<GruState>("state")?;
+        let (net, disparity, mut predictions, scale) = if inputs.has(IN_STATE.name()) {
+            let s = inputs.get(IN_STATE)?;
             (
                 s.net.clone(),
                 s.disparity.clone(),
@@ -154,7 +173,7 @@ impl MapNode for GruIterator {
             .collect();
         Ok(Outputs::new()
             .with(
-                "state",
+                OUT_STATE,
                 GruState {
                     net,
                     disparity,
@@ -163,7 +182,7 @@ impl MapNode for GruIterator {
                 },
             )
             .with(
-                "depth",
+                DEPTH,
                 DepthMap {
                     width: w as u32,
                     height: h as u32,

@@ -136,7 +136,7 @@ mod tests {
     use std::sync::Arc;
 
     use super::*;
-    use crate::io::synthetic_scene::{SceneParams, SyntheticScene};
+    use crate::synthetic::{SceneParams, SyntheticScene};
 
     #[test]
     fn views_of_different_sizes_are_an_error_naming_both() {

@@ -7,7 +7,6 @@ pub mod cascade;
 pub mod context_encoder;
 pub mod conv;
 pub mod correlation;
-pub mod device;
 pub mod encoder;
 pub mod epipolar_volume;
 pub mod feature_encoder;
@@ -21,5 +20,3 @@ pub mod sampled_dot_gpu;
 pub mod update;
 pub mod values;
 pub mod weights;
-
-pub mod parity;

@@ -2,16 +2,10 @@
 //! Tensors stay on the device that produced them.
 
 use burn::tensor::{Device, Tensor};
-use mvsflow_core::{PortType, PortValue};
+use mvsflow_core::{PortType, PortValue, TypedValue};
 
 use crate::net::correlation::{Aggregation, CorrelationPyramid, Hypotheses};
 use crate::net::inputs::NetInput;
-
-pub const FEATURES: PortType = PortType("Features");
-pub const CONTEXT: PortType = PortType("Context");
-pub const HYPOTHESES: PortType = PortType("Hypotheses");
-pub const COST_VOLUME: PortType = PortType("CostVolume");
-pub const GRU_STATE: PortType = PortType("GruState");
 
 fn tensor_bytes<const D: usize>(t: &Tensor<D>) -> usize {
     t.dims().iter().product::<usize>() * 4
@@ -42,10 +36,8 @@ impl Features {
     }
 }
 
-impl PortValue for Features {
-    fn port_type(&self) -> PortType {
-        FEATURES
-    }
+impl TypedValue for Features {
+    const PORT_TYPE: PortType = PortType("Features");
     fn bytes(&self) -> usize {
         tensor_bytes(&self.maps)
     }
@@ -60,10 +52,8 @@ pub struct Context {
     pub inp: Tensor<4>,
 }
 
-impl PortValue for Context {
-    fn port_type(&self) -> PortType {
-        CONTEXT
-    }
+impl TypedValue for Context {
+    const PORT_TYPE: PortType = PortType("Context");
     fn bytes(&self) -> usize {
         2 * tensor_bytes(&self.net)
     }
@@ -75,10 +65,8 @@ pub struct StagePlan {
     pub hypotheses: Hypotheses,
 }
 
-impl PortValue for StagePlan {
-    fn port_type(&self) -> PortType {
-        HYPOTHESES
-    }
+impl TypedValue for StagePlan {
+    const PORT_TYPE: PortType = PortType("Hypotheses");
     fn bytes(&self) -> usize {
         tensor_bytes(&self.hypotheses.origin)
     }
@@ -93,10 +81,8 @@ pub struct CostVolume {
     pub scale: f64,
 }
 
-impl PortValue for CostVolume {
-    fn port_type(&self) -> PortType {
-        COST_VOLUME
-    }
+impl TypedValue for CostVolume {
+    const PORT_TYPE: PortType = PortType("CostVolume");
     fn bytes(&self) -> usize {
         self.pyramid.levels.iter().map(tensor_bytes).sum()
     }
@@ -112,10 +98,8 @@ pub struct GruState {
     pub scale: f64,
 }
 
-impl PortValue for GruState {
-    fn port_type(&self) -> PortType {
-        GRU_STATE
-    }
+impl TypedValue for GruState {
+    const PORT_TYPE: PortType = PortType("GruState");
     fn bytes(&self) -> usize {
         tensor_bytes(&self.net) + tensor_bytes(&self.disparity) * (1 + self.predictions.len())
     }

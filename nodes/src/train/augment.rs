@@ -12,10 +12,26 @@ use image::RgbImage;
 use image::imageops::{FilterType, crop_imm, resize};
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
-use crate::scene::{Camera, DEPTH_MAP, DepthMap, VIEW_SET, View, ViewSet};
+use crate::scene::{Camera, DepthMap, View, ViewSet};
+
+mvsflow_core::node_params! {
+    /// Parameters of `train.augment`.
+    pub struct AugmentParams {
+        /// Scale factor 2^U(min, max): min
+        pub min_log2_scale: f64 = -0.15, in [-4.0, 4.0];
+        /// Scale factor 2^U(min, max): max
+        pub max_log2_scale: f64 = 0.5, in [-4.0, 4.0];
+        /// Crop width after scaling (0 = no crop; multiple of 8)
+        pub crop_width: usize = 0, in [0.0, 16384.0];
+        /// Crop height after scaling (0 = no crop; multiple of 8)
+        pub crop_height: usize = 0, in [0.0, 16384.0];
+        /// Seed of the draws (with the step and the sample)
+        pub seed: i64 = 0;
+    }
+}
 
 pub struct Factory;
 
@@ -26,44 +42,22 @@ impl NodeFactory for Factory {
             NodeKind::Map,
             "Random scale then random crop of a sample's views and GT depth (reference augmentation)",
         )
-        .input(PortSpec::new("views", VIEW_SET, "Reference view and neighbours"))
-        .input(PortSpec::new(
-            "depth",
-            DEPTH_MAP,
-            "GT depth of the reference view, at its image resolution",
-        ))
-        .output(PortSpec::new("views", VIEW_SET, "The scaled, cropped views"))
-        .output(PortSpec::new("depth", DEPTH_MAP, "The scaled (nearest), cropped GT depth"))
-        .param(
-            ParamSpec::float("min_log2_scale", -0.15, "Scale factor 2^U(min, max): min")
-                .range(-4.0, 4.0),
-        )
-        .param(
-            ParamSpec::float("max_log2_scale", 0.5, "Scale factor 2^U(min, max): max")
-                .range(-4.0, 4.0),
-        )
-        .param(
-            ParamSpec::int("crop_width", 0, "Crop width after scaling (0 = no crop; multiple of 8)")
-                .range(0.0, 16384.0),
-        )
-        .param(
-            ParamSpec::int("crop_height", 0, "Crop height after scaling (0 = no crop; multiple of 8)")
-                .range(0.0, 16384.0),
-        )
-        .param(ParamSpec::int("seed", 0, "Seed of the draws (with the step and the sample)"))
+        .input(IN_VIEWS.spec())
+        .input(IN_DEPTH.spec())
+        .output(OUT_VIEWS.spec())
+        .output(OUT_DEPTH.spec())
+        .params(AugmentParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
-        let (lo, hi) = (
-            params.float("min_log2_scale")?,
-            params.float("max_log2_scale")?,
-        );
+        let p = AugmentParams::from_params(params)?;
+        let (lo, hi) = (p.min_log2_scale, p.max_log2_scale);
         if lo > hi {
             return Err(NodeError::msg(format!(
                 "min_log2_scale {lo} is above max_log2_scale {hi}"
             )));
         }
-        let crop = (params.usize("crop_width")?, params.usize("crop_height")?);
+        let crop = (p.crop_width, p.crop_height);
         if crop.0 % 8 != 0 || crop.1 % 8 != 0 {
             return Err(NodeError::msg(format!(
                 "crop {}x{}: width and height must be multiples of 8 (the network's 1/4-resolution pyramid)",
@@ -73,7 +67,7 @@ impl NodeFactory for Factory {
         Ok(NodeImpl::Map(Box::new(Augment {
             log2_scale: (lo, hi),
             crop: (crop.0 as u32, crop.1 as u32),
-            seed: params.int("seed")? as u64,
+            seed: p.seed as u64,
         })))
     }
 }
@@ -85,17 +79,19 @@ struct Augment {
     seed: u64,
 }
 
-/// splitmix64 step.
-fn mix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+use mvsflow_core::rng::{splitmix64 as mix, unit_f64};
+
+const IN_VIEWS: Port<ViewSet> = Port::new("views", "Reference view and neighbours");
+const IN_DEPTH: Port<DepthMap> = Port::new(
+    "depth",
+    "GT depth of the reference view, at its image resolution",
+);
+const OUT_VIEWS: Port<ViewSet> = Port::new("views", "The scaled, cropped views");
+const OUT_DEPTH: Port<DepthMap> = Port::new("depth", "The scaled (nearest), cropped GT depth");
 
 fn unit(state: &mut u64) -> f64 {
     *state = mix(*state);
-    (*state >> 11) as f64 / (1u64 << 53) as f64
+    unit_f64(*state)
 }
 
 /// One sample's draw: the scaled size and the crop window.
@@ -192,8 +188,8 @@ fn view_for(v: &View, d: &Draw) -> View {
 
 impl MapNode for Augment {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let views = inputs.get::<ViewSet>("views")?;
-        let depth = inputs.get::<DepthMap>("depth")?;
+        let views = inputs.get(IN_VIEWS)?;
+        let depth = inputs.get(IN_DEPTH)?;
         let r = &views.reference;
         let (w, h) = (r.image.width(), r.image.height());
         if (depth.width, depth.height) != (w, h) {
@@ -228,15 +224,15 @@ impl MapNode for Augment {
             scale: views.scale,
         };
         Ok(Outputs::new()
-            .with("views", out)
-            .with("depth", depth_for(depth, &d)))
+            .with(OUT_VIEWS, out)
+            .with(OUT_DEPTH, depth_for(depth, &d)))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::synthetic_scene::{SceneParams, SyntheticScene};
+    use crate::synthetic::{SceneParams, SyntheticScene};
 
     fn aug(lo: f64, hi: f64, crop: (u32, u32)) -> Augment {
         Augment {

@@ -4,7 +4,7 @@
 use image::{Rgb, RgbImage};
 use mvsflow_core::train::LossRow;
 
-use crate::io::figure::{BLACK, GREY, WHITE, draw_text, fill_rect, text_width};
+use crate::formats::figure::{BLACK, GREY, WHITE, draw_text, fill_rect, text_width};
 
 const W: u32 = 640;
 const H: u32 = 360;

@@ -12,30 +12,16 @@ use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
 /// The loss variants of the paper's ablation (Table 5): how disparity and
 /// depth errors are blended.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum LossVariant {
-    /// `w = step / total_steps`, from disparity to depth (the published one).
-    Dynamic,
-    /// `w = 0`.
-    Disparity,
-    /// `w = 1` (truncated depth error only).
-    Depth,
-    /// `w = 0.5`.
-    Average,
-}
-
-impl FromStr for LossVariant {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "dynamic" => Ok(LossVariant::Dynamic),
-            "disparity" => Ok(LossVariant::Disparity),
-            "depth" => Ok(LossVariant::Depth),
-            "average" => Ok(LossVariant::Average),
-            other => Err(format!(
-                "unknown loss variant `{other}`; expected dynamic, disparity, depth or average"
-            )),
-        }
+mvsflow_core::param_enum! {
+    pub enum LossVariant {
+        /// `w = step / total_steps`, from disparity to depth (the published one).
+        Dynamic = "dynamic",
+        /// `w = 0`.
+        Disparity = "disparity",
+        /// `w = 1` (truncated depth error only).
+        Depth = "depth",
+        /// `w = 0.5`.
+        Average = "average",
     }
 }
 
@@ -116,7 +102,7 @@ pub fn sequence_loss(
 /// products `Ry · x · Rxᵀ` (burn's wgpu backend has no backward for
 /// bilinear interpolation, and a matmul is differentiable everywhere).
 pub fn upsample(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
-    if crate::net::sampled_dot::on_cpu(&x.device()) {
+    if crate::tensor::device::on_cpu(&x.device()) {
         interpolate(
             x,
             InterpolateOptions::new(InterpolateMode::Bilinear)
@@ -172,8 +158,8 @@ mod tests {
     use super::*;
     use crate::net::forward::{NetConfig, forward};
     use crate::net::model::CerMvs;
-    use crate::net::parity::{Recorded, Vectors, check, host_f32, parity_dir};
     use crate::net::weights::load_checkpoint_prefix;
+    use crate::tensor::parity::{Recorded, Vectors, check, host_f32, parity_dir};
 
     fn tensor<const D: usize>(r: &Recorded, device: &Device) -> Tensor<D> {
         r.try_tensor(device).expect("rank of the recorded tensor")
@@ -313,7 +299,8 @@ mod tests {
             "dynamc"
                 .parse::<LossVariant>()
                 .unwrap_err()
-                .contains("expected dynamic")
+                .to_string()
+                .contains("(one of \"dynamic\", \"disparity\", \"depth\", \"average\")")
         );
     }
 

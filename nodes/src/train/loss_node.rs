@@ -5,75 +5,60 @@
 use burn::tensor::{Tensor, TensorData};
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PortSpec, RunCtx,
+    ParamSpec, Params, Port, PortSpec, RunCtx,
 };
 
-use crate::net::values::{GRU_STATE, GruState};
-use crate::scene::{DEPTH_MAP, DepthMap};
+use crate::net::values::GruState;
+use crate::scene::DepthMap;
 use crate::train::loss::{LossConfig, LossVariant, sequence_loss};
 use crate::train::trainer::LossValue;
 
-pub const VARIANTS: [&str; 4] = ["dynamic", "disparity", "depth", "average"];
+const STATE: Port<GruState> = Port::new("state", "The last GRU stage's state (all predictions)");
+const GT: Port<DepthMap> = Port::new(
+    "gt",
+    "Ground-truth depth of the reference view at its image resolution (0 = unknown)",
+);
+const LOSS: Port<LossValue> = Port::new(
+    "loss",
+    "The sample's loss (back-propagated by `mvsflow train`)",
+);
+
+mvsflow_core::node_params! {
+    /// Parameters of `train.loss`.
+    pub struct LossParams {
+        /// Blend of disparity and truncated-depth error: dynamic (depth weight step/steps, the paper's), disparity (0), depth (1), average (0.5)
+        pub variant: LossVariant = LossVariant::Dynamic;
+        /// Iteration i of n has weight gamma^(n-1-i)
+        pub gamma: f64 = LossConfig::default().gamma, in [0.0, 1.0];
+        /// Depth errors are truncated at this (scaled scene units)
+        pub truncation: f64 = LossConfig::default().depth_threshold, in [1e-9, 1e12];
+        /// Weight of the error over all pixels, added to the error over valid ones
+        pub unmasked_weight: f64 = LossConfig::default().unmasked_weight, in [0.0, 1e3];
+    }
+}
 
 pub struct Factory;
 
 impl NodeFactory for Factory {
     fn descriptor(&self) -> NodeDescriptor {
-        let d = LossConfig::default();
         NodeDescriptor::new(
             "train.loss",
             NodeKind::Map,
             "CER-MVS sequence loss of every GRU prediction against the GT depth",
         )
-        .input(PortSpec::new(
-            "state",
-            GRU_STATE,
-            "The last GRU stage's state (all predictions)",
-        ))
-        .input(PortSpec::new(
-            "gt",
-            DEPTH_MAP,
-            "Ground-truth depth of the reference view at its image resolution (0 = unknown)",
-        ))
-        .output(PortSpec::new(
-            "loss",
-            mvsflow_core::train::LOSS,
-            "The sample's loss (back-propagated by `mvsflow train`)",
-        ))
-        .param(ParamSpec::choice(
-            "variant",
-            &VARIANTS,
-            "dynamic",
-            "Blend of disparity and truncated-depth error: dynamic (depth weight step/steps, the paper's), disparity (0), depth (1), average (0.5)",
-        ))
-        .param(
-            ParamSpec::float("gamma", d.gamma, "Iteration i of n has weight gamma^(n-1-i)")
-                .range(0.0, 1.0),
-        )
-        .param(
-            ParamSpec::float(
-                "truncation",
-                d.depth_threshold,
-                "Depth errors are truncated at this (scaled scene units)",
-            )
-            .range(1e-9, 1e12),
-        )
-        .param(
-            ParamSpec::float(
-                "unmasked_weight",
-                d.unmasked_weight,
-                "Weight of the error over all pixels, added to the error over valid ones",
-            )
-            .range(0.0, 1e3),
-        )
+        .input(STATE.spec())
+        .input(GT.spec())
+        .output(LOSS.spec())
+        .params(LossParams::specs())
     }
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
-        let variant: LossVariant = params.str("variant")?.parse().map_err(NodeError::msg)?;
+        let p = LossParams::from_params(params)?;
+        let variant = p.variant;
         let config = LossConfig {
-            gamma: params.float("gamma")?,
-            depth_threshold: params.float("truncation")?,
-            unmasked_weight: params.float("unmasked_weight")?,
+            gamma: p.gamma,
+            depth_threshold: p.truncation,
+            unmasked_weight: p.unmasked_weight,
             ..LossConfig::default()
         };
         Ok(NodeImpl::Map(Box::new(LossNode { variant, config })))
@@ -121,8 +106,8 @@ pub fn gt_disparity(gt: &DepthMap, scale: f64) -> Result<Vec<f32>, NodeError> {
 
 impl MapNode for LossNode {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let state = inputs.get::<GruState>("state")?;
-        let gt = inputs.get::<DepthMap>("gt")?;
+        let state = inputs.get(STATE)?;
+        let gt = inputs.get(GT)?;
         if state.predictions.is_empty() {
             return Err(NodeError::msg("the GRU state holds no prediction"));
         }
@@ -151,7 +136,7 @@ impl MapNode for LossNode {
             None => self.variant.depth_weight(1, 1),
         };
         let loss = sequence_loss(&state.predictions, disp_gt, w_depth, &self.config);
-        Ok(Outputs::new().with("loss", LossValue { tensor: loss }))
+        Ok(Outputs::new().with(LOSS, LossValue { tensor: loss }))
     }
 }
 

@@ -7,13 +7,14 @@
 
 use std::any::Any;
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex, OnceLock, RwLock};
+use std::sync::{Arc, Mutex, RwLock};
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Device, Gradients, Tensor, TensorData};
 use mvsflow_core::{BuildCtx, NodeError};
 
 use crate::net::weights::{load_checkpoint_prefix, shared_weights};
+use crate::tensor::device::DeviceKey;
 
 /// A module some nodes use and a trainer may update between samples.
 pub struct Shared<M>(Arc<RwLock<Arc<M>>>);
@@ -125,7 +126,7 @@ impl ModuleMapper for Setter<'_> {
 }
 
 fn host(t: Tensor<1>) -> Result<Vec<f32>, NodeError> {
-    crate::net::device::host_values(t)
+    crate::tensor::device::host_values(t)
 }
 
 impl<M: Module + Clone + Send + Sync + 'static> Trainable for Cell<M> {
@@ -203,25 +204,28 @@ impl<M: Module + Clone + Send + Sync + 'static> Trainable for Cell<M> {
 
 type SessionEntry = (String, Arc<dyn Any + Send + Sync>, Arc<dyn Trainable>);
 
-fn sessions() -> &'static Mutex<HashMap<u64, Vec<SessionEntry>>> {
-    static S: OnceLock<Mutex<HashMap<u64, Vec<SessionEntry>>>> = OnceLock::new();
-    S.get_or_init(Default::default)
+/// The modules a training run updates (a run resource): one per key
+/// prefix, in registration order, shared by every node naming the prefix.
+#[derive(Default)]
+pub struct TrainSession {
+    entries: Mutex<Vec<SessionEntry>>,
 }
 
-/// The trainable modules registered with `session`, in registration order.
-pub fn session_params(session: u64) -> Vec<Arc<dyn Trainable>> {
-    let s = sessions().lock().unwrap_or_else(|p| p.into_inner());
-    s.get(&session)
-        .map(|v| v.iter().map(|(_, _, t)| t.clone()).collect())
-        .unwrap_or_default()
+impl TrainSession {
+    /// The trainable modules registered so far, in registration order.
+    pub fn params(&self) -> Vec<Arc<dyn Trainable>> {
+        self.lock().iter().map(|(_, _, t)| t.clone()).collect()
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<SessionEntry>> {
+        self.entries.lock().unwrap_or_else(|p| p.into_inner())
+    }
 }
 
-/// Forget a finished session's modules.
-pub fn end_session(session: u64) {
-    sessions()
-        .lock()
-        .unwrap_or_else(|p| p.into_inner())
-        .remove(&session);
+/// The randomly initialised inference modules of a run (a run resource).
+#[derive(Default)]
+struct RandomModules {
+    modules: Mutex<HashMap<RandomKey, Arc<dyn Any + Send + Sync>>>,
 }
 
 /// Field paths and shapes of a module's parameters.
@@ -253,7 +257,7 @@ pub fn key_prefix(ctx: &BuildCtx) -> String {
     }
 }
 
-type RandomKey = (String, String, std::any::TypeId, Vec<String>);
+type RandomKey = (String, DeviceKey, std::any::TypeId, Vec<String>);
 
 /// A randomly initialised inference module: nodes naming the same
 /// `weights` resource and prefix (with an empty path) share one, as they
@@ -262,22 +266,18 @@ fn random_module<M>(ctx: &BuildCtx, device: &Device, build: impl FnOnce(&Device)
 where
     M: Module + Clone + Send + Sync + 'static,
 {
-    static RANDOM: OnceLock<Mutex<HashMap<RandomKey, Arc<dyn Any + Send + Sync>>>> =
-        OnceLock::new();
     let module = build(device);
     let Some(w) = ctx.weights else {
         return Shared::new(Arc::new(module));
     };
     let key: RandomKey = (
         format!("{}:{}", w.resource, key_prefix(ctx)),
-        format!("{device:?}"),
+        DeviceKey::of(device),
         std::any::TypeId::of::<M>(),
         structure(&module),
     );
-    let mut map = RANDOM
-        .get_or_init(Default::default)
-        .lock()
-        .unwrap_or_else(|p| p.into_inner());
+    let store = ctx.resources.get_or_init(RandomModules::default);
+    let mut map = store.modules.lock().unwrap_or_else(|p| p.into_inner());
     if let Some(hit) = map.get(&key)
         && let Ok(shared) = hit.clone().downcast::<Shared<M>>()
     {
@@ -303,10 +303,14 @@ where
     M: Module + Clone + Send + Sync + 'static,
 {
     let checkpoint = ctx.weights.filter(|w| !w.path.as_os_str().is_empty());
-    let Some(session) = ctx.training else {
+    if !ctx.training {
         return match checkpoint {
             Some(w) => Ok(Shared::new(shared_weights(
-                &w.path, &w.prefix, device, build,
+                ctx.resources,
+                &w.path,
+                &w.prefix,
+                device,
+                build,
             )?)),
             None => {
                 tracing::warn!(
@@ -316,10 +320,10 @@ where
                 Ok(random_module(ctx, device, build))
             }
         };
-    };
+    }
     let prefix = key_prefix(ctx);
-    let mut all = sessions().lock().unwrap_or_else(|p| p.into_inner());
-    let entries = all.entry(session).or_default();
+    let session = ctx.resources.get_or_init(TrainSession::default);
+    let mut entries = session.lock();
     if let Some((_, any, _)) = entries.iter().find(|(p, _, _)| *p == prefix) {
         return match any.clone().downcast::<Shared<M>>() {
             Ok(shared) if structure(&*shared.get()) == structure(&build(device)) => {

@@ -15,10 +15,12 @@ use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor};
 use mvsflow_core::train::{CheckpointMeta, LossRow, StepStats};
-use mvsflow_core::{NodeError, PortType, PortValue, TrainSettings, Trainer, Value};
+use mvsflow_core::{
+    NodeError, PortType, PortValue, Resources, TrainSettings, Trainer, TypedValue, Value,
+};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::train::params::{NamedTensor, Trainable, end_session, session_params};
+use crate::train::params::{NamedTensor, TrainSession, Trainable};
 
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 pub const MODEL: &str = "model.safetensors";
@@ -32,10 +34,8 @@ pub struct LossValue {
     pub tensor: Tensor<1>,
 }
 
-impl PortValue for LossValue {
-    fn port_type(&self) -> PortType {
-        mvsflow_core::train::LOSS
-    }
+impl TypedValue for LossValue {
+    const PORT_TYPE: PortType = mvsflow_core::train::LOSS;
     fn bytes(&self) -> usize {
         4
     }
@@ -50,7 +50,9 @@ struct Moments {
 
 #[derive(Default)]
 pub struct BurnTrainer {
-    session: Option<u64>,
+    /// The run's resources, where the nodes built for training registered
+    /// their modules.
+    resources: Option<Arc<Resources>>,
     settings: TrainSettings,
     params: Vec<Arc<dyn Trainable>>,
     /// Sum of the batch's gradients per parameter key.
@@ -67,10 +69,14 @@ impl BurnTrainer {
 
     fn params(&mut self) -> Result<&[Arc<dyn Trainable>], NodeError> {
         if self.params.is_empty() {
-            let session = self
-                .session
+            let resources = self
+                .resources
+                .as_ref()
                 .ok_or_else(|| NodeError::msg("the trainer was not started (internal error)"))?;
-            self.params = session_params(session);
+            self.params = resources
+                .get::<TrainSession>()
+                .map(|s| s.params())
+                .unwrap_or_default();
             if self.params.is_empty() {
                 return Err(NodeError::msg(
                     "the graph has no trainable parameters (no network node was built for training)",
@@ -89,18 +95,15 @@ impl BurnTrainer {
     }
 }
 
-impl Drop for BurnTrainer {
-    fn drop(&mut self) {
-        if let Some(s) = self.session {
-            end_session(s);
-        }
-    }
-}
-
 impl Trainer for BurnTrainer {
-    fn begin(&mut self, settings: &TrainSettings, session: u64) -> Result<(), NodeError> {
+    fn begin(
+        &mut self,
+        settings: &TrainSettings,
+        resources: Arc<Resources>,
+    ) -> Result<(), NodeError> {
         self.settings = settings.clone();
-        self.session = Some(session);
+        self.resources = Some(resources);
+        self.params.clear();
         // The initialisation of modules without a checkpoint follows the seed.
         Device::flex().seed(settings.seed);
         Device::flex().autodiff().seed(settings.seed);
@@ -114,7 +117,7 @@ impl Trainer for BurnTrainer {
                 loss.port_type()
             ))
         })?;
-        let value = crate::net::device::host_values(loss.tensor.clone())?
+        let value = crate::tensor::device::host_values(loss.tensor.clone())?
             .first()
             .copied()
             .ok_or_else(|| NodeError::msg("the loss tensor is empty"))? as f64;

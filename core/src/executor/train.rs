@@ -1,0 +1,351 @@
+//! The executor's training mode: samples streamed through the same nodes
+//! built for training, losses handed to the trainer, checkpoints and the
+//! loss log written as it goes.
+
+use super::*;
+
+/// Options of a training run.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    /// The run directory: checkpoints, `loss.csv`, the curve.
+    pub out_dir: PathBuf,
+    /// CPU worker threads; 0 = one per core.
+    pub threads: usize,
+    /// Continue from the checkpoint in `out_dir`.
+    pub resume: bool,
+    /// Show the progress bar.
+    pub progress: bool,
+    /// Stop after this many steps of this run (the schedule still spans
+    /// `[train] steps`); `None` = to the end.
+    pub max_steps: Option<usize>,
+}
+
+/// What a training run did.
+#[derive(Debug, Default, Clone)]
+pub struct TrainReport {
+    pub out_dir: PathBuf,
+    /// Step this run started from (0, or the resumed checkpoint's).
+    pub start_step: usize,
+    /// Steps completed in total.
+    pub steps_done: usize,
+    pub log: Vec<LossRow>,
+}
+
+/// A training run that stopped on an error; `report` holds what was done
+/// (the last checkpoint written is intact).
+#[derive(Debug)]
+pub struct TrainFailure {
+    pub error: ExecError,
+    pub report: TrainReport,
+}
+
+/// The loss log file of a run directory.
+pub const LOSS_CSV: &str = "loss.csv";
+
+/// Train the graph: the executor's training mode. Samples (the items of
+/// the graph's sources, in a seeded order per epoch) stream through the
+/// per-item nodes, which are built for training; every loss value goes to
+/// `trainer` as it is computed, and after every `batch` samples the trainer
+/// takes an optimiser step. Checkpoints go to `opts.out_dir`.
+pub fn train(
+    graph: &Graph,
+    opts: &TrainOptions,
+    trainer: &mut dyn Trainer,
+) -> Result<TrainReport, Box<TrainFailure>> {
+    let mut report = TrainReport {
+        out_dir: opts.out_dir.clone(),
+        ..Default::default()
+    };
+    match train_inner(graph, opts, trainer, &mut report) {
+        Ok(()) => Ok(report),
+        Err(error) => Err(Box::new(TrainFailure { error, report })),
+    }
+}
+
+fn train_inner(
+    graph: &Graph,
+    opts: &TrainOptions,
+    trainer: &mut dyn Trainer,
+    report: &mut TrainReport,
+) -> Result<(), ExecError> {
+    let settings = graph.train.clone().ok_or_else(|| {
+        ExecError::Plan(format!(
+            "graph `{}` has no [train] table; `mvsflow train` needs one (steps, batch, lr, ...)",
+            graph.name
+        ))
+    })?;
+    if let Some(n) = graph
+        .nodes
+        .iter()
+        .find(|n| n.descriptor.kind == NodeKind::Gather)
+    {
+        return Err(ExecError::Plan(format!(
+            "node `{}` ({}) gathers the whole scene; a training graph runs per-sample nodes only",
+            n.id, n.type_name
+        )));
+    }
+    let loss_nodes: Vec<&str> = graph
+        .nodes
+        .iter()
+        .filter(|n| n.descriptor.outputs.iter().any(|p| p.ty == LOSS))
+        .map(|n| n.id.as_str())
+        .collect();
+    if loss_nodes.is_empty() {
+        return Err(ExecError::Plan(format!(
+            "graph `{}` has no loss node: training needs a node with a `Loss` output (e.g. `train.loss`)",
+            graph.name
+        )));
+    }
+    check_out_dir(&opts.out_dir)?;
+    let resources = Arc::new(Resources::new());
+    trainer
+        .begin(&settings, resources.clone())
+        .map_err(|source| ExecError::Build {
+            node: "[train]".into(),
+            source,
+        })?;
+    let placements = place(graph);
+    let built = build_nodes(graph, &placements, true, &resources)?;
+    let items = plan_items(graph, &built)?;
+    if items.is_empty() {
+        return Err(ExecError::Plan(
+            "the graph's sources emit no samples to train on".into(),
+        ));
+    }
+
+    let mut start = 0;
+    let csv = opts.out_dir.join(LOSS_CSV);
+    if opts.resume {
+        if !trainer.has_checkpoint(&opts.out_dir) {
+            return Err(ExecError::Plan(format!(
+                "--resume: no checkpoint in `{}` (train without --resume to start)",
+                opts.out_dir.display()
+            )));
+        }
+        let meta = trainer
+            .load(&opts.out_dir)
+            .map_err(|source| ExecError::Build {
+                node: "[train] --resume".into(),
+                source,
+            })?;
+        if meta.graph != graph.name {
+            return Err(ExecError::Plan(format!(
+                "--resume: the checkpoint in `{}` was written by graph `{}`, not `{}`",
+                opts.out_dir.display(),
+                meta.graph,
+                graph.name
+            )));
+        }
+        start = meta.step;
+        // Keep the log of the steps the checkpoint has seen.
+        if let Ok(text) = std::fs::read_to_string(&csv) {
+            report.log = text
+                .lines()
+                .filter_map(LossRow::parse)
+                .filter(|r| r.step < start)
+                .collect();
+        }
+        tracing::info!("resuming at step {start} of {}", settings.steps);
+    } else if trainer.has_checkpoint(&opts.out_dir) {
+        return Err(ExecError::Plan(format!(
+            "`{}` already holds a training checkpoint: pass --resume to continue it, or choose another --out",
+            opts.out_dir.display()
+        )));
+    }
+    report.start_step = start;
+    report.steps_done = start;
+    let end = match opts.max_steps {
+        Some(m) => (start + m).min(settings.steps),
+        None => settings.steps,
+    };
+
+    let bar = if opts.progress {
+        ProgressBar::with_draw_target(Some(settings.steps as u64), ProgressDrawTarget::stderr())
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.set_position(start as u64);
+    let order = SampleOrder::new(items.len(), settings.seed);
+    let inner_opts = ExecOptions {
+        out_dir: opts.out_dir.clone(),
+        threads: opts.threads,
+        max_in_flight: 1,
+        memory_budget: None,
+        resume: false,
+        progress: false,
+    };
+    let log = Arc::new(OutputLog::default());
+    let began = Instant::now();
+    let offset = report.log.last().map_or(0.0, |r| r.seconds);
+    let write_log = |rows: &[LossRow]| {
+        let text: String = std::iter::once(LossRow::HEADER.to_string())
+            .chain(rows.iter().map(LossRow::csv))
+            .map(|l| l + "\n")
+            .collect();
+        crate::output::write_atomic(&csv, |w| w.write_all(text.as_bytes())).map_err(|e| {
+            ExecError::OutputDir {
+                path: csv.clone(),
+                source: e,
+            }
+        })
+    };
+    let save = |trainer: &mut dyn Trainer, step: usize, rows: &[LossRow]| {
+        trainer
+            .save(
+                &opts.out_dir,
+                &CheckpointMeta {
+                    step,
+                    graph: graph.name.clone(),
+                },
+                rows,
+            )
+            .map_err(|source| ExecError::Node {
+                node: "[train] checkpoint".into(),
+                item: Some(format!("step {step}")),
+                source,
+            })
+    };
+    for step in start..end {
+        let batch: Vec<ItemKey> = (0..settings.batch)
+            .map(|b| items[order.at(step * settings.batch + b)].clone())
+            .collect();
+        let mut losses: Vec<f64> = Vec::with_capacity(batch.len());
+        {
+            let mut sched = Scheduler::new(
+                graph,
+                &inner_opts,
+                built.clone(),
+                placements.clone(),
+                batch,
+                log.clone(),
+                resources.clone(),
+            );
+            sched.train = Some(TrainProgress {
+                step,
+                total: settings.steps,
+            });
+            let trainer_ref = &mut *trainer;
+            let losses_ref = &mut losses;
+            sched.loss_tap = Some(Box::new(move |node, item, value| {
+                // The backward pass runs tensor kernels; a panic in one is
+                // reported like a node's, not allowed to end the process.
+                let outcome = catch_unwind(AssertUnwindSafe(|| trainer_ref.accumulate(value)));
+                let l = match outcome {
+                    Ok(r) => r.map_err(|source| ExecError::Node {
+                        node: graph.nodes[node].id.clone(),
+                        item: Some(item.name.clone()),
+                        source,
+                    })?,
+                    Err(panic) => {
+                        return Err(ExecError::Panic {
+                            node: format!("{} (backward)", graph.nodes[node].id),
+                            item: Some(item.name.clone()),
+                            message: panic_message(&panic),
+                        });
+                    }
+                };
+                losses_ref.push(l);
+                Ok(())
+            }));
+            sched.run()?;
+        }
+        if losses.is_empty() {
+            return Err(ExecError::Plan(format!(
+                "step {step}: no loss was computed (is the loss node connected to the samples?)"
+            )));
+        }
+        let lr = settings.lr_at(step);
+        let stats = trainer
+            .step(lr, losses.len())
+            .map_err(|source| ExecError::Node {
+                node: "[train] optimiser".into(),
+                item: Some(format!("step {step}")),
+                source,
+            })?;
+        let loss = losses.iter().sum::<f64>() / losses.len() as f64;
+        if !loss.is_finite() {
+            return Err(ExecError::Plan(format!(
+                "step {step}: the loss is {loss} (diverged); the last checkpoint in `{}` is intact — \
+                 lower [train] lr or raise clip",
+                opts.out_dir.display()
+            )));
+        }
+        report.log.push(LossRow {
+            step,
+            loss,
+            lr,
+            grad_norm: stats.grad_norm,
+            seconds: offset + began.elapsed().as_secs_f64(),
+        });
+        report.steps_done = step + 1;
+        // The log is rewritten every step (it is small), so it can be
+        // watched during a run; rows past the last checkpoint are dropped
+        // again by --resume.
+        write_log(&report.log)?;
+        let done_here = (step + 1 - start) as f64;
+        bar.set_message(format!(
+            "loss {loss:.4} lr {lr:.2e} {:.2} steps/s",
+            done_here / began.elapsed().as_secs_f64().max(1e-9)
+        ));
+        bar.set_position((step + 1) as u64);
+        // Without a terminal the bar is hidden: a line per 2% instead.
+        let every = (settings.steps / 50).max(1);
+        if opts.progress && bar.is_hidden() && ((step + 1) % every == 0 || step + 1 == end) {
+            let rate = done_here / began.elapsed().as_secs_f64().max(1e-9);
+            eprintln!(
+                "train step {}/{}: loss {loss:.5} lr {lr:.2e} grad-norm {:.3} {rate:.2} steps/s eta {:.0} s",
+                step + 1,
+                settings.steps,
+                stats.grad_norm,
+                (end - step - 1) as f64 / rate.max(1e-9)
+            );
+        }
+        if (step + 1) % settings.checkpoint_every == 0 || step + 1 == end {
+            save(trainer, step + 1, &report.log)?;
+        }
+    }
+    bar.finish_and_clear();
+    Ok(())
+}
+
+/// The sample order: a seeded permutation of the items, a new one per epoch.
+struct SampleOrder {
+    n: usize,
+    seed: u64,
+    cache: std::cell::RefCell<(usize, Vec<usize>)>,
+}
+
+impl SampleOrder {
+    fn new(n: usize, seed: u64) -> Self {
+        SampleOrder {
+            n,
+            seed,
+            cache: std::cell::RefCell::new((usize::MAX, vec![])),
+        }
+    }
+
+    /// The item of the `k`-th sample.
+    fn at(&self, k: usize) -> usize {
+        let epoch = k / self.n;
+        let mut cache = self.cache.borrow_mut();
+        if cache.0 != epoch {
+            let mut p: Vec<usize> = (0..self.n).collect();
+            let mut rng = crate::rng::SplitMix64::new(
+                self.seed ^ (epoch as u64).wrapping_mul(crate::rng::GOLDEN_GAMMA),
+            );
+            // Fisher-Yates.
+            for i in (1..self.n).rev() {
+                p.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+            }
+            *cache = (epoch, p);
+        }
+        cache.1[k % self.n]
+    }
+}

@@ -1,0 +1,295 @@
+//! Checking a node's parameters against its descriptor (types, ranges, choices, paths) and its `device` and `weights` entries.
+
+use super::*;
+
+pub(super) fn check_params(
+    node: &FlatNode,
+    specs: &[ParamSpec],
+    type_name: &str,
+    diags: &mut Diagnostics,
+) -> Params {
+    let mut params = Params::new();
+    for e in &node.params {
+        let Some(spec) = specs.iter().find(|s| s.name == e.key) else {
+            let mut names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+            names.extend(RESERVED_NODE_KEYS.iter());
+            let d = Diagnostic::error(format!(
+                "node `{}`: unknown parameter `{}` for `{type_name}`",
+                node.id, e.key
+            ))
+            .at_opt(e.key_loc.pair());
+            let params_list: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+            let d = d.did_you_mean(&e.key, &names);
+            diags.push(d.note(if params_list.is_empty() {
+                format!("`{type_name}` has no parameters")
+            } else {
+                format!("its parameters: {}", params_list.join(", "))
+            }));
+            continue;
+        };
+        if e.value
+            .as_str()
+            .is_some_and(|s| s.starts_with("${") && s.ends_with('}'))
+        {
+            // An unknown `${param}`: already reported where it was substituted.
+            continue;
+        }
+        if let Some(v) = convert(&e.value, spec, &node.id, &node.graph_dir, diags) {
+            params.insert(&spec.name, v);
+        }
+    }
+    for spec in specs {
+        if params.get(&spec.name).is_some() || node.params.iter().any(|e| e.key == spec.name) {
+            continue;
+        }
+        match &spec.default {
+            Some(d) => params.insert(&spec.name, d.clone()),
+            None => diags.push(
+                Diagnostic::error(format!(
+                    "node `{}`: missing required parameter `{}` ({})",
+                    node.id, spec.name, spec.ty
+                ))
+                .at_opt(node.id_loc.pair())
+                .note(format!("`{}`: {}", spec.name, spec.doc)),
+            ),
+        }
+    }
+    params
+}
+
+pub(super) fn convert(
+    v: &Tv,
+    spec: &ParamSpec,
+    node: &str,
+    graph_dir: &Path,
+    diags: &mut Diagnostics,
+) -> Option<ParamValue> {
+    let name = &spec.name;
+    let mismatch = |diags: &mut Diagnostics| {
+        diags.push(
+            Diagnostic::error(format!(
+                "node `{node}`: parameter `{name}` expects {}, found {}",
+                article(&spec.ty),
+                v.kind_name()
+            ))
+            .at_opt(v.loc.pair()),
+        );
+        None
+    };
+    let in_range = |x: f64, diags: &mut Diagnostics| -> bool {
+        match spec.range {
+            Some((lo, hi)) if !(lo..=hi).contains(&x) => {
+                diags.push(
+                    Diagnostic::error(format!(
+                        "node `{node}`: parameter `{name}` = {x} is out of range {}",
+                        crate::node::describe_range(lo, hi)
+                    ))
+                    .at_opt(v.loc.pair())
+                    .note(format!("`{name}`: {}", spec.doc)),
+                );
+                false
+            }
+            _ => true,
+        }
+    };
+    match (&spec.ty, &v.kind) {
+        (ParamType::Bool, TvKind::Bool(b)) => Some(ParamValue::Bool(*b)),
+        (ParamType::Int, TvKind::Int(i)) => {
+            in_range(*i as f64, diags).then_some(ParamValue::Int(*i))
+        }
+        (ParamType::Float, TvKind::Float(x)) => {
+            in_range(*x, diags).then_some(ParamValue::Float(*x))
+        }
+        (ParamType::Float, TvKind::Int(i)) => {
+            in_range(*i as f64, diags).then_some(ParamValue::Float(*i as f64))
+        }
+        (ParamType::Str, TvKind::Str(s)) => Some(ParamValue::Str(s.clone())),
+        (ParamType::Enum { choices }, TvKind::Str(s)) => {
+            if choices.contains(s) {
+                Some(ParamValue::Str(s.clone()))
+            } else {
+                let names: Vec<&str> = choices.iter().map(String::as_str).collect();
+                let d = Diagnostic::error(format!(
+                    "node `{node}`: parameter `{name}` must be one of {}, found \"{s}\"",
+                    quoted_list(choices)
+                ))
+                .at_opt(v.loc.pair());
+                diags.push(d.did_you_mean(s, &names));
+                None
+            }
+        }
+        (ParamType::Path { path: kind }, TvKind::Str(s)) => {
+            if s.is_empty() || *kind == PathKind::Output {
+                return Some(ParamValue::Path(s.into()));
+            }
+            let p = graph_dir.join(s);
+            let ok = match kind {
+                PathKind::InputFile => p.is_file(),
+                PathKind::InputDir => p.is_dir(),
+                PathKind::Output => true,
+            };
+            if !ok {
+                let what = if *kind == PathKind::InputDir {
+                    "directory"
+                } else {
+                    "file"
+                };
+                let found = if p.exists() {
+                    format!("is not a {what}")
+                } else {
+                    "does not exist".into()
+                };
+                diags.push(
+                    Diagnostic::error(format!(
+                        "node `{node}`: parameter `{name}`: {what} `{}` {found}",
+                        p.display()
+                    ))
+                    .at_opt(v.loc.pair())
+                    .label("paths resolve relative to the graph file"),
+                );
+                return None;
+            }
+            Some(ParamValue::Path(p))
+        }
+        (ParamType::StrList { choices }, TvKind::Array(items)) => {
+            let mut out = Vec::new();
+            for item in items {
+                let Some(s) = item.as_str() else {
+                    diags.push(
+                        Diagnostic::error(format!(
+                            "node `{node}`: parameter `{name}` expects a list of strings, found {} in it",
+                            item.kind_name()
+                        ))
+                        .at_opt(item.loc.pair()),
+                    );
+                    return None;
+                };
+                if let Some(c) = choices
+                    && !c.iter().any(|x| x == s)
+                {
+                    let names: Vec<&str> = c.iter().map(String::as_str).collect();
+                    let d = Diagnostic::error(format!(
+                        "node `{node}`: `{name}` entries must be among {}, found \"{s}\"",
+                        quoted_list(c)
+                    ))
+                    .at_opt(item.loc.pair());
+                    diags.push(d.did_you_mean(s, &names));
+                    return None;
+                }
+                out.push(s.to_string());
+            }
+            if out.is_empty() {
+                diags.push(
+                    Diagnostic::error(format!("node `{node}`: `{name}` must not be empty"))
+                        .at_opt(v.loc.pair()),
+                );
+                return None;
+            }
+            Some(ParamValue::StrList(out))
+        }
+        (ParamType::FloatList, TvKind::Array(items)) => {
+            let mut out = Vec::new();
+            for item in items {
+                match item.kind {
+                    TvKind::Float(x) => out.push(x),
+                    TvKind::Int(i) => out.push(i as f64),
+                    _ => return mismatch(diags),
+                }
+            }
+            Some(ParamValue::FloatList(out))
+        }
+        _ => mismatch(diags),
+    }
+}
+
+pub(super) fn article(t: &ParamType) -> String {
+    match t {
+        ParamType::Int => "an integer".into(),
+        ParamType::Enum { .. } | ParamType::StrList { .. } | ParamType::FloatList => t.to_string(),
+        other => format!("a {other}"),
+    }
+}
+
+pub(super) fn check_device(
+    node: &FlatNode,
+    has_gpu: bool,
+    registry: &Registry,
+    diags: &mut Diagnostics,
+) -> DeviceChoice {
+    let Some((name, loc)) = &node.device else {
+        return DeviceChoice::Auto;
+    };
+    let Some(choice) = DeviceChoice::parse(name) else {
+        let d = Diagnostic::error(format!(
+            "node `{}`: device must be \"auto\", \"cpu\" or \"gpu\", found \"{name}\"",
+            node.id
+        ))
+        .at_opt(loc.pair());
+        diags.push(d.did_you_mean(name, &DeviceChoice::NAMES));
+        return DeviceChoice::Auto;
+    };
+    if choice == DeviceChoice::Gpu {
+        if !has_gpu {
+            diags.push(
+                Diagnostic::error(format!(
+                    "node `{}`: this node type has no GPU implementation",
+                    node.id
+                ))
+                .at_opt(loc.pair())
+                .help("remove `device` or use \"auto\" (runs on CPU)"),
+            );
+        } else if let Err(why) = registry.gpu_provider().gpu() {
+            diags.push(
+                Diagnostic::error(format!(
+                    "node `{}` asks for device \"gpu\", but no GPU is available: {why}",
+                    node.id
+                ))
+                .at_opt(loc.pair())
+                .help("use device = \"auto\" to fall back to the CPU"),
+            );
+        }
+    }
+    choice
+}
+
+pub(super) fn check_weights(
+    node: &FlatNode,
+    takes: bool,
+    diags: &mut Diagnostics,
+) -> Option<crate::graph::WeightsRef> {
+    let (text, loc) = node.weights.as_ref()?;
+    if !takes {
+        diags.push(
+            Diagnostic::error(format!(
+                "node `{}`: this node type has no learnable parameters",
+                node.id
+            ))
+            .at_opt(loc.pair())
+            .help("remove `weights`"),
+        );
+        return None;
+    }
+    let (resource, prefix) = text.split_once(':').unwrap_or((text.as_str(), ""));
+    match node.weights_scope.get(resource) {
+        Some(w) => Some(crate::graph::WeightsRef {
+            prefix: prefix.to_string(),
+            ..w.clone()
+        }),
+        None => {
+            let mut names: Vec<&str> = node.weights_scope.keys().map(String::as_str).collect();
+            names.sort();
+            let d = Diagnostic::error(format!(
+                "node `{}`: unknown weights resource `{resource}`",
+                node.id
+            ))
+            .at_opt(loc.pair())
+            .note(if names.is_empty() {
+                "declare it with `[weights.NAME] path = \"checkpoint.pth\"`".to_string()
+            } else {
+                format!("declared resources: {}", names.join(", "))
+            });
+            diags.push(d.did_you_mean(resource, &names));
+            None
+        }
+    }
+}

@@ -1,0 +1,119 @@
+use burn::nn::conv::Conv2dConfig;
+use burn::tensor::Device;
+
+use super::*;
+use crate::tensor::parity::{Recorded, check};
+
+fn values(t: Tensor<4>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().expect("f32")
+}
+
+/// (x dims, c_out, kernel, stride, pad, dilation, bias)
+type ConvCase = ([usize; 4], usize, usize, usize, usize, usize, bool);
+
+/// The fast path against burn's convolution over kernel sizes, strides,
+/// padding, dilation, bias and batch, including a tiled case.
+#[test]
+fn fast_conv_matches_burn() {
+    let device = Device::flex();
+    let cases: &[ConvCase] = &[
+        // (x dims, c_out, kernel, stride, pad, dilation, bias)
+        ([2, 3, 17, 23], 5, 7, 2, 3, 1, true),
+        ([1, 8, 12, 10], 6, 3, 1, 1, 1, true),
+        ([1, 8, 12, 10], 6, 3, 2, 1, 1, false),
+        ([2, 5, 9, 11], 4, 1, 1, 0, 1, true),
+        ([1, 4, 9, 11], 3, 1, 2, 0, 1, true),
+        ([1, 3, 15, 13], 2, 3, 1, 2, 2, true),
+        ([1, 2, 8, 9], 3, 5, 1, 0, 1, true),
+        ([1, 300, 40, 50], 3, 3, 1, 1, 1, true), // k * pixels > one tile
+    ];
+    for &(dims, c_out, k, s, p, d, bias) in cases {
+        let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
+            .with_stride([s, s])
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .with_dilation([d, d])
+            .with_bias(bias)
+            .init(&device);
+        let x = Tensor::<4>::random(
+            dims,
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        assert!(fast_geometry(&conv, &x).is_some(), "{dims:?} k{k}");
+        let expected = values(conv.forward(x.clone()));
+        let got = values(conv2d(&conv, x));
+        let expected = Recorded {
+            shape: vec![expected.len()],
+            data: expected,
+            data_f64: None,
+        };
+        check(
+            &format!("conv {dims:?} -> {c_out}, k{k} s{s} p{p} d{d}"),
+            &got,
+            &expected,
+            1e-5,
+        );
+    }
+}
+
+/// Under autodiff the GEMM convolution's output and gradients (input,
+/// weight, bias) equal burn's differentiable convolution.
+#[test]
+fn autodiff_conv_gradients_match_burn() {
+    let device = Device::flex().autodiff();
+    let cases: &[ConvCase] = &[
+        ([2, 3, 17, 23], 5, 7, 2, 3, 1, true),
+        ([1, 8, 12, 10], 6, 3, 1, 1, 1, true),
+        ([1, 8, 12, 10], 6, 3, 2, 1, 1, false),
+        ([2, 5, 9, 11], 4, 1, 1, 0, 1, true),
+        ([1, 3, 15, 13], 2, 3, 1, 2, 2, true),
+        ([1, 4, 8, 9], 3, 1, 2, 0, 1, true),
+    ];
+    for &(dims, c_out, k, s, p, d, bias) in cases {
+        let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
+            .with_stride([s, s])
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .with_dilation([d, d])
+            .with_bias(bias)
+            .init(&device);
+        let x0 = Tensor::<4>::random(
+            dims,
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        let run = |fast: bool| {
+            let x = x0.clone().detach().require_grad();
+            let y = if fast {
+                assert!(fast_geometry(&conv, &x).is_some());
+                conv2d(&conv, x.clone())
+            } else {
+                conv.forward(x.clone())
+            };
+            // A non-uniform output gradient.
+            let wgt = Tensor::<4>::ones(y.dims(), &device).cumsum(3);
+            let grads = (y.clone() * wgt).sum().backward();
+            let mut out = vec![values(y.inner())];
+            out.push(values(x.grad(&grads).expect("dx")));
+            out.push(values(conv.weight.val().grad(&grads).expect("dw")));
+            if let Some(b) = &conv.bias {
+                let db = b.val().grad(&grads).expect("db");
+                out.push(db.into_data().try_into_vec::<f32>().expect("f32"));
+            }
+            out
+        };
+        let (want, got) = (run(false), run(true));
+        for (i, (w, g)) in want.into_iter().zip(got).enumerate() {
+            let name = ["y", "dx", "dw", "db"][i];
+            check(
+                &format!("{name} {dims:?} -> {c_out}, k{k} s{s} p{p} d{d}"),
+                &g,
+                &Recorded {
+                    shape: vec![w.len()],
+                    data: w,
+                    data_f64: None,
+                },
+                1e-5,
+            );
+        }
+    }
+}

@@ -1,0 +1,367 @@
+//! `mvsflow-bench`: seconds per reference view and peak memory of the
+//! CER-MVS network (test mode, two stages of 8 iterations, the published
+//! configuration) on a synthetic scene, one JSON line per configuration.
+//!
+//! Every configuration runs in a fresh child process so its peak resident
+//! memory (`VmHWM`) is its own. The reference numbers printed beside ours are
+//! the published PyTorch code on this machine type (2 threads), from the
+//! network issue. Also times the correlation volume alone, fused kernel
+//! against the composed reference, at the same sizes.
+//!
+//! ```text
+//! cargo run --release --bin mvsflow-bench -- [--sizes 96x128,384x512]
+//!     [--neighbours 4] [--devices cpu,gpu] [--repeats 3] [--threads 2]
+//! ```
+//!
+//! With `--stitch`, the point-cloud stitch (`fusion.dcc_stitch`) instead:
+//! on the public fusion vectors (`$MVSFLOW_PARITY_DIR`, default
+//! `../shared/parity/public`) and on a synthetic scene (20 views at
+//! 600x800, exact depth with 0.2 % noise, 10 sources), ours (two geometry
+//! passes), the plain ten-pass transcription, ours with the reprojections
+//! on wgpu (`gpu`, f32 kernel), and COLMAP's
+//! `stereo_fusion` (when `colmap` is on PATH) on the same depth maps
+//! exported as a dense workspace (`io.colmap_workspace`), each in its own
+//! process for its peak memory:
+//!
+//! ```text
+//! cargo run --bin mvsflow-bench -- --stitch [--stitch-cases public,synthetic]
+//!     [--threads 2] [--repeats 3]
+//! ```
+
+use std::process::{Command, ExitCode};
+use std::time::Instant;
+
+use burn::tensor::{Device, Tensor};
+use clap::Parser;
+use mvsflow_core::process::peak_rss_bytes;
+use mvsflow_nodes::net::correlation::{
+    Hypotheses, correlation_volume, correlation_volume_composed, pair_projections,
+};
+use mvsflow_nodes::net::encoder::Norm;
+use mvsflow_nodes::net::forward::{NetConfig, forward};
+use mvsflow_nodes::net::inputs::prepare;
+use mvsflow_nodes::net::model::CerMvs;
+use mvsflow_nodes::scene::ViewSet;
+use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
+
+mod stitch_bench;
+
+#[derive(Parser, Debug)]
+#[command(about = "Benchmark the CER-MVS network: seconds per view and peak memory (JSON lines)")]
+struct Args {
+    /// Input sizes HxW (the feature maps are a quarter of each side).
+    #[arg(long, value_delimiter = ',', default_value = "96x128,384x512")]
+    sizes: Vec<String>,
+    /// Neighbour views per reference view.
+    #[arg(long, default_value_t = 4)]
+    neighbours: usize,
+    /// Devices: `cpu` (burn flex) and/or `gpu` (burn wgpu; skipped with a
+    /// message when no adapter exists).
+    #[arg(long, value_delimiter = ',', default_value = "cpu,gpu")]
+    devices: Vec<String>,
+    /// Timed runs per configuration (after one warm-up); the median is reported.
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// CPU threads (RAYON_NUM_THREADS of the child process).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Benchmark the point-cloud stitch instead of the network.
+    #[arg(long)]
+    stitch: bool,
+    /// Stitch cases: `public` (the fusion parity vectors) and/or
+    /// `synthetic` (20 views at 600x800).
+    #[arg(long, value_delimiter = ',', default_value = "public,synthetic")]
+    stitch_cases: Vec<String>,
+    /// Stitch implementations: `ours`, `plain` (ten-pass reference
+    /// transcription; slow on the synthetic case), `gpu` (ours with the
+    /// reprojections on wgpu; needs an adapter), `colmap` (COLMAP
+    /// stereo_fusion, skipped without colmap).
+    #[arg(long, value_delimiter = ',', default_value = "ours,colmap")]
+    stitch_impls: Vec<String>,
+    /// Internal: run one configuration in this process.
+    #[arg(long, hide = true)]
+    single: Option<String>,
+    /// Internal: run one stitch configuration (`impl:case`) in this process.
+    #[arg(long, hide = true)]
+    single_stitch: Option<String>,
+}
+
+/// The published PyTorch implementation on this machine type, 2 threads
+/// (network issue): seconds per view, peak RSS GiB, correlation seconds.
+fn reference(height: usize, width: usize) -> Option<(f64, f64, f64)> {
+    match (height, width) {
+        (96, 128) => Some((0.297, 0.8, 0.10)),
+        (384, 512) => Some((3.66, 1.0, 1.68)),
+        _ => None,
+    }
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once('x')
+        .ok_or_else(|| format!("size `{s}`: expected HxW, e.g. 96x128"))?;
+    let parse = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .ok()
+            .filter(|&n| n >= 32 && n % 8 == 0)
+            .ok_or_else(|| format!("size `{s}`: sides must be multiples of 8, at least 32"))
+    };
+    Ok((parse(h)?, parse(w)?))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn device_for(name: &str) -> Result<Device, String> {
+    match name {
+        "cpu" => Ok(Device::flex()),
+        "gpu" => mvsflow_nodes::tensor::device::gpu_burn_device(),
+        other => Err(format!("unknown device `{other}`: expected cpu or gpu")),
+    }
+}
+
+/// Forces queued device work to finish (wgpu is asynchronous).
+fn sync<const D: usize>(t: &Tensor<D>) -> Result<(), String> {
+    t.clone()
+        .try_into_data()
+        .map(|_| ())
+        .map_err(|e| format!("{e:?}"))
+}
+
+fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
+    let parts: Vec<&str> = spec.split(':').collect();
+    let [size, neighbours, device_name] = parts[..] else {
+        return Err(format!("bad --single `{spec}`"));
+    };
+    let (height, width) = parse_size(size)?;
+    let neighbours: usize = neighbours.parse().map_err(|_| "bad neighbour count")?;
+    let device = device_for(device_name)?;
+
+    let scene = SyntheticScene::new(SceneParams {
+        width: width as u32,
+        height: height as u32,
+        views: neighbours + 1,
+        neighbours,
+        ..SceneParams::default()
+    });
+    let render = |i: usize| {
+        scene
+            .render(i)
+            .map(std::sync::Arc::new)
+            .ok_or_else(|| format!("synthetic view {i} did not render"))
+    };
+    let views = ViewSet {
+        reference: render(0)?,
+        neighbours: scene.neighbours[0]
+            .iter()
+            .map(|&j| render(j))
+            .collect::<Result<_, _>>()?,
+        scale: 1.0,
+    };
+    let input = prepare(&views, 1.0, &device).map_err(|e| e.to_string())?;
+    let (poses, ks) = input.camera_tensors(&device);
+    let images = input.images.clone().unsqueeze_dim::<5>(0);
+    let model = CerMvs::new(&device, 1);
+    let config = NetConfig::default();
+
+    let run = || -> Result<f64, String> {
+        let t = Instant::now();
+        let out = forward(&model, &config, images.clone(), poses.clone(), ks.clone())
+            .map_err(|e| e.to_string())?;
+        let last = out.predictions.last().ok_or("no prediction")?;
+        sync(last)?;
+        Ok(t.elapsed().as_secs_f64())
+    };
+    run()?; // warm-up: kernel compilation on wgpu, allocator pools
+    let times = (0..repeats.max(1))
+        .map(|_| run())
+        .collect::<Result<Vec<_>, _>>()?;
+
+    // The correlation volume alone (both stages' level 0 over all
+    // neighbours), fused and composed.
+    let fmaps = model.fnet.forward(
+        images.clone().reshape([neighbours + 1, 3, height, width]),
+        Norm::Instance,
+    );
+    let [v, c, h, w] = fmaps.dims();
+    let features = fmaps.reshape([1, v, c, h, w]);
+    let projections = pair_projections(poses.clone(), ks.clone()).map_err(|e| e.to_string())?;
+    let stage_hypotheses = [
+        Hypotheses::first_stage(&device, 1, h, w, 64, config.stages[0].increment),
+        Hypotheses::around(
+            Tensor::full([1, 1, h, w], 0.0012, &device),
+            config.stages[1].hypothesis_count,
+            config.stages[1].increment,
+        ),
+    ];
+    let time_volumes = |fused: bool| -> Result<f64, String> {
+        let t = Instant::now();
+        for hyp in &stage_hypotheses {
+            for (j, p) in projections.iter().enumerate() {
+                let fref = features.clone().narrow(1, 0, 1).reshape([1, c, h, w]);
+                let fnbr = features.clone().narrow(1, j + 1, 1).reshape([1, c, h, w]);
+                let vol = if fused {
+                    correlation_volume(fref, fnbr, p, hyp)
+                } else {
+                    correlation_volume_composed(fref, fnbr, p, hyp, None)
+                }
+                .map_err(|e| e.to_string())?;
+                sync(&vol)?;
+            }
+        }
+        Ok(t.elapsed().as_secs_f64())
+    };
+    sync(&features)?;
+    let corr_auto = median(
+        (0..repeats.max(1))
+            .map(|_| time_volumes(true))
+            .collect::<Result<_, _>>()?,
+    );
+    let corr_composed = median(
+        (0..repeats.max(1))
+            .map(|_| time_volumes(false))
+            .collect::<Result<_, _>>()?,
+    );
+    // The dominant layer, a GRU gate (3x3, 384 -> 128 at feature
+    // resolution): our im2col + GEMM path against burn's convolution.
+    let gate = burn::nn::conv::Conv2dConfig::new([384, 128], [3, 3])
+        .with_padding(burn::nn::PaddingConfig2d::Explicit(1, 1, 1, 1))
+        .init(&device);
+    let hx = Tensor::<4>::random(
+        [1, 384, h, w],
+        burn::tensor::Distribution::Uniform(-1.0, 1.0),
+        &device,
+    );
+    let time_conv = |fast: bool| -> Result<f64, String> {
+        let t = Instant::now();
+        let y = if fast {
+            mvsflow_nodes::net::conv::conv2d(&gate, hx.clone())
+        } else {
+            gate.forward(hx.clone())
+        };
+        sync(&y)?;
+        Ok(t.elapsed().as_secs_f64())
+    };
+    time_conv(true)?;
+    time_conv(false)?;
+    let conv_fast = median(
+        (0..repeats.max(1))
+            .map(|_| time_conv(true))
+            .collect::<Result<_, _>>()?,
+    );
+    let conv_burn = median(
+        (0..repeats.max(1))
+            .map(|_| time_conv(false))
+            .collect::<Result<_, _>>()?,
+    );
+
+    let seconds = median(times.clone());
+    let mut json = serde_json::json!({
+        "bench": "cer-mvs forward, 2 stages x 8 iterations",
+        "height": height,
+        "width": width,
+        "neighbours": neighbours,
+        "device": device_name,
+        "threads": std::env::var("RAYON_NUM_THREADS").ok().and_then(|t| t.parse::<usize>().ok()),
+        "seconds_per_view": seconds,
+        "runs": times,
+        "correlation_seconds": corr_auto,
+        "correlation_composed_seconds": corr_composed,
+        "gru_gate_conv_seconds": conv_fast,
+        "gru_gate_conv_burn_seconds": conv_burn,
+        "fused_kernel": mvsflow_nodes::net::sampled_dot::fused_available(&device, burn::tensor::DType::F32),
+        "peak_rss_bytes": peak_rss_bytes(),
+    });
+    if let Some((s, mem, corr)) = reference(height, width) {
+        json["reference_seconds_per_view"] = s.into();
+        json["reference_peak_rss_gib"] = mem.into();
+        json["reference_correlation_seconds"] = corr.into();
+        json["speedup_vs_reference"] = (s / seconds).into();
+    }
+    Ok(json)
+}
+
+/// The JSON line of a configuration run in this process, or its error.
+fn report(result: Result<serde_json::Value, String>) -> ExitCode {
+    match result {
+        Ok(json) => {
+            println!("{json}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Run one configuration in a child process of this executable (so that its
+/// peak memory is its own) and pass its JSON line on; `Err` holds why it
+/// failed (the last line of its stderr).
+fn run_child(exe: &std::path::Path, args: &[&str], threads: usize) -> Result<(), String> {
+    let out = Command::new(exe)
+        .args(args)
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .output()
+        .map_err(|e| e.to_string())?;
+    if out.status.success() {
+        print!("{}", String::from_utf8_lossy(&out.stdout));
+        Ok(())
+    } else {
+        let err = String::from_utf8_lossy(&out.stderr);
+        Err(err.lines().last().unwrap_or("no output").to_string())
+    }
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    if let Some(spec) = &args.single_stitch {
+        return report(stitch_bench::run_single(spec, args.repeats, args.threads));
+    }
+    if args.stitch {
+        return stitch_bench::run_all(&args);
+    }
+    if let Some(spec) = &args.single {
+        return report(run_single(spec, args.repeats));
+    }
+    for s in &args.sizes {
+        if let Err(e) = parse_size(s) {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    }
+    let Ok(exe) = std::env::current_exe() else {
+        eprintln!("error: cannot find this executable to run the configurations");
+        return ExitCode::FAILURE;
+    };
+    let mut failed = false;
+    for device in &args.devices {
+        for size in &args.sizes {
+            let spec = format!("{size}:{}:{device}", args.neighbours);
+            eprintln!("running {spec} ...");
+            let repeats = args.repeats.to_string();
+            match run_child(
+                &exe,
+                &["--single", &spec, "--repeats", &repeats],
+                args.threads,
+            ) {
+                Ok(()) => {}
+                Err(reason) if device == "gpu" && reason.contains("GPU") => {
+                    eprintln!("skipped {spec}: {reason}");
+                }
+                Err(reason) => {
+                    eprintln!("failed {spec}: {reason}");
+                    failed = true;
+                }
+            }
+        }
+    }
+    if failed {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    }
+}
