@@ -230,3 +230,55 @@ fn stitch_with_no_consistent_point_writes_an_empty_cloud() {
     let cloud = mvsflow_nodes::formats::ply::read_ply(dir.path().join("out/points.ply")).unwrap();
     assert!(cloud.is_empty());
 }
+
+/// Node types' own rules are validation errors at the parameter's value,
+/// reported by `mvsflow validate` before anything runs.
+#[test]
+fn node_rules_are_validation_errors_with_spans() {
+    let dir = tempfile::tempdir().unwrap();
+    write_graph(
+        dir.path(),
+        "g.toml",
+        r#"[nodes.scene]
+type = "io.synthetic_scene"
+
+[nodes.fnet]
+type = "net.feature_encoder"
+inputs = { views = "scene.views" }
+
+[nodes.cnet]
+type = "net.context_encoder"
+inputs = { views = "scene.views" }
+
+[nodes.plan]
+type = "net.cascade"
+inputs = { features = "fnet.features" }
+
+[nodes.volume]
+type = "net.epipolar_volume"
+inputs = { features = "fnet.features", hypotheses = "plan.hypotheses" }
+aggregation = ["mean", "max"]
+
+[nodes.gru]
+type = "net.gru_iterator"
+inputs = { volume = "volume.volume", context = "cnet.context" }
+aggregation = ["mean"]
+
+[nodes.points]
+type = "fusion.backproject"
+inputs = { depth = "gru.depth", views = "scene.views" }
+
+[nodes.stitch]
+type = "fusion.dcc_stitch"
+inputs = { depth = "gru.depth", views = "scene.views" }
+bbox = [0, 0, 0, 1, 1]
+
+[nodes.eval]
+type = "eval.pointcloud"
+inputs = { points = "stitch.points", gt = "points.points" }
+mask_box = [0, 0, 2, 1, 1, 1]
+"#,
+    );
+    let err = expect_clean_failure(&mvsflow_in(dir.path(), &["validate", "g.toml"]));
+    insta::assert_snapshot!(err);
+}

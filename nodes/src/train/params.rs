@@ -266,12 +266,13 @@ fn random_module<M>(ctx: &BuildCtx, device: &Device, build: impl FnOnce(&Device)
 where
     M: Module + Clone + Send + Sync + 'static,
 {
-    let module = build(device);
     let Some(w) = ctx.weights else {
-        return Shared::new(Arc::new(module));
+        return Shared::new(Arc::new(seeded_module(device, ctx.node_id, build)));
     };
+    let name = format!("{}:{}", w.resource, key_prefix(ctx));
+    let module = seeded_module(device, &name, build);
     let key: RandomKey = (
-        format!("{}:{}", w.resource, key_prefix(ctx)),
+        name,
         DeviceKey::of(device),
         std::any::TypeId::of::<M>(),
         structure(&module),
@@ -286,6 +287,26 @@ where
     let shared = Shared::new(Arc::new(module));
     map.insert(key, Arc::new(shared.clone()));
     shared
+}
+
+/// burn draws initial parameters from one process-wide generator per
+/// backend (process state, not run state); seeding it and drawing a
+/// module's parameters must not interleave with another thread doing the
+/// same, e.g. another run in this process.
+static INIT_RNG: Mutex<()> = Mutex::new(());
+
+/// `build` on `device`, its random initial values drawn now from a
+/// generator seeded by `name`: a run without a checkpoint is reproducible.
+fn seeded_module<M: Module>(device: &Device, name: &str, build: impl FnOnce(&Device) -> M) -> M {
+    let _guard = INIT_RNG.lock().unwrap_or_else(|p| p.into_inner());
+    let seed = name
+        .bytes()
+        .fold(0u64, |h, b| mvsflow_core::rng::mix64(h ^ b as u64));
+    device.seed(seed);
+    let module = build(device);
+    // Parameters initialise lazily; visiting them draws every value now.
+    let _ = structure(&module);
+    module
 }
 
 /// The module of a network node. Inference: loaded once per checkpoint,

@@ -100,7 +100,7 @@ fn errors_and_panics_become_messages() {
     let (s, _, e) = call_with(&data, [3, 1], 1.0, false, "panic");
     assert_eq!(s, Status::PANIC);
     assert!(e.starts_with("asked to panic (at "), "{e}");
-    assert!(e.contains("export.rs"), "{e}");
+    assert!(e.contains("export/tests.rs"), "{e}");
 }
 
 #[test]
