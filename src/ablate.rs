@@ -85,7 +85,11 @@ pub fn run(a: &AblateArgs, registry: &mvsflow_core::Registry) -> ExitCode {
         let Some(g) = crate::load(path, &a.sets, registry) else {
             return ExitCode::FAILURE;
         };
-        let Some(settings) = g.train.clone() else {
+        let Some(settings) = g
+            .train
+            .as_ref()
+            .and_then(|t| mvsflow_core::train::TrainLoop::from_params(t).ok())
+        else {
             return fail(format!(
                 "{}: no [train] table; not a training graph",
                 path.display()

@@ -278,7 +278,10 @@ fn train(g: &graph::Graph, opts: &executor::TrainOptions) -> ExitCode {
                 g.name,
                 r.start_step,
                 r.steps_done,
-                g.train.as_ref().map_or(0, |t| t.steps),
+                g.train
+                    .as_ref()
+                    .and_then(|t| mvsflow_core::TrainLoop::from_params(t).ok())
+                    .map_or(0, |t| t.steps),
                 last.map(|l| format!(" (last loss {:.5})", l.loss))
                     .unwrap_or_default(),
                 executor::LOSS_CSV,

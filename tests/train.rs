@@ -237,7 +237,7 @@ fn bad_train_settings_are_located() {
     let o = mvsflow(&["validate", g.to_str().unwrap(), "--set", "lr=0"]);
     let err = expect_clean_failure(&o);
     assert!(
-        err.contains("[train] `lr`: expected peak learning rate (> 0), found 0"),
+        err.contains("[train]: parameter `lr` = 0 is out of range [1e-12, 10]"),
         "{err}"
     );
     assert!(err.contains("tiny-bad.toml:"), "{err}");

@@ -36,7 +36,7 @@ pub use param::{ParamType, ParamValue, Params, PathKind};
 pub use port::{Port, TypedValue};
 pub use registry::Registry;
 pub use resources::Resources;
-pub use train::{TrainProgress, TrainSettings, Trainer};
+pub use train::{TrainLoop, TrainProgress, Trainer, TrainerSpec};
 pub use value::{PortType, PortValue, Value};
 #[cfg(test)]
 mod tests;

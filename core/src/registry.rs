@@ -8,6 +8,7 @@ use crate::codec::PortCodec;
 use crate::device::{GpuProvider, WgpuProvider};
 use crate::node::{NodeDescriptor, NodeFactory};
 use crate::tensor::TensorPort;
+use crate::train::TrainerSpec;
 
 #[derive(Clone)]
 pub struct RegisteredNode {
@@ -24,6 +25,7 @@ pub struct Registry {
     tensor_ports: BTreeMap<&'static str, Arc<dyn TensorPort>>,
     codecs: BTreeMap<&'static str, Arc<dyn PortCodec>>,
     gpu: Arc<dyn GpuProvider>,
+    trainer: TrainerSpec,
 }
 
 impl Default for Registry {
@@ -33,6 +35,7 @@ impl Default for Registry {
             tensor_ports: BTreeMap::new(),
             codecs: BTreeMap::new(),
             gpu: Arc::new(WgpuProvider::default()),
+            trainer: TrainerSpec::default(),
         }
     }
 }
@@ -50,6 +53,16 @@ impl Registry {
 
     pub fn set_gpu_provider(&mut self, provider: Arc<dyn GpuProvider>) {
         self.gpu = provider;
+    }
+
+    /// The `[train]` keys of the trainer that `mvsflow train` uses, beside
+    /// the executor's own ([`crate::train::TrainLoop`]).
+    pub fn trainer(&self) -> &TrainerSpec {
+        &self.trainer
+    }
+
+    pub fn set_trainer(&mut self, spec: TrainerSpec) {
+        self.trainer = spec;
     }
 
     /// Add a node type. A second type under the same name replaces the first

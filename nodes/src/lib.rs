@@ -21,6 +21,7 @@ pub mod train;
 /// Add every built-in node type to `registry`.
 pub fn register_builtin(registry: &mut Registry) {
     registry.set_gpu_provider(Arc::new(tensor::device::BurnGpu));
+    registry.set_trainer(train::trainer::trainer_spec());
     tensor_ports::register(registry);
     codecs::register(registry);
     registry.register(Arc::new(io::synthetic_scene::Factory));

@@ -53,7 +53,11 @@ fn main() -> ExitCode {
     let Some(graph) = loaded.graph else {
         return ExitCode::FAILURE;
     };
-    let Some(settings) = graph.train.clone() else {
+    let Some(settings) = graph
+        .train
+        .as_ref()
+        .and_then(|t| mvsflow_core::train::TrainLoop::from_params(t).ok())
+    else {
         eprintln!("error: {}: no [train] table", args.graph.display());
         return ExitCode::FAILURE;
     };

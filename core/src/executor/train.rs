@@ -3,6 +3,7 @@
 //! loss log written as it goes.
 
 use super::*;
+use crate::train::TrainLoop;
 
 /// Options of a training run.
 #[derive(Clone, Debug)]
@@ -68,11 +69,15 @@ fn train_inner(
     trainer: &mut dyn Trainer,
     report: &mut TrainReport,
 ) -> Result<(), ExecError> {
-    let settings = graph.train.clone().ok_or_else(|| {
+    let train_params = graph.train.clone().ok_or_else(|| {
         ExecError::Plan(format!(
             "graph `{}` has no [train] table; `mvsflow train` needs one (steps, batch, lr, ...)",
             graph.name
         ))
+    })?;
+    let settings = TrainLoop::from_params(&train_params).map_err(|source| ExecError::Build {
+        node: "[train]".into(),
+        source,
     })?;
     if let Some(n) = graph
         .nodes
@@ -99,7 +104,7 @@ fn train_inner(
     check_out_dir(&opts.out_dir)?;
     let resources = Arc::new(Resources::new());
     trainer
-        .begin(&settings, resources.clone())
+        .begin(&train_params, resources.clone())
         .map_err(|source| ExecError::Build {
             node: "[train]".into(),
             source,
@@ -172,7 +177,8 @@ fn train_inner(
         .progress_chars("=> "),
     );
     bar.set_position(start as u64);
-    let order = SampleOrder::new(items.len(), settings.seed);
+    // Any integer is a seed; negative ones wrap.
+    let order = SampleOrder::new(items.len(), settings.seed as u64);
     let inner_opts = ExecOptions {
         out_dir: opts.out_dir.clone(),
         threads: opts.threads,
@@ -261,9 +267,8 @@ fn train_inner(
                 "step {step}: no loss was computed (is the loss node connected to the samples?)"
             )));
         }
-        let lr = settings.lr_at(step);
         let stats = trainer
-            .step(lr, losses.len())
+            .step(step, settings.steps, losses.len())
             .map_err(|source| ExecError::Node {
                 node: "[train] optimiser".into(),
                 item: Some(format!("step {step}")),
@@ -280,7 +285,7 @@ fn train_inner(
         report.log.push(LossRow {
             step,
             loss,
-            lr,
+            lr: stats.lr,
             grad_norm: stats.grad_norm,
             seconds: offset + began.elapsed().as_secs_f64(),
         });
@@ -291,7 +296,8 @@ fn train_inner(
         write_log(&report.log)?;
         let done_here = (step + 1 - start) as f64;
         bar.set_message(format!(
-            "loss {loss:.4} lr {lr:.2e} {:.2} steps/s",
+            "loss {loss:.4} lr {:.2e} {:.2} steps/s",
+            stats.lr,
             done_here / began.elapsed().as_secs_f64().max(1e-9)
         ));
         bar.set_position((step + 1) as u64);
@@ -300,9 +306,10 @@ fn train_inner(
         if opts.progress && bar.is_hidden() && ((step + 1) % every == 0 || step + 1 == end) {
             let rate = done_here / began.elapsed().as_secs_f64().max(1e-9);
             eprintln!(
-                "train step {}/{}: loss {loss:.5} lr {lr:.2e} grad-norm {:.3} {rate:.2} steps/s eta {:.0} s",
+                "train step {}/{}: loss {loss:.5} lr {:.2e} grad-norm {:.3} {rate:.2} steps/s eta {:.0} s",
                 step + 1,
                 settings.steps,
+                stats.lr,
                 stats.grad_norm,
                 (end - step - 1) as f64 / rate.max(1e-9)
             );

@@ -35,8 +35,9 @@ pub struct Graph {
     pub edges: Vec<Edge>,
     /// Node indices in topological order.
     pub order: Vec<usize>,
-    /// The `[train]` table, when the graph has one (`mvsflow train`).
-    pub train: Option<crate::train::TrainSettings>,
+    /// The `[train]` table, validated against the executor's keys and the
+    /// registry's trainer, when the graph has one (`mvsflow train`).
+    pub train: Option<Params>,
     /// The GPU of the registry the graph was checked against.
     pub gpu: Arc<dyn crate::device::GpuProvider>,
 }

@@ -331,7 +331,9 @@ steps = 20
     let inc = g.nodes.iter().find(|n| n.id == "inc").unwrap();
     assert_eq!(inc.params.float("add").unwrap(), 7.0);
     let t = g.train.expect("[train] kept");
-    assert_eq!((t.steps, t.batch, t.lr), (20, 4, 0.5));
+    let train = crate::train::TrainLoop::from_params(&t).unwrap();
+    assert_eq!((train.steps, train.batch), (20, 4));
+    assert_eq!(t.float("lr").unwrap(), 0.5);
 }
 
 #[test]
@@ -358,17 +360,21 @@ fn extends_errors() {
 #[test]
 fn train_table_is_checked() {
     let text = diagnose(&format!(
-        "{OK}\n[train]\nsteps = 0\nlr = -1.0\nbetas = [0.9]\nwarmup = 1.5\nschedule = \"cosine\"\nbacth = 2\n"
+        "{OK}\n[train]\nsteps = 0\nlr = -1.0\nseed = \"x\"\nbacth = 2\n"
     ));
     for want in [
-        "[train] `steps`: expected optimiser steps (integer >= 1), found 0",
-        "[train] `lr`: expected peak learning rate (> 0), found -1",
-        "[train] `betas`: expected AdamW betas",
-        "[train] `warmup`: expected warm-up fraction",
-        "[train] `schedule`: expected \"one-cycle\" or \"constant\", found \"cosine\"",
+        "[train]: parameter `steps` = 0 is out of range [1, 1e12]",
+        "[train]: parameter `lr` = -1 is out of range [1e-12, 10]",
+        "[train]: parameter `seed` expects an integer, found a string",
         "unknown key `bacth` in [train]",
         "did you mean `batch`?",
     ] {
         assert!(text.contains(want), "missing {want:?} in:\n{text}");
     }
+    // The trainer's own rules, at the value.
+    let text = diagnose(&format!("{OK}\n[train]\nlr = 2.0\n"));
+    assert!(
+        text.contains("[train] `lr`: a test trainer takes lr <= 1"),
+        "{text}"
+    );
 }

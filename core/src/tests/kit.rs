@@ -279,6 +279,13 @@ pub fn registry() -> Registry {
     r.register(Arc::new(GatherF));
     r.register(Arc::new(WriteF));
     r.register(Arc::new(TextF));
+    r.set_trainer(crate::train::TrainerSpec {
+        params: vec![ParamSpec::float("lr", 1e-3, "Learning rate").range(1e-12, 10.0)],
+        validate: |p| match p.float("lr") {
+            Ok(lr) if lr > 1.0 => vec![Problem::param("lr", "a test trainer takes lr <= 1")],
+            _ => vec![],
+        },
+    });
     r
 }
 

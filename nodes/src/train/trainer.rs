@@ -14,13 +14,92 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor};
-use mvsflow_core::train::{CheckpointMeta, LossRow, StepStats};
-use mvsflow_core::{
-    NodeError, PortType, PortValue, Resources, TrainSettings, Trainer, TypedValue, Value,
-};
+use mvsflow_core::train::{CheckpointMeta, LossRow, StepStats, TrainLoop, TrainerSpec};
+use mvsflow_core::{NodeError, Params, PortType, Problem, Resources, Trainer, TypedValue, Value};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use crate::train::params::{NamedTensor, TrainSession, Trainable};
+
+mvsflow_core::param_enum! {
+    /// The learning-rate schedule.
+    pub enum Schedule {
+        /// Linear warm-up from lr/25 to lr over `warmup · steps`, then
+        /// linear decay to lr/25/1e4 (torch `OneCycleLR`, linear annealing).
+        OneCycle = "one-cycle",
+        /// `lr` at every step.
+        Constant = "constant",
+    }
+}
+
+mvsflow_core::node_params! {
+    /// The optimiser's keys of `[train]` (AdamW, schedule, clipping); the
+    /// defaults are the published CER-MVS configuration.
+    pub struct OptimiserParams {
+        /// Peak learning rate
+        pub lr: f64 = 2.5e-4, in [1e-12, 10.0];
+        /// AdamW decoupled weight decay
+        pub weight_decay: f64 = 5e-5, in [0.0, 1.0];
+        /// AdamW epsilon
+        pub eps: f64 = 1e-8, in [1e-30, 1.0];
+        /// AdamW betas, two numbers in [0, 1)
+        pub betas: Vec<f64> = [0.9, 0.999];
+        /// Warm-up fraction of the one-cycle schedule
+        pub warmup: f64 = 0.001, in [0.0, 0.999];
+        /// Learning-rate schedule
+        pub schedule: Schedule = Schedule::OneCycle;
+        /// Global gradient-norm clip (0 = off)
+        pub clip: f64 = 1.0, in [0.0, 1e12];
+    }
+}
+
+/// What the trainer adds to `[train]` (the registry hands it to validation).
+pub fn trainer_spec() -> TrainerSpec {
+    TrainerSpec {
+        params: OptimiserParams::specs(),
+        validate: |params| match OptimiserParams::from_params(params) {
+            Ok(p) if !betas_ok(&p.betas) => vec![
+                Problem::param(
+                    "betas",
+                    format!("AdamW betas are two numbers in [0, 1), found {:?}", p.betas),
+                )
+                .help("betas = [0.9, 0.999]"),
+            ],
+            _ => vec![],
+        },
+    }
+}
+
+fn betas_ok(b: &[f64]) -> bool {
+    b.len() == 2 && b.iter().all(|x| (0.0..1.0).contains(x))
+}
+
+impl OptimiserParams {
+    /// The learning rate of step `step` (0-based) of `total`.
+    pub fn lr_at(&self, step: usize, total: usize) -> f64 {
+        match self.schedule {
+            Schedule::Constant => self.lr,
+            Schedule::OneCycle => one_cycle(step, total, self.lr, self.warmup),
+        }
+    }
+}
+
+/// torch `OneCycleLR(max_lr, total, pct_start = warmup, anneal_strategy =
+/// "linear", div_factor = 25, final_div_factor = 1e4)` at `step`.
+pub fn one_cycle(step: usize, total: usize, max_lr: f64, warmup: f64) -> f64 {
+    let initial = max_lr / 25.0;
+    let min = initial / 1e4;
+    let up_end = warmup * total as f64 - 1.0;
+    let down_end = total.saturating_sub(1) as f64;
+    let t = step as f64;
+    if up_end > 0.0 && t <= up_end {
+        initial + (max_lr - initial) * t / up_end
+    } else {
+        let start = up_end.max(0.0);
+        let span = (down_end - start).max(1.0);
+        let pct = ((t - start) / span).clamp(0.0, 1.0);
+        max_lr + (min - max_lr) * pct
+    }
+}
 
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 pub const MODEL: &str = "model.safetensors";
@@ -53,7 +132,8 @@ pub struct BurnTrainer {
     /// The run's resources, where the nodes built for training registered
     /// their modules.
     resources: Option<Arc<Resources>>,
-    settings: TrainSettings,
+    /// The optimiser's settings, and the seed of the loop's.
+    optimiser: Option<OptimiserParams>,
     params: Vec<Arc<dyn Trainable>>,
     /// Sum of the batch's gradients per parameter key.
     accumulated: HashMap<String, Vec<f32>>,
@@ -96,17 +176,14 @@ impl BurnTrainer {
 }
 
 impl Trainer for BurnTrainer {
-    fn begin(
-        &mut self,
-        settings: &TrainSettings,
-        resources: Arc<Resources>,
-    ) -> Result<(), NodeError> {
-        self.settings = settings.clone();
+    fn begin(&mut self, params: &Params, resources: Arc<Resources>) -> Result<(), NodeError> {
+        let seed = TrainLoop::from_params(params)?.seed as u64;
+        self.optimiser = Some(OptimiserParams::from_params(params)?);
         self.resources = Some(resources);
         self.params.clear();
         // The initialisation of modules without a checkpoint follows the seed.
-        Device::flex().seed(settings.seed);
-        Device::flex().autodiff().seed(settings.seed);
+        Device::flex().seed(seed);
+        Device::flex().autodiff().seed(seed);
         Ok(())
     }
 
@@ -143,7 +220,12 @@ impl Trainer for BurnTrainer {
         Ok(value)
     }
 
-    fn step(&mut self, lr: f64, samples: usize) -> Result<StepStats, NodeError> {
+    fn step(&mut self, step: usize, total: usize, samples: usize) -> Result<StepStats, NodeError> {
+        let opt = self
+            .optimiser
+            .clone()
+            .ok_or_else(|| NodeError::msg("the trainer was not started (internal error)"))?;
+        let lr = opt.lr_at(step, total);
         let inv = 1.0 / samples.max(1) as f32;
         let mut sum_sq = 0f64;
         for g in self.accumulated.values_mut() {
@@ -159,20 +241,25 @@ impl Trainer for BurnTrainer {
             )));
         }
         // torch clip_grad_norm_: scale by max / (norm + 1e-6) when below 1.
-        let clip = self.settings.clip;
+        let clip = opt.clip;
         let coef = if clip > 0.0 {
             (clip / (norm + 1e-6)).min(1.0) as f32
         } else {
             1.0
         };
         self.adam_steps += 1;
-        let (b1, b2) = self.settings.betas;
+        let [b1, b2] = opt.betas[..] else {
+            return Err(NodeError::msg(format!(
+                "[train] betas must be two numbers, got {:?}",
+                opt.betas
+            )));
+        };
         let t = self.adam_steps as i32;
         let bc1 = 1.0 - b1.powi(t);
         let bc2_sqrt = (1.0 - b2.powi(t)).sqrt();
         let step_size = (lr / bc1) as f32;
-        let decay = (1.0 - lr * self.settings.weight_decay) as f32;
-        let eps = self.settings.eps as f32;
+        let decay = (1.0 - lr * opt.weight_decay) as f32;
+        let eps = opt.eps as f32;
         let (b1, b2) = (b1 as f32, b2 as f32);
         let bc2_sqrt = bc2_sqrt as f32;
         let params = self.params()?.to_vec();
@@ -205,7 +292,10 @@ impl Trainer for BurnTrainer {
             p.set(&updated)?;
         }
         self.accumulated.clear();
-        Ok(StepStats { grad_norm: norm })
+        Ok(StepStats {
+            lr,
+            grad_norm: norm,
+        })
     }
 
     fn save(
@@ -371,4 +461,22 @@ fn serialize(
 fn write(path: &PathBuf, bytes: &[u8]) -> Result<(), NodeError> {
     mvsflow_core::output::write_atomic(path, |w| w.write_all(bytes))
         .map_err(|e| NodeError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_cycle_warms_up_then_decays() {
+        let (total, max) = (1000, 1e-3);
+        assert!((one_cycle(0, total, max, 0.1) - max / 25.0).abs() < 1e-12);
+        assert!((one_cycle(99, total, max, 0.1) - max).abs() < 1e-12);
+        assert!(one_cycle(50, total, max, 0.1) < max);
+        assert!(one_cycle(500, total, max, 0.1) < max);
+        let last = one_cycle(999, total, max, 0.1);
+        assert!((last - max / 25.0 / 1e4).abs() < 1e-15, "{last}");
+        // A warm-up shorter than one step starts at the peak.
+        assert!((one_cycle(0, 100, max, 0.001) - max).abs() < 1e-12);
+    }
 }

@@ -181,10 +181,7 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
     if diags.has_errors() {
         return None;
     }
-    let train = flat
-        .train
-        .as_ref()
-        .map(|t| crate::train::TrainSettings::from_entries(t, diags));
+    let train = flat.train.as_ref().map(|t| check_train(t, registry, diags));
     if diags.has_errors() {
         return None;
     }

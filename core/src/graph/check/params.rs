@@ -1,6 +1,26 @@
 //! Checking a node's parameters against its descriptor (types, ranges, choices, paths) and its `device` and `weights` entries.
 
 use super::*;
+use crate::graph::tv::Entry;
+
+/// Whose parameters are checked: a node's, or the `[train]` table's.
+pub(super) enum Owner<'a> {
+    Node {
+        node: &'a FlatNode,
+        type_name: &'a str,
+    },
+    Train,
+}
+
+impl Owner<'_> {
+    /// How messages name the owner: "node `x`" or "[train]".
+    fn who(&self) -> String {
+        match self {
+            Owner::Node { node, .. } => format!("node `{}`", node.id),
+            Owner::Train => "[train]".into(),
+        }
+    }
+}
 
 pub(super) fn check_params(
     node: &FlatNode,
@@ -8,23 +28,89 @@ pub(super) fn check_params(
     type_name: &str,
     diags: &mut Diagnostics,
 ) -> Params {
+    check_entries(
+        &node.params,
+        specs,
+        &Owner::Node { node, type_name },
+        &node.graph_dir,
+        diags,
+    )
+}
+
+/// The `[train]` table against the executor's keys and the trainer's, with
+/// the trainer's own rules.
+pub(super) fn check_train(
+    entries: &[Entry],
+    registry: &Registry,
+    diags: &mut Diagnostics,
+) -> Params {
+    let mut specs = crate::train::TrainLoop::specs();
+    specs.extend(registry.trainer().params.iter().cloned());
+    let params = check_entries(entries, &specs, &Owner::Train, Path::new("."), diags);
+    if !diags.has_errors() {
+        for problem in (registry.trainer().validate)(&params) {
+            let loc = problem
+                .param
+                .as_ref()
+                .and_then(|p| entries.iter().find(|e| &e.key == p))
+                .map(|e| e.value.loc.clone());
+            let what = match &problem.param {
+                Some(p) => format!("[train] `{p}`"),
+                None => "[train]".into(),
+            };
+            let mut d = Diagnostic::error(format!("{what}: {}", problem.message));
+            if let Some(loc) = loc {
+                d = d.at_opt(loc.pair());
+            }
+            if let Some(h) = problem.help {
+                d = d.help(h);
+            }
+            diags.push(d);
+        }
+    }
+    params
+}
+
+/// `entries` checked against `specs`: every value of its declared type and
+/// range, unknown keys reported with a suggestion, defaults filled in.
+fn check_entries(
+    entries: &[Entry],
+    specs: &[ParamSpec],
+    owner: &Owner,
+    graph_dir: &Path,
+    diags: &mut Diagnostics,
+) -> Params {
+    let who = owner.who();
     let mut params = Params::new();
-    for e in &node.params {
+    for e in entries {
         let Some(spec) = specs.iter().find(|s| s.name == e.key) else {
             let mut names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
-            names.extend(RESERVED_NODE_KEYS.iter());
-            let d = Diagnostic::error(format!(
-                "node `{}`: unknown parameter `{}` for `{type_name}`",
-                node.id, e.key
-            ))
-            .at_opt(e.key_loc.pair());
-            let params_list: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
-            let d = d.did_you_mean(&e.key, &names);
-            diags.push(d.note(if params_list.is_empty() {
-                format!("`{type_name}` has no parameters")
-            } else {
-                format!("its parameters: {}", params_list.join(", "))
-            }));
+            let params_list = names.join(", ");
+            let (d, note) = match owner {
+                Owner::Node { type_name, .. } => {
+                    names.extend(RESERVED_NODE_KEYS.iter());
+                    (
+                        Diagnostic::error(format!(
+                            "{who}: unknown parameter `{}` for `{type_name}`",
+                            e.key
+                        )),
+                        if params_list.is_empty() {
+                            format!("`{type_name}` has no parameters")
+                        } else {
+                            format!("its parameters: {params_list}")
+                        },
+                    )
+                }
+                Owner::Train => (
+                    Diagnostic::error(format!("unknown key `{}` in [train]", e.key)),
+                    format!("[train] has the keys {params_list}"),
+                ),
+            };
+            diags.push(
+                d.at_opt(e.key_loc.pair())
+                    .did_you_mean(&e.key, &names)
+                    .note(note),
+            );
             continue;
         };
         if e.value
@@ -34,24 +120,28 @@ pub(super) fn check_params(
             // An unknown `${param}`: already reported where it was substituted.
             continue;
         }
-        if let Some(v) = convert(&e.value, spec, &node.id, &node.graph_dir, diags) {
+        if let Some(v) = convert(&e.value, spec, &who, graph_dir, diags) {
             params.insert(&spec.name, v);
         }
     }
     for spec in specs {
-        if params.get(&spec.name).is_some() || node.params.iter().any(|e| e.key == spec.name) {
+        if params.get(&spec.name).is_some() || entries.iter().any(|e| e.key == spec.name) {
             continue;
         }
-        match &spec.default {
-            Some(d) => params.insert(&spec.name, d.clone()),
-            None => diags.push(
+        match (&spec.default, owner) {
+            (Some(d), _) => params.insert(&spec.name, d.clone()),
+            (None, Owner::Node { node, .. }) => diags.push(
                 Diagnostic::error(format!(
-                    "node `{}`: missing required parameter `{}` ({})",
-                    node.id, spec.name, spec.ty
+                    "{who}: missing required parameter `{}` ({})",
+                    spec.name, spec.ty
                 ))
                 .at_opt(node.id_loc.pair())
                 .note(format!("`{}`: {}", spec.name, spec.doc)),
             ),
+            (None, Owner::Train) => diags.push(Diagnostic::error(format!(
+                "{who}: missing required key `{}` ({})",
+                spec.name, spec.ty
+            ))),
         }
     }
     params
@@ -60,7 +150,7 @@ pub(super) fn check_params(
 pub(super) fn convert(
     v: &Tv,
     spec: &ParamSpec,
-    node: &str,
+    who: &str,
     graph_dir: &Path,
     diags: &mut Diagnostics,
 ) -> Option<ParamValue> {
@@ -68,7 +158,7 @@ pub(super) fn convert(
     let mismatch = |diags: &mut Diagnostics| {
         diags.push(
             Diagnostic::error(format!(
-                "node `{node}`: parameter `{name}` expects {}, found {}",
+                "{who}: parameter `{name}` expects {}, found {}",
                 article(&spec.ty),
                 v.kind_name()
             ))
@@ -81,7 +171,7 @@ pub(super) fn convert(
             Some((lo, hi)) if !(lo..=hi).contains(&x) => {
                 diags.push(
                     Diagnostic::error(format!(
-                        "node `{node}`: parameter `{name}` = {x} is out of range {}",
+                        "{who}: parameter `{name}` = {x} is out of range {}",
                         crate::node::describe_range(lo, hi)
                     ))
                     .at_opt(v.loc.pair())
@@ -110,7 +200,7 @@ pub(super) fn convert(
             } else {
                 let names: Vec<&str> = choices.iter().map(String::as_str).collect();
                 let d = Diagnostic::error(format!(
-                    "node `{node}`: parameter `{name}` must be one of {}, found \"{s}\"",
+                    "{who}: parameter `{name}` must be one of {}, found \"{s}\"",
                     quoted_list(choices)
                 ))
                 .at_opt(v.loc.pair());
@@ -141,7 +231,7 @@ pub(super) fn convert(
                 };
                 diags.push(
                     Diagnostic::error(format!(
-                        "node `{node}`: parameter `{name}`: {what} `{}` {found}",
+                        "{who}: parameter `{name}`: {what} `{}` {found}",
                         p.display()
                     ))
                     .at_opt(v.loc.pair())
@@ -157,7 +247,7 @@ pub(super) fn convert(
                 let Some(s) = item.as_str() else {
                     diags.push(
                         Diagnostic::error(format!(
-                            "node `{node}`: parameter `{name}` expects a list of strings, found {} in it",
+                            "{who}: parameter `{name}` expects a list of strings, found {} in it",
                             item.kind_name()
                         ))
                         .at_opt(item.loc.pair()),
@@ -169,7 +259,7 @@ pub(super) fn convert(
                 {
                     let names: Vec<&str> = c.iter().map(String::as_str).collect();
                     let d = Diagnostic::error(format!(
-                        "node `{node}`: `{name}` entries must be among {}, found \"{s}\"",
+                        "{who}: `{name}` entries must be among {}, found \"{s}\"",
                         quoted_list(c)
                     ))
                     .at_opt(item.loc.pair());
@@ -180,7 +270,7 @@ pub(super) fn convert(
             }
             if out.is_empty() {
                 diags.push(
-                    Diagnostic::error(format!("node `{node}`: `{name}` must not be empty"))
+                    Diagnostic::error(format!("{who}: `{name}` must not be empty"))
                         .at_opt(v.loc.pair()),
                 );
                 return None;
