@@ -16,26 +16,44 @@ use crate::registry::Registry;
 use crate::tensor::{DType, HostData, TensorBuf, TensorData, TensorPort};
 use crate::value::{PortType, Scalar, Value};
 
+/// Why a value could not be encoded or decoded (a shard record that is
+/// truncated, of another version, or of the wrong port type).
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct CodecError(pub String);
+
+impl From<String> for CodecError {
+    fn from(m: String) -> Self {
+        CodecError(m)
+    }
+}
+
+impl From<&str> for CodecError {
+    fn from(m: &str) -> Self {
+        CodecError(m.to_string())
+    }
+}
+
 /// How values of one port type are written and read.
 pub trait PortCodec: Send + Sync {
     fn port_type(&self) -> PortType;
     /// Append `value` (of this port type) to `enc`.
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String>;
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError>;
     /// Read one value written by `encode`.
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String>;
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError>;
 }
 
 /// Where shared records go: a large part several values hold (a view's
 /// image, shared by every view set naming it) is written once per store.
 pub trait SharedSink {
     fn contains(&self, key: &str) -> bool;
-    fn put(&mut self, key: &str, bytes: Vec<u8>) -> Result<(), String>;
+    fn put(&mut self, key: &str, bytes: Vec<u8>) -> Result<(), CodecError>;
 }
 
 /// Where shared records come from when decoding.
 pub trait SharedSource: Sync {
     /// The bytes stored under `key`.
-    fn get(&self, key: &str) -> Result<Arc<Vec<u8>>, String>;
+    fn get(&self, key: &str) -> Result<Arc<Vec<u8>>, CodecError>;
 }
 
 /// Builds the bytes of one value.
@@ -109,8 +127,8 @@ impl<'s> Encoder<'s> {
     pub fn shared(
         &mut self,
         key: &str,
-        write: impl FnOnce(&mut Encoder) -> Result<(), String>,
-    ) -> Result<(), String> {
+        write: impl FnOnce(&mut Encoder) -> Result<(), CodecError>,
+    ) -> Result<(), CodecError> {
         self.str(key);
         if !self.shared.contains(key) {
             let mut inner = Encoder {
@@ -157,7 +175,7 @@ impl<'a> Decoder<'a> {
     pub fn position(&self) -> usize {
         self.pos
     }
-    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], CodecError> {
         let end = self
             .pos
             .checked_add(n)
@@ -173,71 +191,72 @@ impl<'a> Decoder<'a> {
         self.pos = end;
         Ok(s)
     }
-    fn array<const N: usize>(&mut self) -> Result<[u8; N], String> {
+    fn array<const N: usize>(&mut self) -> Result<[u8; N], CodecError> {
         let s = self.take(N)?;
         let mut a = [0u8; N];
         a.copy_from_slice(s);
         Ok(a)
     }
-    pub fn u8(&mut self) -> Result<u8, String> {
+    pub fn u8(&mut self) -> Result<u8, CodecError> {
         Ok(self.take(1)?[0])
     }
-    pub fn bool(&mut self) -> Result<bool, String> {
+    pub fn bool(&mut self) -> Result<bool, CodecError> {
         match self.u8()? {
             0 => Ok(false),
             1 => Ok(true),
-            b => Err(format!("expected a bool (0 or 1), found {b}")),
+            b => Err(format!("expected a bool (0 or 1), found {b}").into()),
         }
     }
-    pub fn u32(&mut self) -> Result<u32, String> {
+    pub fn u32(&mut self) -> Result<u32, CodecError> {
         Ok(u32::from_le_bytes(self.array()?))
     }
-    pub fn u64(&mut self) -> Result<u64, String> {
+    pub fn u64(&mut self) -> Result<u64, CodecError> {
         Ok(u64::from_le_bytes(self.array()?))
     }
-    pub fn usize(&mut self) -> Result<usize, String> {
+    pub fn usize(&mut self) -> Result<usize, CodecError> {
         let x = self.u64()?;
-        usize::try_from(x).map_err(|_| format!("length {x} does not fit this machine"))
+        usize::try_from(x).map_err(|_| format!("length {x} does not fit this machine").into())
     }
-    pub fn f32(&mut self) -> Result<f32, String> {
+    pub fn f32(&mut self) -> Result<f32, CodecError> {
         Ok(f32::from_le_bytes(self.array()?))
     }
-    pub fn f64(&mut self) -> Result<f64, String> {
+    pub fn f64(&mut self) -> Result<f64, CodecError> {
         Ok(f64::from_le_bytes(self.array()?))
     }
     /// A length that `elem` bytes per element must still fit in the buffer
     /// (so a corrupt length fails here, not in a huge allocation).
-    fn len_of(&mut self, elem: usize) -> Result<usize, String> {
+    fn len_of(&mut self, elem: usize) -> Result<usize, CodecError> {
         let n = self.usize()?;
         let left = self.buf.len() - self.pos;
         if n.checked_mul(elem).is_none_or(|b| b > left) {
             return Err(format!(
                 "truncated: a list of {n} elements of {elem} bytes at offset {}, {left} bytes left",
                 self.pos
-            ));
+            )
+            .into());
         }
         Ok(n)
     }
-    pub fn bytes(&mut self) -> Result<&'a [u8], String> {
+    pub fn bytes(&mut self) -> Result<&'a [u8], CodecError> {
         let n = self.len_of(1)?;
         self.take(n)
     }
-    pub fn str(&mut self) -> Result<String, String> {
+    pub fn str(&mut self) -> Result<String, CodecError> {
         let b = self.bytes()?;
-        String::from_utf8(b.to_vec()).map_err(|_| "a string is not UTF-8".to_string())
+        String::from_utf8(b.to_vec()).map_err(|_| "a string is not UTF-8".into())
     }
-    pub fn f32s(&mut self) -> Result<Vec<f32>, String> {
+    pub fn f32s(&mut self) -> Result<Vec<f32>, CodecError> {
         let n = self.len_of(4)?;
         let b = self.take(n * 4)?;
         Ok(b.chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect())
     }
-    pub fn f64s(&mut self) -> Result<Vec<f64>, String> {
+    pub fn f64s(&mut self) -> Result<Vec<f64>, CodecError> {
         let n = self.len_of(8)?;
         (0..n).map(|_| self.f64()).collect()
     }
-    pub fn u64s(&mut self) -> Result<Vec<u64>, String> {
+    pub fn u64s(&mut self) -> Result<Vec<u64>, CodecError> {
         let n = self.len_of(8)?;
         (0..n).map(|_| self.u64()).collect()
     }
@@ -245,8 +264,8 @@ impl<'a> Decoder<'a> {
     /// per store load and shared after.
     pub fn shared<T: Any + Send + Sync>(
         &mut self,
-        read: impl FnOnce(&mut Decoder) -> Result<T, String>,
-    ) -> Result<Arc<T>, String> {
+        read: impl FnOnce(&mut Decoder) -> Result<T, CodecError>,
+    ) -> Result<Arc<T>, CodecError> {
         let key = self.str()?;
         let cached = self
             .cache
@@ -265,7 +284,8 @@ impl<'a> Decoder<'a> {
                     return Err(format!(
                         "shared record `{key}`: {} bytes left over after the value",
                         bytes.len() - inner.position()
-                    ));
+                    )
+                    .into());
                 }
                 let v: Arc<dyn Any + Send + Sync> = Arc::new(v);
                 self.cache
@@ -277,7 +297,7 @@ impl<'a> Decoder<'a> {
             }
         };
         any.downcast::<T>()
-            .map_err(|_| format!("shared record `{key}` holds another type of value"))
+            .map_err(|_| format!("shared record `{key}` holds another type of value").into())
     }
 }
 
@@ -299,7 +319,7 @@ impl PortCodec for TensorPortCodec {
     fn port_type(&self) -> PortType {
         self.0.port_type()
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         let t = self.0.view(value)?;
         enc.u64s(&t.shape.iter().map(|&d| d as u64).collect::<Vec<_>>());
         match t.data {
@@ -325,7 +345,7 @@ impl PortCodec for TensorPortCodec {
         }
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         let shape = dec
             .u64s()?
             .into_iter()
@@ -343,7 +363,7 @@ impl PortCodec for TensorPortCodec {
                 )
             }
             3 => TensorData::U8(dec.bytes()?.to_vec()),
-            t => return Err(format!("unknown tensor element tag {t}")),
+            t => return Err(format!("unknown tensor element tag {t}").into()),
         };
         let want = self.0.dtype();
         let found = match &data {
@@ -356,9 +376,10 @@ impl PortCodec for TensorPortCodec {
             return Err(format!(
                 "a {} tensor is {want:?}, found {found:?}",
                 self.0.port_type()
-            ));
+            )
+            .into());
         }
-        self.0.value(TensorBuf { shape, data })
+        self.0.value(TensorBuf { shape, data }).map_err(CodecError)
     }
 }
 
@@ -369,14 +390,14 @@ impl PortCodec for ScalarCodec {
     fn port_type(&self) -> PortType {
         PortType("Scalar")
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         let s = value
             .downcast_ref::<Scalar>()
             .ok_or_else(|| format!("expected a Scalar, got a {}", value.port_type()))?;
         enc.f64(s.0);
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         Ok(Value::new(Scalar(dec.f64()?)))
     }
 }
@@ -401,24 +422,24 @@ impl SharedSink for MemoryShared {
     fn contains(&self, key: &str) -> bool {
         self.records.contains_key(key)
     }
-    fn put(&mut self, key: &str, bytes: Vec<u8>) -> Result<(), String> {
+    fn put(&mut self, key: &str, bytes: Vec<u8>) -> Result<(), CodecError> {
         self.records.insert(key.to_string(), Arc::new(bytes));
         Ok(())
     }
 }
 
 impl SharedSource for MemoryShared {
-    fn get(&self, key: &str) -> Result<Arc<Vec<u8>>, String> {
+    fn get(&self, key: &str) -> Result<Arc<Vec<u8>>, CodecError> {
         self.records
             .get(key)
             .cloned()
-            .ok_or_else(|| format!("no shared record `{key}`"))
+            .ok_or_else(|| CodecError::from(format!("no shared record `{key}`")))
     }
 }
 
 /// Encode `value` with `codec` and decode it again (in memory): what a
 /// shard and its gather do, for codec tests.
-pub fn round_trip(codec: &dyn PortCodec, value: &Value) -> Result<Value, String> {
+pub fn round_trip(codec: &dyn PortCodec, value: &Value) -> Result<Value, CodecError> {
     let mut shared = MemoryShared::default();
     let bytes = {
         let mut enc = Encoder::new(&mut shared);
@@ -466,13 +487,13 @@ mod tests {
         let a = dec.shared(|d| d.u64()).unwrap();
         // The second reference to the record: decoded once, then shared.
         let b = dec
-            .shared(|_| -> Result<u64, String> { panic!("decoded once, then cached") })
+            .shared(|_| -> Result<u64, CodecError> { panic!("decoded once, then cached") })
             .unwrap();
         assert_eq!(*a, 99);
         assert!(Arc::ptr_eq(&a, &b));
         assert!(dec.is_at_end());
         let e = dec.u8().unwrap_err();
-        assert!(e.contains("truncated"), "{e}");
+        assert!(e.0.contains("truncated"), "{e}");
 
         // A list length beyond the buffer fails before allocating.
         let mut shared = MemoryShared::default();
@@ -481,7 +502,7 @@ mod tests {
         let bytes = enc.into_bytes();
         let mut dec = Decoder::new(&bytes, &shared, &cache);
         let e = dec.f32s().unwrap_err();
-        assert!(e.contains("truncated"), "{e}");
+        assert!(e.0.contains("truncated"), "{e}");
     }
 
     #[test]

@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use image::RgbImage;
-use mvsflow_core::codec::{Decoder, Encoder, PortCodec, ScalarCodec};
+use mvsflow_core::codec::{CodecError, Decoder, Encoder, PortCodec, ScalarCodec};
 use mvsflow_core::{PortType, Registry, TypedValue, Value};
 use nalgebra::{Matrix3, Matrix4};
 
@@ -26,9 +26,9 @@ pub fn register(registry: &mut Registry) {
     registry.register_codec(Arc::new(MetricsCodec));
 }
 
-fn get<T: mvsflow_core::PortValue>(v: &Value, want: PortType) -> Result<&T, String> {
+fn get<T: mvsflow_core::PortValue>(v: &Value, want: PortType) -> Result<&T, CodecError> {
     v.downcast_ref::<T>()
-        .ok_or_else(|| format!("expected a {want}, got a {}", v.port_type()))
+        .ok_or_else(|| format!("expected a {want}, got a {}", v.port_type()).into())
 }
 
 /// A fast 64-bit hash of a byte string, 8 bytes a step (content identity
@@ -53,7 +53,7 @@ fn encode_camera(c: &Camera, enc: &mut Encoder) {
     enc.u32(c.height);
 }
 
-fn decode_camera(dec: &mut Decoder) -> Result<Camera, String> {
+fn decode_camera(dec: &mut Decoder) -> Result<Camera, CodecError> {
     let k = dec.f64s()?;
     let pose = dec.f64s()?;
     if k.len() != 9 || pose.len() != 16 {
@@ -61,7 +61,8 @@ fn decode_camera(dec: &mut Decoder) -> Result<Camera, String> {
             "a camera has 9 + 16 numbers, found {} + {}",
             k.len(),
             pose.len()
-        ));
+        )
+        .into());
     }
     Ok(Camera {
         pixel_from_cam: Matrix3::from_column_slice(&k),
@@ -77,20 +78,17 @@ fn encode_depth(d: &DepthMap, enc: &mut Encoder) {
     enc.f32s(&d.data);
 }
 
-fn decode_grid(dec: &mut Decoder, what: &str) -> Result<(u32, u32, Vec<f32>), String> {
+fn decode_grid(dec: &mut Decoder, what: &str) -> Result<(u32, u32, Vec<f32>), CodecError> {
     let width = dec.u32()?;
     let height = dec.u32()?;
     let data = dec.f32s()?;
     if data.len() as u64 != width as u64 * height as u64 {
-        return Err(format!(
-            "a {width}x{height} {what} holds {} values",
-            data.len()
-        ));
+        return Err(format!("a {width}x{height} {what} holds {} values", data.len()).into());
     }
     Ok((width, height, data))
 }
 
-fn decode_depth(dec: &mut Decoder) -> Result<DepthMap, String> {
+fn decode_depth(dec: &mut Decoder) -> Result<DepthMap, CodecError> {
     let (width, height, data) = decode_grid(dec, "depth map")?;
     Ok(DepthMap {
         width,
@@ -132,7 +130,7 @@ fn view_key(v: &View) -> String {
     format!("view/{}/{}/{h:016x}", v.index, v.name)
 }
 
-fn encode_view(v: &View, enc: &mut Encoder) -> Result<(), String> {
+fn encode_view(v: &View, enc: &mut Encoder) -> Result<(), CodecError> {
     enc.shared(&view_key(v), |e| {
         e.usize(v.index);
         e.str(&v.name);
@@ -159,7 +157,7 @@ fn encode_view(v: &View, enc: &mut Encoder) -> Result<(), String> {
     })
 }
 
-fn decode_view(dec: &mut Decoder) -> Result<Arc<View>, String> {
+fn decode_view(dec: &mut Decoder) -> Result<Arc<View>, CodecError> {
     dec.shared(|d| {
         let index = d.usize()?;
         let name = d.str()?;
@@ -196,7 +194,7 @@ impl PortCodec for ViewSetCodec {
     fn port_type(&self) -> PortType {
         ViewSet::PORT_TYPE
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         let s: &ViewSet = get(value, ViewSet::PORT_TYPE)?;
         encode_view(&s.reference, enc)?;
         enc.usize(s.neighbours.len());
@@ -206,7 +204,7 @@ impl PortCodec for ViewSetCodec {
         enc.f64(s.scale);
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         let reference = decode_view(dec)?;
         let n = dec.usize()?;
         let neighbours = (0..n)
@@ -227,11 +225,11 @@ impl PortCodec for DepthMapCodec {
     fn port_type(&self) -> PortType {
         DepthMap::PORT_TYPE
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         encode_depth(get(value, DepthMap::PORT_TYPE)?, enc);
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         Ok(Value::new(decode_depth(dec)?))
     }
 }
@@ -242,14 +240,14 @@ impl PortCodec for ErrorMapCodec {
     fn port_type(&self) -> PortType {
         ErrorMap::PORT_TYPE
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         let e: &ErrorMap = get(value, ErrorMap::PORT_TYPE)?;
         enc.u32(e.width);
         enc.u32(e.height);
         enc.f32s(&e.data);
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         let (width, height, data) = decode_grid(dec, "error map")?;
         Ok(Value::new(ErrorMap {
             width,
@@ -265,7 +263,7 @@ impl PortCodec for PointCloudCodec {
     fn port_type(&self) -> PortType {
         PointCloud::PORT_TYPE
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         let c: &PointCloud = get(value, PointCloud::PORT_TYPE)?;
         let flat: Vec<f32> = c.positions.iter().flatten().copied().collect();
         enc.f32s(&flat);
@@ -273,7 +271,7 @@ impl PortCodec for PointCloudCodec {
         enc.bytes(&colors);
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         let flat = dec.f32s()?;
         let colors = dec.bytes()?;
         if flat.len() % 3 != 0 || colors.len() % 3 != 0 {
@@ -292,7 +290,7 @@ impl PortCodec for DepthMetricsCodec {
     fn port_type(&self) -> PortType {
         DepthMetrics::PORT_TYPE
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         let m: &DepthMetrics = get(value, DepthMetrics::PORT_TYPE)?;
         enc.str(&m.view);
         enc.u64(m.gt_pixels);
@@ -304,7 +302,7 @@ impl PortCodec for DepthMetricsCodec {
         enc.u64s(&m.within_counts);
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         let m = DepthMetrics {
             view: dec.str()?,
             gt_pixels: dec.u64()?,
@@ -320,7 +318,8 @@ impl PortCodec for DepthMetricsCodec {
                 "{} thresholds but {} counts",
                 m.thresholds.len(),
                 m.within_counts.len()
-            ));
+            )
+            .into());
         }
         Ok(Value::new(m))
     }
@@ -332,7 +331,7 @@ impl PortCodec for MetricsCodec {
     fn port_type(&self) -> PortType {
         Metrics::PORT_TYPE
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         let m: &Metrics = get(value, Metrics::PORT_TYPE)?;
         enc.str(&m.title);
         enc.usize(m.entries.len());
@@ -347,7 +346,7 @@ impl PortCodec for MetricsCodec {
         }
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         let title = dec.str()?;
         let n = dec.usize()?;
         let mut entries = Vec::new();
@@ -358,7 +357,7 @@ impl PortCodec for MetricsCodec {
                 0 => Unit::Share,
                 1 => Unit::Length,
                 2 => Unit::Ratio,
-                u => return Err(format!("metric `{name}`: unknown unit tag {u}")),
+                u => return Err(format!("metric `{name}`: unknown unit tag {u}").into()),
             };
             entries.push(Metric { name, value, unit });
         }
@@ -468,7 +467,7 @@ mod tests {
 
         // A value of another type is refused by name.
         let e = round_trip(&DepthMapCodec, &Value::new(c)).unwrap_err();
-        assert_eq!(e, "expected a DepthMap, got a PointCloud");
+        assert_eq!(e.to_string(), "expected a DepthMap, got a PointCloud");
     }
 
     #[test]
@@ -482,6 +481,6 @@ mod tests {
         let cache = SharedCache::default();
         let mut dec = Decoder::new(&bytes, &shared, &cache);
         let e = DepthMapCodec.decode(&mut dec).err().unwrap();
-        assert_eq!(e, "a 3x2 depth map holds 5 values");
+        assert_eq!(e.to_string(), "a 3x2 depth map holds 5 values");
     }
 }

@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use image::RgbImage;
-use mvsflow_core::{PortType, PortValue, TypedValue};
+use mvsflow_core::{PortType, TypedValue};
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 
 /// A pinhole camera: intrinsics in pixels and a world-to-camera pose.

@@ -33,7 +33,7 @@ mod train;
 use progress::progress_bars;
 use scale_out::{ScaleOut, build_nodes_in_run};
 pub use scale_out::{run_gather, run_shard};
-use scheduler::{Scheduler, TaskInput, panic_message};
+use scheduler::{Scheduler, panic_message};
 pub use train::{LOSS_CSV, TrainFailure, TrainOptions, TrainReport, train};
 
 #[derive(Clone, Debug)]

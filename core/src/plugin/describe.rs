@@ -1,12 +1,11 @@
 //! A plugin's node descriptors, checked and turned into node factories.
 
 use std::ffi::c_void;
-use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use mvsflow_plugin_api as abi;
-use mvsflow_plugin_api::{MAX_DIMS, ParamKind, Status, StrRef, TensorView};
+use mvsflow_plugin_api::ParamKind;
 
 use super::*;
 

@@ -9,13 +9,12 @@
 //! ([`TensorPort`]), so core stays free of any one domain.
 
 use std::collections::HashSet;
-use std::ffi::c_void;
-use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::panic::catch_unwind;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use mvsflow_plugin_api as abi;
-use mvsflow_plugin_api::{MAX_DIMS, ParamKind, Status, StrRef, TensorView};
+use mvsflow_plugin_api::StrRef;
 
 use crate::graph::load::RESERVED_NODE_KEYS;
 use crate::node::{
@@ -24,7 +23,6 @@ use crate::node::{
 };
 use crate::param::{ParamType, ParamValue, Params};
 use crate::registry::Registry;
-use crate::value::{PortType, Value};
 
 mod call;
 mod describe;

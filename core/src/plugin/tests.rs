@@ -10,7 +10,7 @@ use mvsflow_plugin_api::{self as api, __Exported, __export};
 use super::*;
 use crate::device::Placement;
 use crate::output::OutputLog;
-use crate::value::PortValue;
+use crate::value::{PortType, PortValue, Value};
 
 /// A test tensor type: an H×W grid of f32.
 #[derive(Clone, Debug, PartialEq)]

@@ -23,7 +23,7 @@ use std::sync::{Arc, Mutex};
 
 use serde::{Deserialize, Serialize};
 
-use crate::codec::{self, Decoder, Encoder, SharedCache, SharedSink, SharedSource};
+use crate::codec::{self, CodecError, Decoder, Encoder, SharedCache, SharedSink, SharedSource};
 use crate::executor::ExecError;
 use crate::graph::{Graph, Rate};
 use crate::node::{Inputs, ItemKey, NodeKind};

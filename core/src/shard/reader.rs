@@ -9,7 +9,7 @@ pub(super) struct StoreSource {
 }
 
 impl SharedSource for StoreSource {
-    fn get(&self, key: &str) -> Result<Arc<Vec<u8>>, String> {
+    fn get(&self, key: &str) -> Result<Arc<Vec<u8>>, CodecError> {
         if let Some(b) = self
             .loaded
             .lock()
@@ -24,11 +24,11 @@ impl SharedSource for StoreSource {
             let bytes = match std::fs::read(&path) {
                 Ok(b) => b,
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
-                Err(e) => return Err(format!("cannot read {}: {e}", path.display())),
+                Err(e) => return Err(format!("cannot read {}: {e}", path.display()).into()),
             };
             let bad = |why: &str| format!("{}: {why}", path.display());
             if bytes.len() < 16 || &bytes[..8] != SHARED_MAGIC {
-                return Err(bad("not an mvsflow shared record"));
+                return Err(bad("not an mvsflow shared record").into());
             }
             let mut n = [0u8; 8];
             n.copy_from_slice(&bytes[8..16]);
@@ -54,7 +54,8 @@ impl SharedSource for StoreSource {
                 .map(|d| d.display().to_string())
                 .collect::<Vec<_>>()
                 .join(", ")
-        ))
+        )
+        .into())
     }
 }
 
@@ -289,7 +290,7 @@ pub(super) fn read_item(
     registry: &Registry,
     source: &StoreSource,
     cache: &SharedCache,
-) -> Result<Vec<(usize, Inputs)>, String> {
+) -> Result<Vec<(usize, Inputs)>, CodecError> {
     let bytes = std::fs::read(path).map_err(|e| format!("cannot read: {e}"))?;
     if bytes.len() < 8 || &bytes[..8] != ITEM_MAGIC {
         return Err("not an mvsflow shard item file".into());
@@ -301,7 +302,8 @@ pub(super) fn read_item(
         return Err(format!(
             "holds item {name} (index {index}), the manifest says {} (index {})",
             key.name, key.index
-        ));
+        )
+        .into());
     }
     let n = dec.u32()?;
     let mut by_node: BTreeMap<usize, Inputs> = BTreeMap::new();
@@ -313,7 +315,7 @@ pub(super) fn read_item(
         let stored = match dec.u8()? {
             0 => Stored::Payload(dec.bytes()?),
             1 => Stored::SameAs(dec.u32()? as usize),
-            t => return Err(format!("entry {k}: unknown entry tag {t}")),
+            t => return Err(format!("entry {k}: unknown entry tag {t}").into()),
         };
         let Some(&(g, _, _, _)) = ports
             .iter()
@@ -323,7 +325,8 @@ pub(super) fn read_item(
                 "holds input `{port}` of node `{node}`, which is not a per-view input of a \
                  gather node of graph `{}`",
                 graph.name
-            ));
+            )
+            .into());
         };
         let value = match stored {
             Stored::SameAs(first) => values
@@ -344,7 +347,7 @@ pub(super) fn read_item(
                 if !vdec.is_at_end() {
                     return Err(format!(
                         "node `{node}` input `{port}` ({ty}): bytes left over after the value"
-                    ));
+                    ).into());
                 }
                 value
             }
@@ -361,7 +364,8 @@ pub(super) fn read_item(
             return Err(format!(
                 "item {key} lacks input `{port}` of gather node `{}`",
                 graph.nodes[*g].id
-            ));
+            )
+            .into());
         }
     }
     Ok(by_node.into_iter().collect())

@@ -178,7 +178,7 @@ impl SharedSink for ShardWriter {
     fn contains(&self, key: &str) -> bool {
         self.shared_written.contains(key)
     }
-    fn put(&mut self, key: &str, bytes: Vec<u8>) -> Result<(), String> {
+    fn put(&mut self, key: &str, bytes: Vec<u8>) -> Result<(), CodecError> {
         let path = self
             .dir
             .join("shared")

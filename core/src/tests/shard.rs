@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use super::kit::{NUM, Num, recorded, registry, write_files};
-use crate::codec::{Decoder, Encoder, PortCodec};
+use crate::codec::{CodecError, Decoder, Encoder, PortCodec};
 use crate::executor::{self, ExecOptions};
 use crate::graph::{self, Graph};
 use crate::registry::Registry;
@@ -17,13 +17,13 @@ impl PortCodec for NumCodec {
     fn port_type(&self) -> PortType {
         NUM
     }
-    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), String> {
+    fn encode(&self, value: &Value, enc: &mut Encoder) -> Result<(), CodecError> {
         let n = value.downcast_ref::<Num>().ok_or("not a Num")?;
         enc.f64(n.x);
         enc.bytes(&n.payload);
         Ok(())
     }
-    fn decode(&self, dec: &mut Decoder) -> Result<Value, String> {
+    fn decode(&self, dec: &mut Decoder) -> Result<Value, CodecError> {
         Ok(Value::new(Num {
             x: dec.f64()?,
             payload: dec.bytes()?.to_vec(),

@@ -25,7 +25,7 @@
 
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, Port, PortSpec, PortType, PortValue, RunCtx, TypedValue,
+    Params, Port, PortType, RunCtx, TypedValue,
 };
 use serde::Serialize;
 

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, GatherInputs, GatherNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind,
-    Outputs, ParamSpec, Params, Port, PortSpec, RunCtx,
+    Outputs, Params, Port, RunCtx,
 };
 use serde::Serialize;
 

@@ -5,7 +5,7 @@
 
 use std::fmt::Write as _;
 
-use mvsflow_core::{PortType, PortValue, TypedValue};
+use mvsflow_core::{PortType, TypedValue};
 use serde::Serialize;
 
 pub mod cloud;

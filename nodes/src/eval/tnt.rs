@@ -7,8 +7,6 @@
 //! script's ICP refinement of the alignment (`run.py`, three passes), used
 //! when asked for (`refine = true`, `mvsflow eval --refine`).
 
-use std::path::Path;
-
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use mvsflow_core::NodeError;
 use nalgebra::{Matrix3, Vector3};

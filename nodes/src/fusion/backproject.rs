@@ -4,7 +4,7 @@
 
 use mvsflow_core::{
     BuildCtx, GatherInputs, GatherNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind,
-    Outputs, ParamSpec, Params, Port, PortSpec, RunCtx,
+    Outputs, Params, Port, RunCtx,
 };
 use rayon::prelude::*;
 

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, Port, PortSpec, RunCtx,
+    Params, Port, RunCtx,
 };
 
 use crate::formats::colormap::{colorize_depth, write_png};

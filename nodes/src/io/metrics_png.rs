@@ -9,7 +9,7 @@ use image::{Rgb, RgbImage};
 use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, Port, PortSpec, RunCtx,
+    Params, Port, RunCtx,
 };
 
 use crate::eval::{Metrics, Unit, format_value};

@@ -3,21 +3,19 @@
 //! (formats.md), one item per `pair.txt` reference view, with the scene-scale
 //! rule of cer-mvs-reference.md "Input preparation".
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use mvsflow_core::param::InputDir;
 use mvsflow_core::{
-    BuildCtx, ItemKey, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PathKind, Port, PortSpec, RunCtx, SourceNode,
+    BuildCtx, ItemKey, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs, Params,
+    Port, RunCtx, SourceNode,
 };
-use nalgebra::{Matrix3, Matrix4};
 
 use super::view_select::{ItemPlan, ScenePlan, ViewSpec};
-use crate::formats::mvsnet::{PairEntry, depth_file, extend_neighbours, parse_cam, parse_pair};
-use crate::scene::{self, Camera, DepthMap, ScaleRule, ViewSet};
+use crate::formats::mvsnet::{depth_file, extend_neighbours, parse_cam, parse_pair};
+use crate::scene::{Camera, DepthMap, ScaleRule, ViewSet};
 
 const VIEWS: Port<ViewSet> = Port::new("views", "A reference view and its neighbours");
 const DEPTH: Port<DepthMap> = Port::new(
@@ -259,7 +257,7 @@ mod tests {
     use super::*;
     use crate::io::view_select::testing::{params, write_image};
     use mvsflow_core::ParamValue;
-    use nalgebra::{Rotation3, Vector3};
+    use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
 
     fn k() -> Matrix3<f64> {
         Matrix3::new(10.0, 0.0, 4.0, 0.0, 10.0, 3.0, 0.0, 0.0, 1.0)

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, Port, PortSpec, RunCtx,
+    Params, Port, RunCtx,
 };
 
 use crate::formats::pfm::write_pfm;

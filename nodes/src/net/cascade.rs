@@ -6,7 +6,7 @@
 
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, Port, PortSpec, RunCtx,
+    Params, Port, RunCtx,
 };
 
 use crate::net::correlation::Hypotheses;

@@ -4,7 +4,7 @@
 
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, Outputs, Params,
-    Port, PortSpec, RunCtx,
+    Port, RunCtx,
 };
 
 use crate::net::encoder::{CONTEXT_DIM, Norm, split_context};

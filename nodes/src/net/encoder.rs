@@ -21,9 +21,9 @@ pub const CONTEXT_DIM: usize = 2 * CONTEXT_SPLIT;
 /// InstanceNorm2d epsilon (PyTorch default, used by the reference).
 const INSTANCE_NORM_EPS: f64 = 1e-5;
 
-/// The normalisation after each convolution. Neither kind has parameters,
-/// so it is not part of the module tree and is chosen per call.
 mvsflow_core::param_enum! {
+    /// The normalisation after each convolution. Neither kind has
+    /// parameters, so it is not part of the module tree and is chosen per call.
     pub enum Norm {
         /// InstanceNorm2d without affine and running statistics (eps 1e-5,
         /// biased variance): the feature encoder.

@@ -7,7 +7,7 @@ use burn::tensor::Tensor;
 use mvsflow_core::param::ParamField;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, Port, PortSpec, Problem, RunCtx, ValidateCtx,
+    Params, Port, Problem, RunCtx, ValidateCtx,
 };
 
 use crate::net::correlation::Aggregation;

@@ -2,7 +2,7 @@
 //! Tensors stay on the device that produced them.
 
 use burn::tensor::{Device, Tensor};
-use mvsflow_core::{PortType, PortValue, TypedValue};
+use mvsflow_core::{PortType, TypedValue};
 
 use crate::net::correlation::{Aggregation, CorrelationPyramid, Hypotheses};
 use crate::net::inputs::NetInput;

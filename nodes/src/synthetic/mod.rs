@@ -17,7 +17,7 @@ use rayon::prelude::*;
 use mvsflow_core::rng::{GOLDEN_GAMMA as GOLDEN, SplitMix64, mix64, unit_f64 as unit_from_hash};
 
 use crate::scene::{Camera, DepthMap, View};
-use geometry::{Shape, Surface, T_MIN, light_dir};
+use geometry::{Shape, Surface, light_dir};
 use texture::Texture;
 
 /// What the scene looks like; every field is a node parameter.

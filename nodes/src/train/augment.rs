@@ -12,7 +12,7 @@ use image::RgbImage;
 use image::imageops::{FilterType, crop_imm, resize};
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, Port, PortSpec, RunCtx,
+    Params, Port, RunCtx,
 };
 
 use crate::scene::{Camera, DepthMap, View, ViewSet};

@@ -4,15 +4,13 @@
 //! truncated depth, blended by a weight `w`, and summed over iterations with
 //! weights `gamma^(n-1-i)`. The paper's four variants differ only in `w`.
 
-use std::str::FromStr;
-
 use burn::tensor::Tensor;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
-/// The loss variants of the paper's ablation (Table 5): how disparity and
-/// depth errors are blended.
 mvsflow_core::param_enum! {
+    /// The loss variants of the paper's ablation (Table 4): how disparity
+    /// and depth errors are blended.
     pub enum LossVariant {
         /// `w = step / total_steps`, from disparity to depth (the published one).
         Dynamic = "dynamic",

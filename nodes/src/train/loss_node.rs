@@ -5,7 +5,7 @@
 use burn::tensor::{Tensor, TensorData};
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, Port, PortSpec, RunCtx,
+    Params, Port, RunCtx,
 };
 
 use crate::net::values::GruState;

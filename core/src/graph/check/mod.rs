@@ -9,7 +9,6 @@ use super::load::{Alias, FlatNode, Flattened, RESERVED_NODE_KEYS, Ref};
 use super::tv::{Loc, Tv, TvKind};
 use super::{Edge, Graph, GraphNode, Rate};
 use crate::device::DeviceChoice;
-use crate::diag::suggest;
 use crate::diag::{Diagnostic, Diagnostics};
 use crate::node::{NodeKind, ParamSpec};
 use crate::param::{ParamType, ParamValue, Params, PathKind, quoted_list};

@@ -33,16 +33,14 @@
 //! `null` in JSON), F = 0.
 
 use std::borrow::Cow;
-use std::collections::{HashMap, HashSet};
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use mvsflow_core::param::{InputFile, OutputPath};
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PathKind, Port, PortSpec, Problem, RunCtx, ValidateCtx,
+    Params, Port, Problem, RunCtx, ValidateCtx,
 };
-use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::eval::cloud::{Decimation, Point, decimate, finite_points, nearest_distances, voxel_of};

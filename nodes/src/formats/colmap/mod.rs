@@ -13,8 +13,8 @@ mod binary;
 #[cfg(test)]
 mod tests;
 mod text;
-pub use binary::*;
-pub use text::*;
+use binary::*;
+use text::*;
 
 super::format_error!(
     /// A COLMAP model file that cannot be read.

@@ -35,7 +35,7 @@ use burn::tensor::Device;
 use image::RgbImage;
 use mvsflow_core::{
     BuildCtx, GatherInputs, GatherNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind,
-    Outputs, ParamSpec, Params, Placement, Port, PortSpec, Problem, RunCtx, ValidateCtx,
+    Outputs, Params, Placement, Port, Problem, RunCtx, ValidateCtx,
 };
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 use rayon::prelude::*;
@@ -52,8 +52,8 @@ mod reference;
 #[cfg(test)]
 mod tests;
 pub use bisection::*;
-pub use consistency::*;
-pub use frame::*;
+use consistency::*;
+use frame::*;
 pub use reference::*;
 
 const DEPTH: Port<DepthMap> = Port::new(

@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 
 use mvsflow_core::param::InputDir;
 use mvsflow_core::{
-    BuildCtx, ItemKey, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
-    ParamSpec, Params, PathKind, Port, PortSpec, RunCtx, SourceNode,
+    BuildCtx, ItemKey, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs, Params,
+    Port, RunCtx, SourceNode,
 };
 use nalgebra::{Matrix3, Vector3};
 
@@ -18,7 +18,7 @@ use super::view_select::{
     ItemPlan, ScenePlan, ViewSpec, percentile, top_neighbours, triangulation_weight,
 };
 use crate::formats::colmap::{CameraModel, ColmapCamera, ColmapImage, ColmapModel};
-use crate::scene::{self, Camera, ScaleRule, ViewSet};
+use crate::scene::{Camera, ScaleRule, ViewSet};
 
 #[cfg(test)]
 mod tests;

@@ -24,7 +24,7 @@ use image::RgbImage;
 use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, GatherInputs, GatherNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind,
-    Outputs, ParamSpec, Params, Port, PortSpec, RunCtx,
+    Outputs, Params, Port, RunCtx,
 };
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;

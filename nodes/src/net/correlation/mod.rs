@@ -4,7 +4,6 @@
 //! the hypothesis-axis pyramid, and the per-iteration lookup with aggregation.
 
 use std::ops::Range;
-use std::str::FromStr;
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
