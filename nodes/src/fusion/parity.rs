@@ -378,7 +378,7 @@ pub fn check_fusion(dir: &Path, geometry: Geometry) -> Result<Vec<Line>, String>
         keep_maps: true,
         ..meta.params()
     };
-    let out = dcc_stitch_with(&inputs, &params, geometry)?;
+    let out = dcc_stitch_with(&inputs, &params, geometry).map_err(|e| e.to_string())?;
     for (k, ((e, fractions, raised), step)) in meta.steps.iter().zip(&out.steps).enumerate() {
         let got: Vec<f64> = step
             .fractions

@@ -152,10 +152,11 @@ pub fn run_single(spec: &str, repeats: usize, threads: usize) -> Result<serde_js
             let run = || -> Result<(f64, usize, f64, Option<f64>), String> {
                 let (t, cpu) = (Instant::now(), cpu_seconds());
                 let out = if which == "plain" {
-                    dcc_stitch_reference(&ins, &c.params)?
+                    dcc_stitch_reference(&ins, &c.params)
                 } else {
-                    dcc_stitch_with(&ins, &c.params, geometry.clone())?
-                };
+                    dcc_stitch_with(&ins, &c.params, geometry.clone())
+                }
+                .map_err(|e| e.to_string())?;
                 let cpu = cpu_seconds().zip(cpu).map(|(b, a)| b - a);
                 Ok((
                     t.elapsed().as_secs_f64(),

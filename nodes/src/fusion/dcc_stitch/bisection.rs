@@ -59,7 +59,7 @@ pub(super) fn prepare<'a>(
     inputs: &'a [StitchInput<'a>],
     params: &StitchParams,
     geometry: Geometry,
-) -> Result<Prepared<'a>, String> {
+) -> Result<Prepared<'a>, StitchError> {
     let mut frames = Vec::with_capacity(inputs.len());
     for inp in inputs {
         let f = frame(inp.view, inp.depth, params.rescale)
@@ -73,7 +73,8 @@ pub(super) fn prepare<'a>(
                 "view `{}`: source index {bad} is out of range ({} views)",
                 inp.view.name,
                 inputs.len()
-            ));
+            )
+            .into());
         }
     }
     Ok(Prepared {
@@ -89,8 +90,8 @@ impl Prepared<'_> {
     pub(super) fn with_reprojections<T>(
         &self,
         r: usize,
-        run: impl FnOnce(&[f32], &Reprojections) -> Result<T, String>,
-    ) -> Result<T, String> {
+        run: impl FnOnce(&[f32], &Reprojections) -> Result<T, StitchError>,
+    ) -> Result<T, StitchError> {
         let inp = &self.inputs[r];
         let ref_map = stitch_depth(inp.depth, &self.frames[r]);
         let maps: Vec<Cow<[f32]>> = inp
@@ -140,7 +141,7 @@ impl Prepared<'_> {
     /// exponents j < c; and per pixel `c - 1` (u16: half a depth map per
     /// view), so the final pass knows which pixels are kept without
     /// checking them again.
-    pub(super) fn grid_histograms(&self, grid: usize) -> Result<Vec<ViewHistogram>, String> {
+    pub(super) fn grid_histograms(&self, grid: usize) -> Result<Vec<ViewHistogram>, StitchError> {
         let tables: Vec<Thresholds> = (0..grid)
             .map(|j| Thresholds::at(grid_exponent(j, grid)))
             .collect();
@@ -184,7 +185,7 @@ impl Prepared<'_> {
         exponent: f64,
         keep_maps: bool,
         known: Option<(&[Vec<u16>], usize)>,
-    ) -> Result<Vec<ViewOutput>, String> {
+    ) -> Result<Vec<ViewOutput>, StitchError> {
         let t = Thresholds::at(exponent);
         (0..self.inputs.len())
             .into_par_iter()
@@ -307,7 +308,7 @@ pub(super) fn fraction(kept: usize, pixels: usize) -> f64 {
 
 /// The stitch: bisection (or the fixed exponent), then the points of the
 /// final exponent, cropped to the bounding box.
-pub fn dcc_stitch(inputs: &[StitchInput], params: &StitchParams) -> Result<Stitched, String> {
+pub fn dcc_stitch(inputs: &[StitchInput], params: &StitchParams) -> Result<Stitched, StitchError> {
     dcc_stitch_with(inputs, params, Geometry::Exact)
 }
 
@@ -316,7 +317,7 @@ pub fn dcc_stitch_with(
     inputs: &[StitchInput],
     params: &StitchParams,
     geometry: Geometry,
-) -> Result<Stitched, String> {
+) -> Result<Stitched, StitchError> {
     let prep = prepare(inputs, params, geometry)?;
     let has_sources: Vec<bool> = inputs.iter().map(|i| !i.sources.is_empty()).collect();
     let mut steps = Vec::new();
@@ -326,10 +327,9 @@ pub fn dcc_stitch_with(
         Some(e) => e,
         None => {
             if params.steps > 16 {
-                return Err(format!(
-                    "{} bisection steps: at most 16 are supported",
-                    params.steps
-                ));
+                return Err(
+                    format!("{} bisection steps: at most 16 are supported", params.steps).into(),
+                );
             }
             let grid = 1usize << params.steps;
             let (hists, first): (Vec<Vec<u64>>, Vec<Vec<u16>>) =

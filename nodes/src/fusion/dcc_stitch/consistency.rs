@@ -183,7 +183,7 @@ impl<'a> Pair<'a> {
         s: &Frame,
         map: &'a [f32],
         names: (&str, &str),
-    ) -> Result<Self, String> {
+    ) -> Result<Self, StitchError> {
         let kr_inv = r
             .pixel_from_cam
             .try_inverse()

@@ -18,14 +18,15 @@ pub(super) struct Frame {
     pub(super) crop_cols: bool,
 }
 
-pub(super) fn frame(view: &View, depth: &DepthMap, rescale: f64) -> Result<Frame, String> {
+pub(super) fn frame(view: &View, depth: &DepthMap, rescale: f64) -> Result<Frame, StitchError> {
     let cam = &view.camera;
     if view.image.dimensions() != (cam.width, cam.height) {
         let (w, h) = view.image.dimensions();
         return Err(format!(
             "image is {w}x{h} but the camera is {}x{}",
             cam.width, cam.height
-        ));
+        )
+        .into());
     }
     if depth.width == 0
         || depth.height == 0
@@ -36,7 +37,8 @@ pub(super) fn frame(view: &View, depth: &DepthMap, rescale: f64) -> Result<Frame
             depth.width,
             depth.height,
             depth.data.len()
-        ));
+        )
+        .into());
     }
     // Python `int(w * rescale)`.
     let width = (depth.width as f64 * rescale) as usize;
@@ -45,7 +47,8 @@ pub(super) fn frame(view: &View, depth: &DepthMap, rescale: f64) -> Result<Frame
         return Err(format!(
             "depth map of {}x{} rescaled by {rescale} is empty",
             depth.width, depth.height
-        ));
+        )
+        .into());
     }
     let (iw, ih) = (cam.width as f64, cam.height as f64);
     let mut scale = height as f64 / ih;
@@ -69,7 +72,8 @@ pub(super) fn frame(view: &View, depth: &DepthMap, rescale: f64) -> Result<Frame
             "depth map is {}x{} (stitched at {width}x{height}) but the camera is {}x{}: \
              the aspect ratios differ",
             depth.width, depth.height, cam.width, cam.height
-        ));
+        )
+        .into());
     }
     let crop = (excess / 2.0).ceil() as usize;
     let mut k = cam.pixel_from_cam;
@@ -141,7 +145,7 @@ pub(super) fn stitch_colours(image: &RgbImage, f: &Frame) -> Vec<[u8; 3]> {
     out
 }
 
-pub(super) fn invert(m: &Matrix4<f64>, name: &str) -> Result<Matrix4<f64>, String> {
+pub(super) fn invert(m: &Matrix4<f64>, name: &str) -> Result<Matrix4<f64>, StitchError> {
     m.try_inverse()
-        .ok_or_else(|| format!("view `{name}`: camera pose is not invertible"))
+        .ok_or_else(|| format!("view `{name}`: camera pose is not invertible").into())
 }

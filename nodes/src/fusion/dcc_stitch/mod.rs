@@ -158,6 +158,24 @@ pub struct Stitched {
     pub maps: Option<Vec<ViewMaps>>,
 }
 
+/// Why the stitch could not run: a view whose image, camera or depth map
+/// do not fit together, or a source the kernel could not reproject.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct StitchError(pub String);
+
+impl From<String> for StitchError {
+    fn from(m: String) -> Self {
+        StitchError(m)
+    }
+}
+
+impl From<&str> for StitchError {
+    fn from(m: &str) -> Self {
+        StitchError(m.to_string())
+    }
+}
+
 mvsflow_core::node_params! {
     /// Parameters of `fusion.dcc_stitch`.
     pub struct DccStitchParams {
@@ -308,7 +326,8 @@ pub fn stitch_views(
             sources: srcs,
         });
     }
-    let out = dcc_stitch_with(&inputs, params, geometry).map_err(fail)?;
+    let out = dcc_stitch_with(&inputs, params, geometry)
+        .map_err(|e| NodeError::from_source(e).context(node))?;
     if out.cloud.is_empty() {
         warnings.push(format!(
             "{node}: no point passed the consistency check (e = {}); kept fractions: {}; \

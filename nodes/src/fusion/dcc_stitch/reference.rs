@@ -10,7 +10,7 @@ use super::*;
 pub fn dcc_stitch_reference(
     inputs: &[StitchInput],
     params: &StitchParams,
-) -> Result<Stitched, String> {
+) -> Result<Stitched, StitchError> {
     let prep = prepare(inputs, params, Geometry::Exact)?;
     let maps: Vec<Vec<f32>> = (0..inputs.len())
         .map(|r| stitch_depth(inputs[r].depth, &prep.frames[r]).into_owned())
