@@ -25,6 +25,26 @@ fn run(dir: &Path, graph: &str) -> String {
     ))
 }
 
+/// The error lines of `err` for a snapshot: the temporary directory written
+/// as `<dir>`, and the item that failed first (views run in parallel) as
+/// `<item>`; log lines (timestamped) are left out.
+fn normalised(err: &str, dir: &Path) -> String {
+    err.lines()
+        .filter(|l| l.starts_with("error:"))
+        .map(|l| {
+            let l = l.replace(dir.to_str().unwrap(), "<dir>");
+            match l.split_once(" on item ") {
+                Some((head, rest)) => match rest.split_once(':') {
+                    Some((_, tail)) => format!("{head} on item <item>:{tail}"),
+                    None => l.clone(),
+                },
+                None => l,
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
 fn mvsnet_dir() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     write_mvsnet(&dir.path().join("scene"), &small_scene(3));
@@ -89,6 +109,7 @@ fn cam_txt_with_11_numbers() {
         err.contains("00000001_cam.txt") && err.contains("11"),
         "{err}"
     );
+    insta::assert_snapshot!(normalised(&err, dir.path()));
 }
 
 #[test]
@@ -117,6 +138,7 @@ fn corrupt_image() {
     .unwrap();
     let err = run(dir.path(), MVSNET_GRAPH);
     assert!(err.contains("00000001.png"), "{err}");
+    insta::assert_snapshot!(normalised(&err, dir.path()));
 }
 
 #[test]
@@ -129,6 +151,7 @@ fn pair_txt_naming_missing_view() {
     std::fs::write(&pair, text).unwrap();
     let err = run(dir.path(), MVSNET_GRAPH);
     assert!(err.contains("pair.txt") && err.contains('7'), "{err}");
+    insta::assert_snapshot!(normalised(&err, dir.path()));
 }
 
 #[test]
@@ -149,6 +172,7 @@ fn truncated_cameras_bin() {
         err.contains("cameras.bin") && err.contains("truncated"),
         "{err}"
     );
+    insta::assert_snapshot!(normalised(&err, dir.path()));
 }
 
 #[test]
@@ -184,6 +208,7 @@ fn image_size_differs_from_camera() {
         .unwrap();
     let err = run(dir.path(), COLMAP_GRAPH);
     assert!(err.contains("view_1.png") && err.contains("40"), "{err}");
+    insta::assert_snapshot!(normalised(&err, dir.path()));
 }
 
 #[test]

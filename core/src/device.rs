@@ -78,13 +78,28 @@ pub struct GpuContext {
 /// provides its own, so one device and one wgpu exist.
 pub trait GpuProvider: Send + Sync {
     /// The GPU, or why there is none.
-    fn gpu(&self) -> Result<Arc<GpuContext>, String>;
+    fn gpu(&self) -> Result<Arc<GpuContext>, GpuError>;
+}
+
+/// Why no GPU could be had. Cloneable because a provider creates its
+/// device once and answers every later request with the same outcome; the
+/// driver's own error is kept as its text for that reason.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum GpuError {
+    #[error("GPU disabled by MVSFLOW_NO_GPU")]
+    DisabledByEnv,
+    #[error("mvsflow was built without the `gpu` feature")]
+    NotBuilt,
+    #[error("no GPU adapter found ({0}); install a Vulkan, Metal or DX12 driver")]
+    NoAdapter(String),
+    #[error("GPU adapter `{adapter}` refused a device: {reason}")]
+    DeviceRefused { adapter: String, reason: String },
 }
 
 /// `MVSFLOW_NO_GPU=1` hides any adapter (to test the CPU fallback).
-pub fn gpu_disabled_by_env() -> Result<(), String> {
+pub fn gpu_disabled_by_env() -> Result<(), GpuError> {
     if std::env::var_os("MVSFLOW_NO_GPU").is_some_and(|v| v != "0") {
-        Err("GPU disabled by MVSFLOW_NO_GPU".into())
+        Err(GpuError::DisabledByEnv)
     } else {
         Ok(())
     }
@@ -94,11 +109,11 @@ pub fn gpu_disabled_by_env() -> Result<(), String> {
 /// by this provider (and the registries that share it).
 #[derive(Default)]
 pub struct WgpuProvider {
-    context: OnceLock<Result<Arc<GpuContext>, String>>,
+    context: OnceLock<Result<Arc<GpuContext>, GpuError>>,
 }
 
 impl GpuProvider for WgpuProvider {
-    fn gpu(&self) -> Result<Arc<GpuContext>, String> {
+    fn gpu(&self) -> Result<Arc<GpuContext>, GpuError> {
         self.context
             .get_or_init(|| {
                 gpu_disabled_by_env()?;
@@ -109,22 +124,23 @@ impl GpuProvider for WgpuProvider {
 }
 
 #[cfg(feature = "gpu")]
-fn create_gpu() -> Result<GpuContext, String> {
+fn create_gpu() -> Result<GpuContext, GpuError> {
     let instance =
         wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
         power_preference: wgpu::PowerPreference::HighPerformance,
         ..Default::default()
     }))
-    .map_err(|e| {
-        format!("no GPU adapter found (wgpu: {e}); install a Vulkan, Metal or DX12 driver")
-    })?;
+    .map_err(|e| GpuError::NoAdapter(format!("wgpu: {e}")))?;
     let info = adapter.get_info();
     let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
         label: Some("mvsflow"),
         ..Default::default()
     }))
-    .map_err(|e| format!("GPU adapter `{}` refused a device: {e}", info.name))?;
+    .map_err(|e| GpuError::DeviceRefused {
+        adapter: info.name.clone(),
+        reason: e.to_string(),
+    })?;
     let name = format!("{} ({:?})", info.name, info.backend);
     tracing::info!(adapter = %name, "GPU device created");
     let software = info.device_type == wgpu::DeviceType::Cpu;
@@ -139,6 +155,6 @@ fn create_gpu() -> Result<GpuContext, String> {
 }
 
 #[cfg(not(feature = "gpu"))]
-fn create_gpu() -> Result<GpuContext, String> {
-    Err("mvsflow was built without the `gpu` feature".into())
+fn create_gpu() -> Result<GpuContext, GpuError> {
+    Err(GpuError::NotBuilt)
 }

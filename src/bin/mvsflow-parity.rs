@@ -196,7 +196,7 @@ fn devices(choice: &str) -> Result<Vec<(&'static str, Device)>, String> {
         match mvsflow_nodes::tensor::device::gpu_burn_device() {
             Ok(d) => out.push(("gpu", d)),
             Err(e) if choice == "all" => eprintln!("note: no GPU run: {e}"),
-            Err(e) => return Err(e),
+            Err(e) => return Err(e.to_string()),
         }
     }
     Ok(out)

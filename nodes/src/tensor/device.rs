@@ -7,13 +7,13 @@
 use burn::backend::DispatchDevice;
 use burn::tensor::Device;
 use mvsflow_core::Placement;
-use mvsflow_core::device::{GpuProvider, gpu_disabled_by_env};
+use mvsflow_core::device::{GpuError, GpuProvider, gpu_disabled_by_env};
 
 /// burn's wgpu device and core's handles to it. burn keeps one wgpu runtime
 /// per device in its own process-wide state, so the device is process state
 /// (not run state): made once, on the first request of any registry.
 #[cfg(feature = "gpu")]
-type BurnGpuState = Result<(Device, std::sync::Arc<mvsflow_core::GpuContext>), String>;
+type BurnGpuState = Result<(Device, std::sync::Arc<mvsflow_core::GpuContext>), GpuError>;
 #[cfg(feature = "gpu")]
 static BURN_GPU: std::sync::OnceLock<BurnGpuState> = std::sync::OnceLock::new();
 
@@ -21,7 +21,7 @@ static BURN_GPU: std::sync::OnceLock<BurnGpuState> = std::sync::OnceLock::new();
 pub struct BurnGpu;
 
 impl GpuProvider for BurnGpu {
-    fn gpu(&self) -> Result<std::sync::Arc<mvsflow_core::GpuContext>, String> {
+    fn gpu(&self) -> Result<std::sync::Arc<mvsflow_core::GpuContext>, GpuError> {
         gpu_disabled_by_env()?;
         #[cfg(feature = "gpu")]
         {
@@ -35,16 +35,16 @@ impl GpuProvider for BurnGpu {
         }
         #[cfg(not(feature = "gpu"))]
         {
-            Err("mvsflow was built without the `gpu` feature".into())
+            Err(GpuError::NotBuilt)
         }
     }
 }
 
 #[cfg(feature = "gpu")]
-fn create_gpu() -> Result<(Device, mvsflow_core::GpuContext), String> {
+fn create_gpu() -> Result<(Device, mvsflow_core::GpuContext), GpuError> {
     let (device, setup) = Device::wgpu_options()
         .init_with_setup()
-        .map_err(|e| format!("no GPU adapter ({e})"))?;
+        .map_err(|e| GpuError::NoAdapter(e.to_string()))?;
     let info = setup.adapter.get_info();
     let ctx = mvsflow_core::GpuContext {
         name: format!("{} ({:?})", info.name, info.backend),
@@ -84,7 +84,7 @@ pub fn burn_device(placement: &Placement) -> Device {
 
 /// The process GPU as a burn device (created on first use), or why there is
 /// none. For tools that pick a device themselves (parity, benchmark).
-pub fn gpu_burn_device() -> Result<Device, String> {
+pub fn gpu_burn_device() -> Result<Device, GpuError> {
     #[cfg(feature = "gpu")]
     {
         let ctx = BurnGpu.gpu()?;
@@ -92,7 +92,7 @@ pub fn gpu_burn_device() -> Result<Device, String> {
     }
     #[cfg(not(feature = "gpu"))]
     {
-        Err("this build has no GPU support (feature `gpu` off)".into())
+        Err(GpuError::NotBuilt)
     }
 }
 

@@ -145,7 +145,9 @@ pub fn run_single(spec: &str, repeats: usize, threads: usize) -> Result<serde_js
             let ins = inputs(&c);
             // `gpu`: the reprojections in the f32 kernel on wgpu.
             let geometry = if which == "gpu" {
-                Geometry::Kernel(mvsflow_nodes::tensor::device::gpu_burn_device()?)
+                Geometry::Kernel(
+                    mvsflow_nodes::tensor::device::gpu_burn_device().map_err(|e| e.to_string())?,
+                )
             } else {
                 Geometry::Exact
             };

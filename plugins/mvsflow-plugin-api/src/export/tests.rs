@@ -1,4 +1,5 @@
 use super::*;
+use crate::{DType, OwnedStr};
 
 fn double(inputs: &Inputs, params: &Params) -> Result<Outputs, String> {
     let t = inputs.tensor("x")?;
