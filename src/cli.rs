@@ -37,7 +37,8 @@ pub(crate) enum Command {
         /// Skip items whose outputs already exist.
         #[arg(long)]
         resume: bool,
-        /// Bound on memory held by items in flight, e.g. 512M, 4G.
+        /// Bound on the run's memory, e.g. 512M, 4G: half for the items in
+        /// flight, half for the per-image store (features computed once per image).
         #[arg(long, value_name = "SIZE", value_parser = parse_bytes)]
         memory_budget: Option<u64>,
         /// Most views in flight at once.

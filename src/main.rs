@@ -245,6 +245,10 @@ fn main() -> ExitCode {
                         out_dir.display()
                     );
                     print!("{}", output::summarize(&out_dir, &report.files));
+                    let (store, capacity) = report.image_store;
+                    if store.computed > 0 {
+                        println!("{}", store.summary(capacity));
+                    }
                     ExitCode::SUCCESS
                 }
                 Err(failure) => {

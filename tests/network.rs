@@ -55,6 +55,29 @@ fn network_graph_equals_network_function() {
         &format!("weights={}", weights.display()),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // Each image's features once, through the per-image store: 3 images,
+    // each in 3 view sets (the other 6 uses are reused, or computed again
+    // by a view running at the same time); the comparison below (with
+    // every view set encoded as one batch) shows that this is exact.
+    let printed = crate::common::stdout(&o);
+    let line = printed
+        .lines()
+        .find(|l| l.starts_with("per-image store: "))
+        .unwrap_or_else(|| panic!("no store summary in {printed}"));
+    let count = |what: &str| -> u64 {
+        let at = line
+            .find(what)
+            .unwrap_or_else(|| panic!("{what} in {line}"));
+        line[..at]
+            .split_whitespace()
+            .last()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    assert_eq!(count(" computed,"), 3, "{line}");
+    assert_eq!(count(" reused") + count(" computed twice"), 6, "{line}");
+    assert_eq!(count(" evicted"), 0, "{line}");
 
     let scene = SyntheticScene::new(SceneParams {
         width: 64,
@@ -80,8 +103,8 @@ fn network_graph_equals_network_function() {
             scale,
         };
         let input = prepare(&views, 1.0, &device).unwrap();
-        let v = input.poses.len();
-        let (poses, ks) = input.camera_tensors(&device);
+        let v = input.cameras.poses.len();
+        let (poses, ks) = input.cameras.camera_tensors(&device);
         let [_, c, h, w] = input.images.dims();
         let result = forward(
             &model,

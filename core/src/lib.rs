@@ -7,6 +7,7 @@ pub mod device;
 pub mod diag;
 pub mod executor;
 pub mod graph;
+pub mod image_store;
 pub mod node;
 pub mod output;
 pub mod param;
@@ -21,7 +22,7 @@ pub mod tensor;
 pub mod train;
 pub mod value;
 
-pub use device::{DeviceChoice, GpuContext, Placement};
+pub use device::{DeviceChoice, GpuContext, GpuError, Placement};
 pub use diag::{Diagnostic, Diagnostics, SourceMap};
 pub use executor::{ExecError, ExecOptions, RunFailure, RunReport};
 pub use graph::{Graph, Loaded, WeightsRef};

@@ -135,6 +135,25 @@ pub struct ViewSet {
     pub scale: f64,
 }
 
+impl View {
+    /// The image's identity in the run's per-image store (a hash of its
+    /// pixels: the same image decoded again is the same image).
+    pub fn image_id(&self) -> mvsflow_core::image_store::ImageId {
+        mvsflow_core::image_store::ImageId::of_pixels(
+            self.image.width(),
+            self.image.height(),
+            self.image.as_raw(),
+        )
+    }
+}
+
+impl ViewSet {
+    /// The reference view, then the neighbours in pair order.
+    pub fn all(&self) -> impl Iterator<Item = &View> {
+        std::iter::once(&*self.reference).chain(self.neighbours.iter().map(|v| &**v))
+    }
+}
+
 impl TypedValue for ViewSet {
     const PORT_TYPE: PortType = PortType("ViewSet");
     fn bytes(&self) -> usize {

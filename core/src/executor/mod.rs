@@ -15,6 +15,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::device::{DeviceChoice, Placement};
 use crate::graph::{Graph, Rate};
+use crate::image_store::{ImageStore, StoreStats};
 use crate::node::{
     BuildCtx, GatherInputs, Inputs, ItemKey, NodeError, NodeImpl, NodeKind, Outputs, RunCtx,
 };
@@ -43,7 +44,8 @@ pub struct ExecOptions {
     pub threads: usize,
     /// Most items (reference views) in flight at once.
     pub max_in_flight: usize,
-    /// Bound on the bytes held by items in flight; one item is always admitted.
+    /// Bound on the bytes the run holds: half for the items in flight (one
+    /// item is always admitted), half for the per-image store.
     pub memory_budget: Option<u64>,
     /// Skip the work of items whose outputs already exist.
     pub resume: bool,
@@ -108,6 +110,8 @@ pub struct RunReport {
     pub max_items_in_flight: usize,
     /// Per node id: runs and total time.
     pub node_stats: Vec<(String, usize, Duration)>,
+    /// What the per-image store did, and its capacity in bytes.
+    pub image_store: (StoreStats, u64),
 }
 
 /// A run that stopped on an error; `report` lists what was written before.
@@ -167,6 +171,7 @@ fn run_with(
     let in_run = scale.nodes_in_run(graph);
     // The run's resources: created here, shared by its nodes, dropped with it.
     let resources = Arc::new(Resources::new());
+    let store = resources.get_or_init(|| ImageStore::for_budget(opts.memory_budget));
     let built = match build_nodes_in_run(graph, &placements, &in_run, &resources) {
         Ok(b) => b,
         Err(e) => return Err(fail(e, report, &log)),
@@ -210,6 +215,7 @@ fn run_with(
         .map(|(i, n)| (n.id.clone(), sched.runs[i], sched.time[i]))
         .collect();
     report.files = log.files();
+    report.image_store = (store.stats(), store.capacity());
     match result {
         Ok(()) => Ok(report),
         Err(error) => Err(Box::new(RunFailure { error, report })),

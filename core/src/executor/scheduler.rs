@@ -222,6 +222,18 @@ impl<'g> Scheduler<'g> {
         self.active.values().map(|s| s.bytes).sum()
     }
 
+    /// The items' share of the memory budget (the per-image store holds
+    /// the rest).
+    fn items_budget(&self) -> Option<u64> {
+        self.opts.memory_budget.map(|b| {
+            let store = self
+                .resources
+                .get::<crate::image_store::ImageStore>()
+                .map_or(0, |s| s.capacity());
+            b.saturating_sub(store)
+        })
+    }
+
     /// Start new items while the in-flight bound and memory budget allow.
     pub(super) fn admit(&mut self) {
         while self.next_item < self.items.len()
@@ -230,7 +242,7 @@ impl<'g> Scheduler<'g> {
             // The memory budget: admit an item only when the largest item
             // seen so far still fits beside those in flight. While an item
             // is loading its size is unknown, so wait for it.
-            if let Some(budget) = self.opts.memory_budget
+            if let Some(budget) = self.items_budget()
                 && !self.active.is_empty()
                 && (self.active.values().any(|s| s.loading > 0)
                     || self.held_bytes() + self.max_item_bytes > budget)

@@ -3,6 +3,7 @@
 //! encoders", `fnet`: instance norm, 64 channels).
 
 use burn::tensor::{Device, Tensor};
+use mvsflow_core::image_store::{ImageId, ImageStore};
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
     ParamSpec, Params, Port, PortSpec, RunCtx,
@@ -11,7 +12,7 @@ use mvsflow_core::{
 use crate::net::encoder::{BasicEncoder, FEATURE_DIM, Norm};
 use crate::net::inputs;
 use crate::net::values::Features;
-use crate::scene::ViewSet;
+use crate::scene::{View, ViewSet};
 use crate::tensor::device::node_device;
 use crate::train::params::{Shared, node_module};
 
@@ -89,12 +90,49 @@ impl EncoderNode {
     }
 
     /// The encoder's output for `views` (all of them, view 0 first).
-    pub fn encode(&self, views: &ViewSet) -> Result<(Tensor<4>, inputs::NetInput), NodeError> {
+    pub fn encode(&self, views: &ViewSet) -> Result<(Tensor<4>, inputs::Cameras), NodeError> {
         let input = inputs::prepare(views, self.rescale, &self.device)?;
         Ok((
-            self.encoder.get().forward(input.images.clone(), self.norm),
-            input,
+            self.encoder.get().forward(input.images, self.norm),
+            input.cameras,
         ))
+    }
+
+    /// As [`encode`](Self::encode), each image's output computed once per
+    /// run: looked up in the run's [`ImageStore`] as `slot`, the missing
+    /// ones encoded together and stored. Exact, because the encoder sees
+    /// one image at a time (convolutions and instance norm are per image).
+    /// Training encodes every time (the outputs carry the step's graph).
+    pub fn encode_stored(
+        &self,
+        ctx: &RunCtx,
+        views: &ViewSet,
+    ) -> Result<(Tensor<4>, inputs::Cameras), NodeError> {
+        let store = match ctx.resources.get::<ImageStore>() {
+            Some(store) if !self.device.is_autodiff() => store,
+            _ => return self.encode(views),
+        };
+        let cameras = inputs::cameras(views, self.rescale)?;
+        let slot = format!("{}@{}", ctx.node_id, self.rescale);
+        let all: Vec<&View> = views.all().collect();
+        let ids: Vec<ImageId> = all.iter().map(|v| v.image_id()).collect();
+        let maps = store.get_or_compute_many(&ids, &slot, |missing: &[usize]| {
+            let subset: Vec<&View> = missing.iter().map(|&i| all[i]).collect();
+            let images = inputs::images(&subset, self.rescale, &self.device);
+            let encoded = self.encoder.get().forward(images, self.norm);
+            Ok::<_, NodeError>(
+                (0..missing.len())
+                    .map(|j| {
+                        let one = encoded.clone().narrow(0, j, 1);
+                        let bytes =
+                            (one.shape().num_elements() * std::mem::size_of::<f32>()) as u64;
+                        (one, bytes)
+                    })
+                    .collect(),
+            )
+        })?;
+        let maps: Vec<Tensor<4>> = maps.iter().map(|t| (**t).clone()).collect();
+        Ok((Tensor::cat(maps, 0), cameras))
     }
 }
 
@@ -125,11 +163,11 @@ impl NodeFactory for Factory {
 struct FeatureEncoder(EncoderNode);
 
 impl MapNode for FeatureEncoder {
-    fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
+    fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
         let views = inputs.get(VIEWS)?;
-        let (maps, input) = self.0.encode(views)?;
+        let (maps, cameras) = self.0.encode_stored(ctx, views)?;
         let [v, c, h, w] = maps.dims();
-        let features = Features::new(maps.reshape([1, v, c, h, w]), &input, &self.0.device);
+        let features = Features::new(maps.reshape([1, v, c, h, w]), &cameras, &self.0.device);
         Ok(Outputs::new().with(FEATURES_OUT, features))
     }
 }

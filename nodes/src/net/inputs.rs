@@ -11,7 +11,7 @@ use nalgebra::{Matrix3, Matrix4};
 
 use mvsflow_core::NodeError;
 
-use crate::scene::ViewSet;
+use crate::scene::{View, ViewSet};
 
 /// The network works at 1/4 of the input resolution.
 pub const FEATURE_STRIDE: f64 = 4.0;
@@ -22,6 +22,12 @@ pub const FEATURE_STRIDE: f64 = 4.0;
 pub struct NetInput {
     /// (V, 3, H, W), BGR, `2 * (x / 255) - 1`.
     pub images: Tensor<4>,
+    pub cameras: Cameras,
+}
+
+/// The cameras of a view set as the network sees them.
+#[derive(Clone, Debug)]
+pub struct Cameras {
     /// World-to-camera poses with translation multiplied by `scale`, in the
     /// f32 precision the reference computes them in.
     pub poses: Vec<Matrix4<f32>>,
@@ -37,9 +43,56 @@ pub struct NetInput {
 /// Every view must have the reference's image size (the views are stacked
 /// into one tensor, as the reference implementation does).
 pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> Result<NetInput, NodeError> {
-    let all: Vec<_> = std::iter::once(&views.reference)
-        .chain(views.neighbours.iter())
-        .collect();
+    let cameras = cameras(views, rescale)?;
+    let all: Vec<&View> = views.all().collect();
+    Ok(NetInput {
+        images: images(&all, rescale, device),
+        cameras,
+    })
+}
+
+/// The images of `views` (all of one size) as one (V, 3, H, W) tensor on
+/// `device`, resized by `rescale` and normalised. Each image is converted
+/// and resized on its own, so any subset gives the same values per image.
+pub fn images(views: &[&View], rescale: f64, device: &Device) -> Tensor<4> {
+    let (w, h) = views.first().map_or((0, 0), |v| {
+        (v.image.width() as usize, v.image.height() as usize)
+    });
+    let mut data = Vec::with_capacity(views.len() * 3 * h * w);
+    for v in views {
+        let raw = v.image.as_raw();
+        // OpenCV order: the reference read images as BGR.
+        for c in [2usize, 1, 0] {
+            data.extend(raw.iter().skip(c).step_by(3).map(|&x| x as f32));
+        }
+    }
+    let mut images = Tensor::<4>::from_data(TensorData::new(data, [views.len(), 3, h, w]), device);
+    let (oh, ow) = rescaled((h, w), rescale);
+    if (oh, ow) != (h, w) {
+        let opts = InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_align_corners(true)
+            .with_output_size([oh, ow]);
+        images = interpolate(images, opts);
+    }
+    crate::net::encoder::normalize_images(images)
+}
+
+/// (H, W) times `rescale`, rounded.
+fn rescaled((h, w): (usize, usize), rescale: f64) -> (usize, usize) {
+    if (rescale - 1.0).abs() > f64::EPSILON {
+        (
+            (h as f64 * rescale).round() as usize,
+            (w as f64 * rescale).round() as usize,
+        )
+    } else {
+        (h, w)
+    }
+}
+
+/// The cameras of `views` for input resized by `rescale`; an error names a
+/// neighbour whose image size differs from the reference's.
+pub fn cameras(views: &ViewSet, rescale: f64) -> Result<Cameras, NodeError> {
+    let all: Vec<&View> = views.all().collect();
     let (w, h) = (
         views.reference.image.width() as usize,
         views.reference.image.height() as usize,
@@ -56,25 +109,6 @@ pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> Result<NetInpu
             views.reference.name
         )));
     }
-    let mut data = Vec::with_capacity(all.len() * 3 * h * w);
-    for v in &all {
-        let raw = v.image.as_raw();
-        // OpenCV order: the reference read images as BGR.
-        for c in [2usize, 1, 0] {
-            data.extend(raw.iter().skip(c).step_by(3).map(|&x| x as f32));
-        }
-    }
-    let mut images = Tensor::<4>::from_data(TensorData::new(data, [all.len(), 3, h, w]), device);
-    let (mut oh, mut ow) = (h, w);
-    if (rescale - 1.0).abs() > f64::EPSILON {
-        oh = (h as f64 * rescale).round() as usize;
-        ow = (w as f64 * rescale).round() as usize;
-        let opts = InterpolateOptions::new(InterpolateMode::Bilinear)
-            .with_align_corners(true)
-            .with_output_size([oh, ow]);
-        images = interpolate(images, opts);
-    }
-    let images = crate::net::encoder::normalize_images(images);
     let scale32 = views.scale;
     let poses = all
         .iter()
@@ -99,16 +133,15 @@ pub fn prepare(views: &ViewSet, rescale: f64, device: &Device) -> Result<NetInpu
             k
         })
         .collect();
-    Ok(NetInput {
-        images,
+    Ok(Cameras {
         poses,
         intrinsics_quarter,
         scale: views.scale,
-        size: (oh, ow),
+        size: rescaled((h, w), rescale),
     })
 }
 
-impl NetInput {
+impl Cameras {
     /// The cameras as (1, V, 4, 4) world-to-camera and (1, V, 3, 3)
     /// quarter-resolution intrinsics tensors, row-major, on `device`.
     pub fn camera_tensors(&self, device: &Device) -> (Tensor<4>, Tensor<4>) {

@@ -5,7 +5,7 @@ use burn::tensor::{Device, Tensor};
 use mvsflow_core::{PortType, TypedValue};
 
 use crate::net::correlation::{Aggregation, CorrelationPyramid, Hypotheses};
-use crate::net::inputs::NetInput;
+use crate::net::inputs::Cameras;
 
 fn tensor_bytes<const D: usize>(t: &Tensor<D>) -> usize {
     t.dims().iter().product::<usize>() * 4
@@ -25,13 +25,13 @@ pub struct Features {
 }
 
 impl Features {
-    pub fn new(maps: Tensor<5>, input: &NetInput, device: &Device) -> Self {
-        let (cam_from_world, pixel_from_cam) = input.camera_tensors(device);
+    pub fn new(maps: Tensor<5>, cameras: &Cameras, device: &Device) -> Self {
+        let (cam_from_world, pixel_from_cam) = cameras.camera_tensors(device);
         Features {
             maps,
             cam_from_world,
             pixel_from_cam,
-            scale: input.scale,
+            scale: cameras.scale,
         }
     }
 }
