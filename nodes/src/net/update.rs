@@ -9,7 +9,7 @@ use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 
-use crate::net::conv::conv2d;
+use crate::net::conv::{conv2d, conv2d_stacked};
 use burn::tensor::activation::{relu, sigmoid, tanh};
 use burn::tensor::module::unfold4d;
 use burn::tensor::ops::UnfoldOptions;
@@ -53,8 +53,13 @@ impl ConvGru {
     /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w).
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
-        let z = sigmoid(conv2d(&self.convz, hx.clone()));
-        let r = sigmoid(conv2d(&self.convr, hx));
+        // z and r read the same input: one convolution with both weights.
+        let [z, r]: [Tensor<4>; 2] = conv2d_stacked(&[&self.convz, &self.convr], hx)
+            .into_iter()
+            .map(sigmoid)
+            .collect::<Vec<_>>()
+            .try_into()
+            .expect("two gates");
         let q = tanh(conv2d(&self.convq, Tensor::cat(vec![r * h.clone(), x], 1)));
         // (1 - z) * h + z * q
         h.clone() + z * (q - h)

@@ -3,14 +3,22 @@
 //! configuration) on a synthetic scene, one JSON line per configuration.
 //!
 //! Every configuration runs in a fresh child process so its peak resident
-//! memory (`VmHWM`) is its own. The reference numbers printed beside ours are
-//! the published PyTorch code on this machine type (2 threads), from the
-//! network issue. Also times the correlation volume alone, fused kernel
-//! against the composed reference, at the same sizes.
+//! memory (`VmHWM`) is its own. Every line names the CPU it ran on
+//! (numbers from different machines are not comparable). Also times the
+//! correlation volume alone, fused kernel against the composed reference,
+//! at the same sizes.
 //!
 //! ```text
 //! cargo run --release --bin mvsflow-bench -- [--sizes 96x128,384x512]
 //!     [--neighbours 4] [--devices cpu,gpu] [--repeats 3] [--threads 2]
+//! ```
+//!
+//! With `--convs`, every convolution shape of the network at the first size
+//! instead, on each CPU path, beside PyTorch's conv2d on the same shapes in
+//! the same run (when python3 has `torch`):
+//!
+//! ```text
+//! cargo run --bin mvsflow-bench -- --convs --sizes 384x512 [--threads 2]
 //! ```
 //!
 //! With `--stitch`, the point-cloud stitch (`fusion.dcc_stitch`) instead:
@@ -44,6 +52,7 @@ use mvsflow_nodes::net::model::CerMvs;
 use mvsflow_nodes::scene::ViewSet;
 use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
+mod conv_bench;
 mod stitch_bench;
 
 #[derive(Parser, Debug)]
@@ -78,6 +87,11 @@ struct Args {
     /// stereo_fusion, skipped without colmap).
     #[arg(long, value_delimiter = ',', default_value = "ours,colmap")]
     stitch_impls: Vec<String>,
+    /// Time every convolution shape of the network at the first of
+    /// `--sizes` on each CPU path, and PyTorch's conv2d on the same shapes
+    /// when python3 has torch, instead of the whole network.
+    #[arg(long)]
+    convs: bool,
     /// Internal: run one configuration in this process.
     #[arg(long, hide = true)]
     single: Option<String>,
@@ -86,14 +100,32 @@ struct Args {
     single_stitch: Option<String>,
 }
 
-/// The published PyTorch implementation on this machine type, 2 threads
-/// (network issue): seconds per view, peak RSS GiB, correlation seconds.
-fn reference(height: usize, width: usize) -> Option<(f64, f64, f64)> {
-    match (height, width) {
-        (96, 128) => Some((0.297, 0.8, 0.10)),
-        (384, 512) => Some((3.66, 1.0, 1.68)),
-        _ => None,
+/// The CPU's model name (Linux `/proc/cpuinfo`), for every result line:
+/// numbers from different machines are not comparable.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+/// The SIMD extensions the kernels dispatch on, as this CPU has them.
+fn simd() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            return "avx512f";
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return "avx2+fma";
+        }
     }
+    "baseline"
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -118,7 +150,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn device_for(name: &str) -> Result<Device, String> {
     match name {
         "cpu" => Ok(Device::flex()),
-        "gpu" => mvsflow_nodes::tensor::device::gpu_burn_device(),
+        "gpu" => mvsflow_nodes::tensor::device::gpu_burn_device().map_err(|e| e.to_string()),
         other => Err(format!("unknown device `{other}`: expected cpu or gpu")),
     }
 }
@@ -162,7 +194,7 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
         scale: 1.0,
     };
     let input = prepare(&views, 1.0, &device).map_err(|e| e.to_string())?;
-    let (poses, ks) = input.camera_tensors(&device);
+    let (poses, ks) = input.cameras.camera_tensors(&device);
     let images = input.images.clone().unsqueeze_dim::<5>(0);
     let model = CerMvs::new(&device, 1);
     let config = NetConfig::default();
@@ -259,7 +291,7 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
     );
 
     let seconds = median(times.clone());
-    let mut json = serde_json::json!({
+    let json = serde_json::json!({
         "bench": "cer-mvs forward, 2 stages x 8 iterations",
         "height": height,
         "width": width,
@@ -274,13 +306,9 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
         "gru_gate_conv_burn_seconds": conv_burn,
         "fused_kernel": mvsflow_nodes::net::sampled_dot::fused_available(&device, burn::tensor::DType::F32),
         "peak_rss_bytes": peak_rss_bytes(),
+        "cpu": cpu_model(),
+        "simd": simd(),
     });
-    if let Some((s, mem, corr)) = reference(height, width) {
-        json["reference_seconds_per_view"] = s.into();
-        json["reference_peak_rss_gib"] = mem.into();
-        json["reference_correlation_seconds"] = corr.into();
-        json["speedup_vs_reference"] = (s / seconds).into();
-    }
     Ok(json)
 }
 
@@ -326,6 +354,29 @@ fn main() -> ExitCode {
     }
     if let Some(spec) = &args.single {
         return report(run_single(spec, args.repeats));
+    }
+    if args.convs {
+        let size = match parse_size(&args.sizes[0]) {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        };
+        if let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(args.threads)
+            .build_global()
+        {
+            eprintln!("error: thread pool: {e}");
+            return ExitCode::FAILURE;
+        }
+        return match conv_bench::run(size, args.neighbours + 1, args.repeats, args.threads) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::FAILURE
+            }
+        };
     }
     for s in &args.sizes {
         if let Err(e) = parse_size(s) {

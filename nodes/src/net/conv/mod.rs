@@ -29,21 +29,101 @@ const TILE_VALUES: usize = 1 << 22;
 
 /// `conv.forward(x)`, on the fast path where it applies.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    conv2d_path(conv, x, ConvPath::Auto)
+}
+
+/// Which CPU convolution runs (benchmarks and tests compare them).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvPath {
+    /// The direct kernel where the CPU has it and the shape suits it, else
+    /// im2col + GEMM; burn's own where neither applies.
+    Auto,
+    /// The direct AVX2 kernel (falls back to `Auto` where it cannot run).
+    Direct,
+    /// im2col + GEMM.
+    Gemm,
+    /// burn's `Conv2d::forward`, the reference.
+    Burn,
+}
+
+/// Whether this CPU runs the direct convolution kernel (AVX2 and FMA).
+pub fn direct_available() -> bool {
+    direct::available()
+}
+
+/// `conv.forward(x)` on `path`. Under autodiff the GEMM extension op runs
+/// (its forward on the direct kernel where `Auto` would choose it).
+pub fn conv2d_path(conv: &Conv2d, x: Tensor<4>, path: ConvPath) -> Tensor<4> {
+    if path == ConvPath::Burn {
+        return conv.forward(x);
+    }
     match fast_geometry(conv, &x) {
-        Some(g) if x.device().is_autodiff() => differentiable(conv, x, g),
-        Some(g) => fast(conv, x, g),
+        Some(g) if x.device().is_autodiff() => {
+            differentiable(conv.weight.val(), bias_of(conv, &g, &x), x, g)
+        }
+        Some(g) => fast(
+            conv.weight.val(),
+            conv.bias.as_ref().map(|b| b.val()),
+            x,
+            g,
+            path,
+        ),
         None => conv.forward(x),
     }
 }
 
-/// The autodiff path: the extension op on (x, weight, bias).
-fn differentiable(conv: &Conv2d, x: Tensor<4>, g: Geometry) -> Tensor<4> {
-    let weight = conv.weight.val();
-    let bias = match &conv.bias {
-        Some(b) => b.val(),
-        // A constant zero bias: its gradient goes nowhere.
-        None => Tensor::<1>::zeros([g.c_out], &x.device()),
+/// `convs[i].forward(x)` for every i, as one convolution when they have one
+/// geometry (the ConvGRU's z and r gates): their weights stacked along the
+/// output channels, so the input is unfolded once and one GEMM with more
+/// rows runs. Exact: each output channel is its own dot products.
+pub fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
+    let same = convs.windows(2).all(|w| {
+        let (a, b) = (w[0], w[1]);
+        a.weight.dims()[1..] == b.weight.dims()[1..]
+            && a.stride == b.stride
+            && a.dilation == b.dilation
+            && a.groups == b.groups
+            && a.padding == b.padding
+            && a.bias.is_some() == b.bias.is_some()
+    });
+    let geometry = convs.first().and_then(|c| fast_geometry(c, &x));
+    let Some(mut g) = geometry.filter(|_| same && convs.len() > 1) else {
+        return convs.iter().map(|c| conv2d(c, x.clone())).collect();
     };
+    let outs: Vec<usize> = convs.iter().map(|c| c.weight.dims()[0]).collect();
+    g.c_out = outs.iter().sum();
+    let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
+    let bias = convs
+        .iter()
+        .map(|c| c.bias.as_ref().map(|b| b.val()))
+        .collect::<Option<Vec<_>>>()
+        .map(|b| Tensor::cat(b, 0));
+    let all = if x.device().is_autodiff() {
+        let bias = bias.unwrap_or_else(|| Tensor::<1>::zeros([g.c_out], &x.device()));
+        differentiable(weight, bias, x, g)
+    } else {
+        fast(weight, bias, x, g, ConvPath::Auto)
+    };
+    let mut start = 0;
+    outs.iter()
+        .map(|&n| {
+            let part = all.clone().narrow(1, start, n);
+            start += n;
+            part
+        })
+        .collect()
+}
+
+/// The bias of `conv`, or a constant zero one (its gradient goes nowhere).
+fn bias_of(conv: &Conv2d, g: &Geometry, x: &Tensor<4>) -> Tensor<1> {
+    match &conv.bias {
+        Some(b) => b.val(),
+        None => Tensor::<1>::zeros([g.c_out], &x.device()),
+    }
+}
+
+/// The autodiff path: the extension op on (x, weight, bias).
+fn differentiable(weight: Tensor<4>, bias: Tensor<1>, x: Tensor<4>, g: Geometry) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as ConvGemmBackend>::conv_gemm(
         x.into_dispatch(),
         weight.into_dispatch(),
@@ -93,6 +173,7 @@ pub trait ConvGemmGrads: Backend {
 
 use crate::tensor::flex::{contiguous_f32 as flex_f32, slice as flex_slice};
 
+mod direct;
 #[cfg(test)]
 mod tests;
 
@@ -135,7 +216,13 @@ impl ConvGemmBackend for Flex {
             &w.shape(),
             [stride_h, stride_w, pad_h, pad_w, dil_h, dil_w],
         );
-        let out = conv2d_host(flex_slice(&x), flex_slice(&w), Some(flex_slice(&b)), &g);
+        let out = conv_on_host(
+            flex_slice(&x),
+            flex_slice(&w),
+            Some(flex_slice(&b)),
+            &g,
+            ConvPath::Auto,
+        );
         FlexTensor::from_data(TensorData::new(out, [g.batch, g.c_out, g.out_h, g.out_w]))
     }
 }
@@ -446,22 +533,40 @@ fn host(t: Tensor<4>) -> Vec<f32> {
         .unwrap_or_default()
 }
 
-fn fast(conv: &Conv2d, x: Tensor<4>, g: Geometry) -> Tensor<4> {
+fn fast(
+    weight: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    x: Tensor<4>,
+    g: Geometry,
+    path: ConvPath,
+) -> Tensor<4> {
     let device = x.device();
     let input = host(x);
-    let weight = host(conv.weight.val());
-    let bias: Option<Vec<f32>> = conv.bias.as_ref().and_then(|b| {
-        b.val()
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .ok()
-    });
-    let out = conv2d_host(&input, &weight, bias.as_deref(), &g);
+    let weight = host(weight);
+    let bias: Option<Vec<f32>> =
+        bias.and_then(|b| b.into_data().convert::<f32>().try_into_vec::<f32>().ok());
+    let out = conv_on_host(&input, &weight, bias.as_deref(), &g, path);
     Tensor::from_data(
         TensorData::new(out, [g.batch, g.c_out, g.out_h, g.out_w]),
         &device,
     )
+}
+
+/// The convolution on host NCHW data by `path` (`Burn` is not a host path:
+/// it means `Auto` here).
+fn conv_on_host(
+    input: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    g: &Geometry,
+    path: ConvPath,
+) -> Vec<f32> {
+    if path != ConvPath::Gemm && direct::suits(g) {
+        let packed = direct::pack_weights(weight, g);
+        direct::conv2d_direct(input, &packed, bias, g)
+    } else {
+        conv2d_host(input, weight, bias, g)
+    }
 }
 
 /// The convolution on host NCHW data: column tiles of the output run in
@@ -489,9 +594,8 @@ fn conv2d_host(input: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Geometry
         .flat_map(|b| (0..pixels).step_by(tile).map(move |p0| (b, p0)))
         .collect();
     let dst_addr = out.as_mut_ptr() as usize;
-    tiles.par_iter().for_each_init(
-        || vec![0.0f32; if identity { 0 } else { k * tile }],
-        |col, &(b, p0)| {
+    tiles.par_iter().for_each(|&(b, p0)| {
+        with_scratch(if identity { 0 } else { k * tile }, |col| {
             let n = tile.min(pixels - p0);
             let x = &input[b * g.c_in * g.height * g.width..][..g.c_in * g.height * g.width];
             let (rhs, rhs_rs): (&[f32], usize) = if identity {
@@ -530,9 +634,27 @@ fn conv2d_host(input: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Geometry
                     gemm::Parallelism::None,
                 );
             }
-        },
-    );
+        })
+    });
     out
+}
+
+thread_local! {
+    /// Each worker's im2col buffer, kept between calls (a fresh one per
+    /// tile costs page faults on every convolution).
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `f` on `len` values of this thread's scratch buffer (contents
+/// unspecified: `f` writes before it reads).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        if s.len() < len {
+            s.resize(len, 0.0);
+        }
+        f(&mut s[..len])
+    })
 }
 
 /// Output pixels `p0..p0 + n` of one image as a (k x n) matrix, row

@@ -26,6 +26,15 @@ fn fast_conv_matches_burn() {
         ([1, 3, 15, 13], 2, 3, 1, 2, 2, true),
         ([1, 2, 8, 9], 3, 5, 1, 0, 1, true),
         ([1, 300, 40, 50], 3, 3, 1, 1, 1, true), // k * pixels > one tile
+        // Shapes the direct kernel takes (c_out >= 8): full and partial
+        // channel blocks, row ends inside a pixel block, strides, dilation.
+        ([1, 9, 13, 17], 16, 3, 1, 1, 1, true),
+        ([2, 5, 11, 7], 20, 3, 1, 1, 1, false),
+        ([1, 3, 23, 29], 32, 7, 2, 3, 1, true),
+        ([1, 6, 14, 19], 37, 3, 2, 1, 1, true),
+        ([1, 4, 15, 13], 8, 3, 1, 2, 2, true),
+        ([1, 12, 9, 10], 24, 1, 2, 0, 1, true),
+        ([1, 241, 12, 16], 64, 3, 1, 1, 1, true),
     ];
     for &(dims, c_out, k, s, p, d, bias) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
@@ -41,18 +50,20 @@ fn fast_conv_matches_burn() {
         );
         assert!(fast_geometry(&conv, &x).is_some(), "{dims:?} k{k}");
         let expected = values(conv.forward(x.clone()));
-        let got = values(conv2d(&conv, x));
         let expected = Recorded {
             shape: vec![expected.len()],
             data: expected,
             data_f64: None,
         };
-        check(
-            &format!("conv {dims:?} -> {c_out}, k{k} s{s} p{p} d{d}"),
-            &got,
-            &expected,
-            1e-5,
-        );
+        for path in [ConvPath::Auto, ConvPath::Direct, ConvPath::Gemm] {
+            let got = values(conv2d_path(&conv, x.clone(), path));
+            check(
+                &format!("conv {path:?} {dims:?} -> {c_out}, k{k} s{s} p{p} d{d}"),
+                &got,
+                &expected,
+                1e-5,
+            );
+        }
     }
 }
 
@@ -106,6 +117,61 @@ fn autodiff_conv_gradients_match_burn() {
             let name = ["y", "dx", "dw", "db"][i];
             check(
                 &format!("{name} {dims:?} -> {c_out}, k{k} s{s} p{p} d{d}"),
+                &g,
+                &Recorded {
+                    shape: vec![w.len()],
+                    data: w,
+                    data_f64: None,
+                },
+                1e-5,
+            );
+        }
+    }
+}
+
+/// Convolutions stacked into one (the GRU's z and r gates) give each
+/// convolution's own output, and under autodiff each one's gradients.
+#[test]
+fn stacked_convs_equal_separate_ones() {
+    for device in [Device::flex(), Device::flex().autodiff()] {
+        let make = |c_out| {
+            Conv2dConfig::new([7, c_out], [3, 3])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(&device)
+        };
+        let (a, b) = (make(4), make(5));
+        let x0 = Tensor::<4>::random(
+            [2, 7, 9, 11],
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        let run = |stacked: bool| {
+            let x = if device.is_autodiff() {
+                x0.clone().detach().require_grad()
+            } else {
+                x0.clone()
+            };
+            let ys = if stacked {
+                conv2d_stacked(&[&a, &b], x.clone())
+            } else {
+                vec![a.forward(x.clone()), b.forward(x.clone())]
+            };
+            let mut out: Vec<Vec<f32>> = ys.iter().map(|y| values(y.clone())).collect();
+            if device.is_autodiff() {
+                // Different weights per output, so the two gradients differ.
+                let loss = ys[0].clone().sum() + (ys[1].clone() * 2.0).powf_scalar(2.0).sum();
+                let grads = loss.backward();
+                out.push(values(x.grad(&grads).expect("dx")));
+                out.push(values(a.weight.val().grad(&grads).expect("dwa")));
+                out.push(values(b.weight.val().grad(&grads).expect("dwb")));
+            }
+            out
+        };
+        let (want, got) = (run(false), run(true));
+        assert_eq!(want.len(), got.len());
+        for (i, (w, g)) in want.into_iter().zip(got).enumerate() {
+            check(
+                &format!("stacked output {i} (autodiff {})", device.is_autodiff()),
                 &g,
                 &Recorded {
                     shape: vec![w.len()],

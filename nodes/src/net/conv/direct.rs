@@ -1,0 +1,205 @@
+//! A direct convolution kernel for x86-64 with AVX2 and FMA, chosen at run
+//! time (`is_x86_feature_detected!`); other CPUs use the im2col + GEMM path.
+//!
+//! No im2col matrix: the input is copied once into a zero-padded buffer,
+//! and a register-blocked microkernel computes 6 output pixels of one row
+//! times 16 output channels (12 ymm accumulators) by broadcasting one input
+//! value per pixel and multiplying it with two vectors of packed weights,
+//! for every input channel and kernel tap. The weights are packed once per
+//! call as `[channel block][c_in][kh][kw][16]` (zero past `c_out`), which
+//! is c_out·c_in·kh·kw values, about 1/(2·pixels) of the call's arithmetic.
+//! Work is split over (channel block, output row) pairs.
+//!
+//! Machines with AVX-512 run this AVX2 kernel too (a 16-lane variant is
+//! the next step where such a machine is at hand to measure it).
+
+use rayon::prelude::*;
+
+use super::Geometry;
+
+/// Output channels per block: two 8-lane vectors.
+pub(super) const CO_BLOCK: usize = 16;
+/// Output pixels per microkernel call.
+const PX: usize = 6;
+
+/// Whether the direct kernel runs on this CPU.
+pub(super) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether the direct kernel suits `g` (and the CPU has it): enough output
+/// channels to fill the blocks, and any stride or dilation.
+pub(super) fn suits(g: &Geometry) -> bool {
+    g.c_out >= 8 && available()
+}
+
+/// `weight` (c_out, c_in, kh, kw) as `[block][c_in][kh][kw][CO_BLOCK]`.
+pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Vec<f32> {
+    let blocks = g.c_out.div_ceil(CO_BLOCK);
+    let taps = g.kh * g.kw;
+    let mut packed = vec![0.0f32; blocks * g.c_in * taps * CO_BLOCK];
+    for co in 0..g.c_out {
+        let (blk, lane) = (co / CO_BLOCK, co % CO_BLOCK);
+        for ci in 0..g.c_in {
+            for t in 0..taps {
+                packed[((blk * g.c_in + ci) * taps + t) * CO_BLOCK + lane] =
+                    weight[(co * g.c_in + ci) * taps + t];
+            }
+        }
+    }
+    packed
+}
+
+/// The padded input of one image: (c_in, hp, wp) with `slack` values after
+/// it, so a microkernel call past the end of a row reads inside the buffer.
+struct Padded {
+    data: Vec<f32>,
+    hp: usize,
+    wp: usize,
+}
+
+fn pad(x: &[f32], g: &Geometry) -> Padded {
+    let (hp, wp) = (g.height + 2 * g.pad[0], g.width + 2 * g.pad[1]);
+    let slack = PX * g.stride[1] + (g.kw - 1) * g.dilation[1] + 1;
+    let mut data = vec![0.0f32; g.c_in * hp * wp + slack];
+    let plane = g.height * g.width;
+    for c in 0..g.c_in {
+        for y in 0..g.height {
+            let src = &x[c * plane + y * g.width..][..g.width];
+            let at = (c * hp + y + g.pad[0]) * wp + g.pad[1];
+            data[at..at + g.width].copy_from_slice(src);
+        }
+    }
+    Padded { data, hp, wp }
+}
+
+/// Input channels per pass over an output row: their weights (c·kh·kw·16
+/// values, 18 KiB for 3x3) stay in L1 while the row's pixel blocks use them.
+const CI_CHUNK: usize = 32;
+
+/// The convolution of NCHW `input` with weights packed by
+/// [`pack_weights`]; the caller checked [`suits`].
+pub(super) fn conv2d_direct(
+    input: &[f32],
+    packed: &[f32],
+    bias: Option<&[f32]>,
+    g: &Geometry,
+) -> Vec<f32> {
+    let out_plane = g.out_h * g.out_w;
+    let mut out = vec![0.0f32; g.batch * g.c_out * out_plane];
+    let blocks = g.c_out.div_ceil(CO_BLOCK);
+    let in_image = g.c_in * g.height * g.width;
+    let taps = g.kh * g.kw;
+    let row_blocks = g.out_w.div_ceil(PX);
+    for b in 0..g.batch {
+        let padded = pad(&input[b * in_image..][..in_image], g);
+        let dst_addr = out[b * g.c_out * out_plane..].as_mut_ptr() as usize;
+        (0..blocks * g.out_h).into_par_iter().for_each(|job| {
+            let (blk, oy) = (job / g.out_h, job % g.out_h);
+            let weights = &packed[blk * g.c_in * taps * CO_BLOCK..][..g.c_in * taps * CO_BLOCK];
+            let lanes = CO_BLOCK.min(g.c_out - blk * CO_BLOCK);
+            // The row's sums: pixel block, pixel, lane.
+            let mut row = vec![[[0.0f32; CO_BLOCK]; PX]; row_blocks];
+            for ci0 in (0..g.c_in).step_by(CI_CHUNK) {
+                let ci1 = (ci0 + CI_CHUNK).min(g.c_in);
+                let w = &weights[ci0 * taps * CO_BLOCK..ci1 * taps * CO_BLOCK];
+                for (rb, tile) in row.iter_mut().enumerate() {
+                    // SAFETY: `suits` checked AVX2 and FMA; the kernel reads
+                    // `PX` pixels of each padded row from this block's
+                    // first, inside the buffer thanks to its slack.
+                    unsafe { kernel_avx2(&padded, w, g, ci0..ci1, oy, rb * PX, tile) };
+                }
+            }
+            let dst = dst_addr as *mut f32;
+            for lane in 0..lanes {
+                let co = blk * CO_BLOCK + lane;
+                let add = bias.map_or(0.0, |b| b[co]);
+                for (rb, tile) in row.iter().enumerate() {
+                    let n = PX.min(g.out_w - rb * PX);
+                    for (p, px) in tile.iter().enumerate().take(n) {
+                        // SAFETY: channel `co` < c_out, row oy, column
+                        // rb·PX + p < out_w of this image's planes; each job
+                        // owns its (block, row), so writes are disjoint.
+                        unsafe {
+                            *dst.add(co * out_plane + oy * g.out_w + rb * PX + p) = px[lane] + add;
+                        }
+                    }
+                }
+            }
+        });
+    }
+    out
+}
+
+/// `tile[p][lane]` += Σ over the channels `cis` and the taps of the input
+/// under output pixel (oy, ox0 + p) times the packed weight of channel
+/// `lane` of the block (`weights` starts at channel `cis.start`).
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `weights` holds the packed weights of `cis`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_avx2(
+    x: &Padded,
+    weights: &[f32],
+    g: &Geometry,
+    cis: std::ops::Range<usize>,
+    oy: usize,
+    ox0: usize,
+    tile: &mut [[f32; CO_BLOCK]; PX],
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller guarantees AVX2 and FMA and that every address
+    // read is inside the padded buffer (its slack covers row ends).
+    unsafe {
+        let (sx, dx, dy) = (g.stride[1], g.dilation[1], g.dilation[0]);
+        let plane = x.hp * x.wp;
+        let base = x.data.as_ptr();
+        let mut w = weights.as_ptr();
+        let mut acc = [[_mm256_setzero_ps(); 2]; PX];
+        for (a, t) in acc.iter_mut().zip(tile.iter()) {
+            a[0] = _mm256_loadu_ps(t.as_ptr());
+            a[1] = _mm256_loadu_ps(t.as_ptr().add(8));
+        }
+        for ci in cis {
+            for i in 0..g.kh {
+                let row = base.add(ci * plane + (oy * g.stride[0] + i * dy) * x.wp + ox0 * sx);
+                for j in 0..g.kw {
+                    let w0 = _mm256_loadu_ps(w);
+                    let w1 = _mm256_loadu_ps(w.add(8));
+                    w = w.add(CO_BLOCK);
+                    let px = row.add(j * dx);
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        let v = _mm256_broadcast_ss(&*px.add(p * sx));
+                        a[0] = _mm256_fmadd_ps(v, w0, a[0]);
+                        a[1] = _mm256_fmadd_ps(v, w1, a[1]);
+                    }
+                }
+            }
+        }
+        for (t, a) in tile.iter_mut().zip(acc) {
+            _mm256_storeu_ps(t.as_mut_ptr(), a[0]);
+            _mm256_storeu_ps(t.as_mut_ptr().add(8), a[1]);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn kernel_avx2(
+    _x: &Padded,
+    _weights: &[f32],
+    _g: &Geometry,
+    _cis: std::ops::Range<usize>,
+    _oy: usize,
+    _ox0: usize,
+    _tile: &mut [[f32; CO_BLOCK]; PX],
+) {
+    unreachable!("the direct kernel is chosen only on x86-64 with AVX2")
+}

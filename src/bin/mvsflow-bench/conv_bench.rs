@@ -1,0 +1,191 @@
+//! `mvsflow-bench --convs`: every convolution shape of the CER-MVS network
+//! at one input size, timed on each CPU path (the default, the direct AVX2
+//! kernel, im2col + GEMM, burn's own convolution) and, when Python has
+//! `torch`, PyTorch's conv2d on the same shapes in the same run. One JSON
+//! line per shape, with GFLOP/s and the ratio to PyTorch.
+
+use std::io::Write;
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2dConfig;
+use burn::tensor::{Device, Distribution, Tensor};
+use mvsflow_nodes::net::conv::{ConvPath, conv2d_path};
+
+/// One convolution of the network: `batch` images of `c_in` x `height` x
+/// `width` in, `c_out` channels out, square `kernel`, `stride`, padding
+/// kernel / 2.
+#[derive(Clone, Debug, serde::Serialize)]
+struct Shape {
+    name: &'static str,
+    batch: usize,
+    c_in: usize,
+    c_out: usize,
+    kernel: usize,
+    stride: usize,
+    height: usize,
+    width: usize,
+}
+
+impl Shape {
+    fn out(&self) -> (usize, usize) {
+        let o = |n: usize| (n + 2 * (self.kernel / 2) - self.kernel) / self.stride + 1;
+        (o(self.height), o(self.width))
+    }
+
+    /// Multiply-adds times two.
+    fn flop(&self) -> f64 {
+        let (oh, ow) = self.out();
+        2.0 * (self.batch * self.c_out * oh * ow * self.c_in * self.kernel * self.kernel) as f64
+    }
+}
+
+/// The network's convolutions for `views` images of `height` x `width`
+/// (encoders on every view; the update block at 1/4 resolution, once per
+/// GRU iteration; the GRU's z and r gates as one stacked convolution).
+fn network_shapes(views: usize, height: usize, width: usize) -> Vec<Shape> {
+    let (h2, w2, h4, w4) = (height / 2, width / 2, height / 4, width / 4);
+    let s = |name, batch, c_in, c_out, kernel, stride, height, width| Shape {
+        name,
+        batch,
+        c_in,
+        c_out,
+        kernel,
+        stride,
+        height,
+        width,
+    };
+    vec![
+        s(
+            "encoder.conv1 7x7/2 3->32",
+            views,
+            3,
+            32,
+            7,
+            2,
+            height,
+            width,
+        ),
+        s("encoder.layer1 3x3 32->32", views, 32, 32, 3, 1, h2, w2),
+        s("encoder.layer2 3x3/2 32->64", views, 32, 64, 3, 2, h2, w2),
+        s("encoder.layer2 1x1/2 32->64", views, 32, 64, 1, 2, h2, w2),
+        s("encoder.layer2 3x3 64->64", views, 64, 64, 3, 1, h4, w4),
+        s("fnet.conv2 1x1 64->64", views, 64, 64, 1, 1, h4, w4),
+        s("cnet.conv2 1x1 64->128", 1, 64, 128, 1, 1, h4, w4),
+        s("update.corr 1x1 33->64", 1, 33, 64, 1, 1, h4, w4),
+        s("update.corr 3x3 64->64", 1, 64, 64, 3, 1, h4, w4),
+        s("gru.zr 3x3 241->128", 1, 241, 128, 3, 1, h4, w4),
+        s("gru.q 3x3 241->64", 1, 241, 64, 3, 1, h4, w4),
+        s("head 3x3 64->256", 1, 64, 256, 3, 1, h4, w4),
+        s("head 3x3 256->1", 1, 256, 1, 3, 1, h4, w4),
+    ]
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// PyTorch's seconds per shape name, or why there are none.
+fn torch_seconds(
+    shapes: &[Shape],
+    threads: usize,
+    repeats: usize,
+) -> Result<serde_json::Value, String> {
+    let script = std::env::temp_dir().join(format!("mvsflow-torch-conv-{}.py", std::process::id()));
+    std::fs::write(&script, include_str!("torch_conv.py")).map_err(|e| e.to_string())?;
+    let mut child = Command::new("python3")
+        .arg(&script)
+        .arg(threads.to_string())
+        .arg(repeats.to_string())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| format!("cannot run python3: {e}"))?;
+    let input = serde_json::to_vec(shapes).map_err(|e| e.to_string())?;
+    child
+        .stdin
+        .take()
+        .ok_or("no stdin")?
+        .write_all(&input)
+        .map_err(|e| e.to_string())?;
+    let out = child.wait_with_output().map_err(|e| e.to_string())?;
+    let _ = std::fs::remove_file(&script);
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        return Err(err.lines().last().unwrap_or("torch failed").to_string());
+    }
+    serde_json::from_slice(&out.stdout).map_err(|e| e.to_string())
+}
+
+/// Time every shape on every path; print one JSON line each.
+pub fn run(
+    size: (usize, usize),
+    views: usize,
+    repeats: usize,
+    threads: usize,
+) -> Result<(), String> {
+    let device = Device::flex();
+    let shapes = network_shapes(views, size.0, size.1);
+    let torch = torch_seconds(&shapes, threads, repeats);
+    if let Err(why) = &torch {
+        eprintln!("note: no PyTorch comparison: {why}");
+    }
+    let paths = [
+        ("auto", ConvPath::Auto),
+        ("direct", ConvPath::Direct),
+        ("gemm", ConvPath::Gemm),
+        ("burn", ConvPath::Burn),
+    ];
+    for shape in &shapes {
+        let p = shape.kernel / 2;
+        let conv = Conv2dConfig::new([shape.c_in, shape.c_out], [shape.kernel, shape.kernel])
+            .with_stride([shape.stride, shape.stride])
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .init(&device);
+        let x = Tensor::<4>::random(
+            [shape.batch, shape.c_in, shape.height, shape.width],
+            Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        let mut json = serde_json::json!({
+            "bench": "conv2d",
+            "shape": shape,
+            "input": format!("{}x{}", size.0, size.1),
+            "threads": threads,
+            "gflop": shape.flop() / 1e9,
+            "cpu": super::cpu_model(),
+        });
+        let mut auto_seconds = None;
+        for (name, path) in paths {
+            if path == ConvPath::Direct && !mvsflow_nodes::net::conv::direct_available() {
+                continue;
+            }
+            let once = || {
+                let t = Instant::now();
+                let y = conv2d_path(&conv, x.clone(), path);
+                let _ = y.into_data();
+                t.elapsed().as_secs_f64()
+            };
+            once();
+            let seconds = median((0..repeats.max(1)).map(|_| once()).collect());
+            json[format!("{name}_seconds")] = seconds.into();
+            json[format!("{name}_gflops")] = (shape.flop() / seconds / 1e9).into();
+            if name == "auto" {
+                auto_seconds = Some(seconds);
+            }
+        }
+        if let (Ok(t), Some(ours)) = (&torch, auto_seconds)
+            && let Some(theirs) = t["seconds"][shape.name].as_f64()
+        {
+            json["torch_seconds"] = theirs.into();
+            json["torch_gflops"] = (shape.flop() / theirs / 1e9).into();
+            json["torch_version"] = t["torch"].clone();
+            json["speedup_vs_torch"] = (theirs / ours).into();
+        }
+        println!("{json}");
+    }
+    Ok(())
+}
