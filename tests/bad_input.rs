@@ -307,3 +307,27 @@ mask_box = [0, 0, 2, 1, 1, 1]
     let err = expect_clean_failure(&mvsflow_in(dir.path(), &["validate", "g.toml"]));
     insta::assert_snapshot!(err);
 }
+
+/// A graph from someone else cannot write outside the run's output
+/// directory: absolute output paths and `..` that leave it are validation
+/// errors naming the node and parameter, and nothing is written.
+#[test]
+fn output_paths_that_leave_the_output_directory_are_refused() {
+    for file in ["../../escaped.ply", "/tmp/mvsflow-absolute-escape.ply"] {
+        let dir = tempfile::tempdir().unwrap();
+        let graph = format!(
+            "[nodes.scene]\ntype = \"io.synthetic_scene\"\nwidth = 32\nheight = 24\nviews = 2\n\
+             [nodes.cloud]\ntype = \"fusion.backproject\"\ninputs = {{ depth = \"scene.depth\", views = \"scene.views\" }}\n\
+             [nodes.ply]\ntype = \"io.ply_writer\"\ninputs = {{ points = \"cloud.points\" }}\nfile = \"{file}\"\n"
+        );
+        let err = run(dir.path(), &graph);
+        assert!(
+            err.contains("node `ply`")
+                && err.contains("parameter `file`")
+                && err.contains("leaves the run's output directory"),
+            "{err}"
+        );
+        assert!(!dir.path().join("../escaped.ply").exists());
+        assert!(!Path::new("/tmp/mvsflow-absolute-escape.ply").exists());
+    }
+}

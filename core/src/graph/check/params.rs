@@ -209,6 +209,17 @@ pub(super) fn convert(
             }
         }
         (ParamType::Path { path: kind }, TvKind::Str(s)) => {
+            if *kind == PathKind::Output && leaves_output_dir(s) {
+                diags.push(
+                    Diagnostic::error(format!(
+                        "{who}: parameter `{name}`: output path `{s}` leaves the run's output directory"
+                    ))
+                    .at_opt(v.loc.pair())
+                    .label("outputs resolve relative to --out and stay inside it")
+                    .help("write a path relative to the output directory; to write elsewhere, pass another --out"),
+                );
+                return None;
+            }
             if s.is_empty() || *kind == PathKind::Output {
                 return Some(ParamValue::Path(s.into()));
             }
@@ -380,6 +391,44 @@ pub(super) fn check_weights(
             });
             diags.push(d.did_you_mean(resource, &names));
             None
+        }
+    }
+}
+
+/// Whether output path `s` (relative to the run's output directory) is
+/// absolute or climbs out of it with `..`: a graph from someone else must
+/// not write over the user's files.
+fn leaves_output_dir(s: &str) -> bool {
+    use std::path::Component;
+    let mut depth = 0usize;
+    for c in Path::new(s).components() {
+        match c {
+            Component::Prefix(_) | Component::RootDir => return true,
+            Component::ParentDir if depth == 0 => return true,
+            Component::ParentDir => depth -= 1,
+            Component::Normal(_) => depth += 1,
+            Component::CurDir => {}
+        }
+    }
+    false
+}
+
+#[cfg(test)]
+mod output_path_tests {
+    use super::leaves_output_dir;
+
+    #[test]
+    fn output_paths_stay_inside_the_output_directory() {
+        for inside in ["points.ply", "depth", "a/../b.ply", "./x/y.pfm", ""] {
+            assert!(!leaves_output_dir(inside), "{inside}");
+        }
+        for outside in [
+            "/home/someone/absolute.ply",
+            "../../escaped.ply",
+            "a/../../b",
+            "..",
+        ] {
+            assert!(leaves_output_dir(outside), "{outside}");
         }
     }
 }
