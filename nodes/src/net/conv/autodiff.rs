@@ -15,7 +15,8 @@ use super::gemm::conv2d_grads_host;
 use super::{ConvPath, Geometry, conv_on_host};
 use crate::tensor::flex::{contiguous_f32 as flex_f32, slice as flex_slice};
 
-/// The autodiff path: the extension op on (x, weight, bias).
+/// The convolution as the backend extension op on (x, weight, bias): the
+/// host kernels read the flex buffers in place, and autodiff records it.
 pub(super) fn differentiable(
     weight: Tensor<4>,
     bias: Tensor<1>,

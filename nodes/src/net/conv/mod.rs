@@ -49,14 +49,15 @@ pub fn direct_available() -> bool {
     direct::available()
 }
 
-/// `conv.forward(x)` on `path`. Under autodiff the GEMM extension op runs
-/// (its forward on the direct kernel where `Auto` would choose it).
+/// `conv.forward(x)` on `path`. `Auto` (and everything under autodiff)
+/// runs as the backend extension op, which reads the tensors' buffers in
+/// place; the forced paths copy them out first (the benchmark's reference).
 pub fn conv2d_path(conv: &Conv2d, x: Tensor<4>, path: ConvPath) -> Tensor<4> {
     if path == ConvPath::Burn {
         return conv.forward(x);
     }
     match fast_geometry(conv, &x) {
-        Some(g) if x.device().is_autodiff() => {
+        Some(g) if x.device().is_autodiff() || path == ConvPath::Auto => {
             differentiable(conv.weight.val(), bias_of(conv, &g, &x), x, g)
         }
         Some(g) => fast(
@@ -96,12 +97,8 @@ pub fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
         .map(|c| c.bias.as_ref().map(|b| b.val()))
         .collect::<Option<Vec<_>>>()
         .map(|b| Tensor::cat(b, 0));
-    let all = if x.device().is_autodiff() {
-        let bias = bias.unwrap_or_else(|| Tensor::<1>::zeros([g.c_out], &x.device()));
-        differentiable(weight, bias, x, g)
-    } else {
-        fast(weight, bias, x, g, ConvPath::Auto)
-    };
+    let bias = bias.unwrap_or_else(|| Tensor::<1>::zeros([g.c_out], &x.device()));
+    let all = differentiable(weight, bias, x, g);
     let mut start = 0;
     outs.iter()
         .map(|&n| {
