@@ -68,16 +68,68 @@ struct Padded {
 fn pad(x: &[f32], g: &Geometry) -> Padded {
     let (hp, wp) = (g.height + 2 * g.pad[0], g.width + 2 * g.pad[1]);
     let slack = PX * g.stride[1] + (g.kw - 1) * g.dilation[1] + 1;
-    let mut data = vec![0.0f32; g.c_in * hp * wp + slack];
+    let mut data = take_buffer(g.c_in * hp * wp + slack);
     let plane = g.height * g.width;
+    let (top, left) = (g.pad[0], g.pad[1]);
     for c in 0..g.c_in {
+        let dst = &mut data[c * hp * wp..][..hp * wp];
+        // Only the border is zeroed: the buffer is reused.
+        dst[..top * wp].fill(0.0);
+        dst[(top + g.height) * wp..].fill(0.0);
         for y in 0..g.height {
-            let src = &x[c * plane + y * g.width..][..g.width];
-            let at = (c * hp + y + g.pad[0]) * wp + g.pad[1];
-            data[at..at + g.width].copy_from_slice(src);
+            let row = &mut dst[(top + y) * wp..][..wp];
+            row[..left].fill(0.0);
+            row[left..left + g.width].copy_from_slice(&x[c * plane + y * g.width..][..g.width]);
+            row[left + g.width..].fill(0.0);
         }
     }
+    let n = data.len();
+    data[g.c_in * hp * wp..n].fill(0.0);
     Padded { data, hp, wp }
+}
+
+impl Drop for Padded {
+    fn drop(&mut self) {
+        give_buffer(std::mem::take(&mut self.data));
+    }
+}
+
+thread_local! {
+    /// Padded-input buffers this thread used before, for the next call (a
+    /// fresh buffer per call costs page faults on every convolution).
+    static BUFFERS: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Buffers kept per thread.
+const KEPT_BUFFERS: usize = 1;
+
+/// A buffer of `len` values (contents unspecified), reused when this thread
+/// has one large enough.
+fn take_buffer(len: usize) -> Vec<f32> {
+    let reused = BUFFERS.with(|b| {
+        let mut b = b.borrow_mut();
+        let i = b.iter().position(|v| v.capacity() >= len)?;
+        Some(b.swap_remove(i))
+    });
+    let mut v = reused.unwrap_or_default();
+    v.resize(len, 0.0);
+    v.truncate(len);
+    v
+}
+
+fn give_buffer(v: Vec<f32>) {
+    if v.capacity() == 0 {
+        return;
+    }
+    BUFFERS.with(|b| {
+        let mut b = b.borrow_mut();
+        b.push(v);
+        if b.len() > KEPT_BUFFERS {
+            // Keep the largest: they serve every smaller request.
+            b.sort_by_key(|v| std::cmp::Reverse(v.capacity()));
+            b.truncate(KEPT_BUFFERS);
+        }
+    });
 }
 
 /// Input channels per pass over an output row: their weights (c·kh·kw·16
