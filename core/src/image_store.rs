@@ -175,8 +175,10 @@ impl ImageStore {
     /// A value another worker is computing at that moment is computed here
     /// too, not waited for: workers run on the executor's thread pool,
     /// where a blocked worker can hold up the very computation it waits for
-    /// (rayon runs other jobs while it joins). Such races happen while the
-    /// first items of a run load together, and are counted.
+    /// (rayon runs other jobs while it joins: a wait inside such a nested
+    /// job deadlocked in testing, whether or not the worker was itself
+    /// computing a stored value). Such races happen while the first items of
+    /// a run load together, and are counted.
     pub fn get_or_compute_many<T: Any + Send + Sync, E>(
         &self,
         images: &[ImageId],

@@ -158,23 +158,36 @@ pub fn run(
             "gflop": shape.flop() / 1e9,
             "cpu": super::cpu_model(),
         });
-        let mut auto_seconds = None;
-        for (name, path) in paths {
-            if path == ConvPath::Direct && !mvsflow_nodes::net::conv::direct_available() {
-                continue;
+        // The paths take turns, repeat after repeat, so a slow spell of a
+        // shared machine hits them alike; the minimum is reported (the
+        // median beside it).
+        let paths: Vec<_> = paths
+            .iter()
+            .filter(|(_, p)| *p != ConvPath::Direct || mvsflow_nodes::net::conv::direct_available())
+            .collect();
+        let once = |path: ConvPath| {
+            let t = Instant::now();
+            let y = conv2d_path(&conv, x.clone(), path);
+            let _ = y.into_data();
+            t.elapsed().as_secs_f64()
+        };
+        for (_, path) in &paths {
+            once(*path);
+        }
+        let mut times = vec![Vec::new(); paths.len()];
+        for _ in 0..repeats.max(1) {
+            for (t, (_, path)) in times.iter_mut().zip(&paths) {
+                t.push(once(*path));
             }
-            let once = || {
-                let t = Instant::now();
-                let y = conv2d_path(&conv, x.clone(), path);
-                let _ = y.into_data();
-                t.elapsed().as_secs_f64()
-            };
-            once();
-            let seconds = median((0..repeats.max(1)).map(|_| once()).collect());
-            json[format!("{name}_seconds")] = seconds.into();
-            json[format!("{name}_gflops")] = (shape.flop() / seconds / 1e9).into();
-            if name == "auto" {
-                auto_seconds = Some(seconds);
+        }
+        let mut auto_seconds = None;
+        for ((name, _), t) in paths.iter().zip(times) {
+            let best = t.iter().copied().fold(f64::INFINITY, f64::min);
+            json[format!("{name}_seconds")] = best.into();
+            json[format!("{name}_median_seconds")] = median(t).into();
+            json[format!("{name}_gflops")] = (shape.flop() / best / 1e9).into();
+            if *name == "auto" {
+                auto_seconds = Some(best);
             }
         }
         if let (Ok(t), Some(ours)) = (&torch, auto_seconds)

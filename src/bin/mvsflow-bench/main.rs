@@ -87,6 +87,11 @@ struct Args {
     /// stereo_fusion, skipped without colmap).
     #[arg(long, value_delimiter = ',', default_value = "ours,colmap")]
     stitch_impls: Vec<String>,
+    /// Convolution paths to run the network with, each in its own process
+    /// (`MVSFLOW_CONV`): `auto` (the default: direct kernel, else GEMM),
+    /// `gemm` (im2col + GEMM, the path before the direct kernel), `burn`.
+    #[arg(long, value_delimiter = ',', default_value = "auto")]
+    conv_paths: Vec<String>,
     /// Time every convolution shape of the network at the first of
     /// `--sizes` on each CPU path, and PyTorch's conv2d on the same shapes
     /// when python3 has torch, instead of the whole network.
@@ -308,6 +313,7 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
         "peak_rss_bytes": peak_rss_bytes(),
         "cpu": cpu_model(),
         "simd": simd(),
+        "conv_path": std::env::var("MVSFLOW_CONV").unwrap_or_else(|_| "auto".into()),
     });
     Ok(json)
 }
@@ -330,9 +336,20 @@ fn report(result: Result<serde_json::Value, String>) -> ExitCode {
 /// peak memory is its own) and pass its JSON line on; `Err` holds why it
 /// failed (the last line of its stderr).
 fn run_child(exe: &std::path::Path, args: &[&str], threads: usize) -> Result<(), String> {
+    run_child_with(exe, args, threads, &[])
+}
+
+/// [`run_child`] with extra environment variables.
+fn run_child_with(
+    exe: &std::path::Path,
+    args: &[&str],
+    threads: usize,
+    env: &[(&str, &str)],
+) -> Result<(), String> {
     let out = Command::new(exe)
         .args(args)
         .env("RAYON_NUM_THREADS", threads.to_string())
+        .envs(env.iter().copied())
         .output()
         .map_err(|e| e.to_string())?;
     if out.status.success() {
@@ -391,21 +408,31 @@ fn main() -> ExitCode {
     let mut failed = false;
     for device in &args.devices {
         for size in &args.sizes {
-            let spec = format!("{size}:{}:{device}", args.neighbours);
-            eprintln!("running {spec} ...");
-            let repeats = args.repeats.to_string();
-            match run_child(
-                &exe,
-                &["--single", &spec, "--repeats", &repeats],
-                args.threads,
-            ) {
-                Ok(()) => {}
-                Err(reason) if device == "gpu" && reason.contains("GPU") => {
-                    eprintln!("skipped {spec}: {reason}");
-                }
-                Err(reason) => {
-                    eprintln!("failed {spec}: {reason}");
-                    failed = true;
+            // The convolution paths take turns per size (CPU only), so the
+            // comparison is of one run on one machine.
+            let paths: &[String] = if device == "cpu" {
+                &args.conv_paths
+            } else {
+                &args.conv_paths[..1]
+            };
+            for conv in paths {
+                let spec = format!("{size}:{}:{device}", args.neighbours);
+                eprintln!("running {spec} (convolutions: {conv}) ...");
+                let repeats = args.repeats.to_string();
+                match run_child_with(
+                    &exe,
+                    &["--single", &spec, "--repeats", &repeats],
+                    args.threads,
+                    &[("MVSFLOW_CONV", conv)],
+                ) {
+                    Ok(()) => {}
+                    Err(reason) if device == "gpu" && reason.contains("GPU") => {
+                        eprintln!("skipped {spec}: {reason}");
+                    }
+                    Err(reason) => {
+                        eprintln!("failed {spec}: {reason}");
+                        failed = true;
+                    }
                 }
             }
         }

@@ -1,7 +1,7 @@
 """PyTorch's conv2d on the shapes mvsflow-bench --convs times, for a
 same-machine, same-run comparison. Reads one JSON list of shapes on stdin
 (name, batch, c_in, c_out, kernel, stride, height, width), prints one JSON
-object: torch version, threads, and per shape the median seconds.
+object: torch version, threads, and per shape the minimum and median seconds.
 
 Run by mvsflow-bench with the thread count of its own runs; needs only
 `torch` (pip install torch).
@@ -32,7 +32,9 @@ def main():
                 t = time.perf_counter()
                 conv(x)
                 times.append(time.perf_counter() - t)
-            out["seconds"][s["name"]] = statistics.median(times)
+            # The minimum, as mvsflow-bench reports its own (the median beside it).
+            out["seconds"][s["name"]] = min(times)
+            out.setdefault("median_seconds", {})[s["name"]] = statistics.median(times)
     print(json.dumps(out))
 
 

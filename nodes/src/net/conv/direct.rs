@@ -57,11 +57,12 @@ pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Vec<f32> {
     packed
 }
 
-/// The padded input of one image: (c_in, hp, wp) with `slack` values after
-/// it, so a microkernel call past the end of a row reads inside the buffer.
+/// The padded input of one image, row by row with the channels of a row
+/// together: (hp, c_in, wp), so the rows one output row reads are a few
+/// contiguous regions (not c_in·kh pages apart), with `slack` values after
+/// it so a microkernel call past the end of a row reads inside the buffer.
 struct Padded {
     data: Vec<f32>,
-    hp: usize,
     wp: usize,
 }
 
@@ -71,21 +72,19 @@ fn pad(x: &[f32], g: &Geometry) -> Padded {
     let mut data = take_buffer(g.c_in * hp * wp + slack);
     let plane = g.height * g.width;
     let (top, left) = (g.pad[0], g.pad[1]);
-    for c in 0..g.c_in {
-        let dst = &mut data[c * hp * wp..][..hp * wp];
-        // Only the border is zeroed: the buffer is reused.
-        dst[..top * wp].fill(0.0);
-        dst[(top + g.height) * wp..].fill(0.0);
-        for y in 0..g.height {
-            let row = &mut dst[(top + y) * wp..][..wp];
+    let row_group = g.c_in * wp;
+    // Only the border is zeroed: the buffer is reused.
+    data[..top * row_group].fill(0.0);
+    data[(top + g.height) * row_group..].fill(0.0);
+    for y in 0..g.height {
+        for c in 0..g.c_in {
+            let row = &mut data[((top + y) * g.c_in + c) * wp..][..wp];
             row[..left].fill(0.0);
             row[left..left + g.width].copy_from_slice(&x[c * plane + y * g.width..][..g.width]);
             row[left + g.width..].fill(0.0);
         }
     }
-    let n = data.len();
-    data[g.c_in * hp * wp..n].fill(0.0);
-    Padded { data, hp, wp }
+    Padded { data, wp }
 }
 
 impl Drop for Padded {
@@ -212,7 +211,7 @@ unsafe fn kernel_avx2(
     // read is inside the padded buffer (its slack covers row ends).
     unsafe {
         let (sx, dx, dy) = (g.stride[1], g.dilation[1], g.dilation[0]);
-        let plane = x.hp * x.wp;
+        let rows = g.c_in * x.wp;
         let base = x.data.as_ptr();
         let mut w = weights.as_ptr();
         let mut acc = [[_mm256_setzero_ps(); 2]; PX];
@@ -222,7 +221,7 @@ unsafe fn kernel_avx2(
         }
         for ci in cis {
             for i in 0..g.kh {
-                let row = base.add(ci * plane + (oy * g.stride[0] + i * dy) * x.wp + ox0 * sx);
+                let row = base.add((oy * g.stride[0] + i * dy) * rows + ci * x.wp + ox0 * sx);
                 for j in 0..g.kw {
                     let w0 = _mm256_loadu_ps(w);
                     let w1 = _mm256_loadu_ps(w.add(8));

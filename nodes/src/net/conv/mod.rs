@@ -25,9 +25,28 @@ use autodiff::differentiable;
 pub use autodiff::{ConvGemmBackend, ConvGemmGrads};
 use gemm::conv2d_host;
 
-/// `conv.forward(x)`, on the fast path where it applies.
+/// `conv.forward(x)`, on the fast path where it applies; the environment
+/// variable `MVSFLOW_CONV` = `direct`, `gemm` or `burn` forces a path for
+/// the whole process (to compare them, or to rule a kernel out).
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    conv2d_path(conv, x, ConvPath::Auto)
+    conv2d_path(conv, x, path_from_env())
+}
+
+/// The path `MVSFLOW_CONV` asks for (read once), `Auto` without it.
+pub fn path_from_env() -> ConvPath {
+    static PATH: std::sync::OnceLock<ConvPath> = std::sync::OnceLock::new();
+    *PATH.get_or_init(|| match std::env::var("MVSFLOW_CONV").as_deref() {
+        Ok("direct") => ConvPath::Direct,
+        Ok("gemm") => ConvPath::Gemm,
+        Ok("burn") => ConvPath::Burn,
+        Ok("auto") | Err(_) => ConvPath::Auto,
+        Ok(other) => {
+            tracing::warn!(
+                "MVSFLOW_CONV={other}: expected direct, gemm or burn; using the default"
+            );
+            ConvPath::Auto
+        }
+    })
 }
 
 /// Which CPU convolution runs (benchmarks and tests compare them).
@@ -86,7 +105,8 @@ pub fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
             && a.bias.is_some() == b.bias.is_some()
     });
     let geometry = convs.first().and_then(|c| fast_geometry(c, &x));
-    let Some(mut g) = geometry.filter(|_| same && convs.len() > 1) else {
+    let stack = same && convs.len() > 1 && path_from_env() == ConvPath::Auto;
+    let Some(mut g) = geometry.filter(|_| stack) else {
         return convs.iter().map(|c| conv2d(c, x.clone())).collect();
     };
     let outs: Vec<usize> = convs.iter().map(|c| c.weight.dims()[0]).collect();
