@@ -11,7 +11,7 @@ use mvsflow_core::{
 
 use crate::net::encoder::{BasicEncoder, FEATURE_DIM, Norm};
 use crate::net::inputs;
-use crate::net::values::Features;
+use crate::net::values::{Features, tensor_bytes};
 use crate::scene::{View, ViewSet};
 use crate::tensor::device::node_device;
 use crate::train::params::{Shared, node_module};
@@ -124,8 +124,7 @@ impl EncoderNode {
                 (0..missing.len())
                     .map(|j| {
                         let one = encoded.clone().narrow(0, j, 1);
-                        let bytes =
-                            (one.shape().num_elements() * std::mem::size_of::<f32>()) as u64;
+                        let bytes = tensor_bytes(&one) as u64;
                         (one, bytes)
                     })
                     .collect(),

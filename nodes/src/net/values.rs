@@ -7,7 +7,8 @@ use mvsflow_core::{PortType, TypedValue};
 use crate::net::correlation::{Aggregation, CorrelationPyramid, Hypotheses};
 use crate::net::inputs::Cameras;
 
-fn tensor_bytes<const D: usize>(t: &Tensor<D>) -> usize {
+/// Bytes of an f32 tensor (what a value holding it reports as its size).
+pub(crate) fn tensor_bytes<const D: usize>(t: &Tensor<D>) -> usize {
     t.dims().iter().product::<usize>() * 4
 }
 

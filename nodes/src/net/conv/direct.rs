@@ -112,7 +112,6 @@ fn take_buffer(len: usize) -> Vec<f32> {
     });
     let mut v = reused.unwrap_or_default();
     v.resize(len, 0.0);
-    v.truncate(len);
     v
 }
 
