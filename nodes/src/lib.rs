@@ -17,6 +17,7 @@ pub mod synthetic;
 pub mod tensor;
 pub mod tensor_ports;
 pub mod train;
+pub mod world;
 
 /// Add every built-in node type to `registry`.
 pub fn register_builtin(registry: &mut Registry) {
@@ -26,6 +27,7 @@ pub fn register_builtin(registry: &mut Registry) {
     codecs::register(registry);
     registry.register(Arc::new(io::synthetic_scene::Factory));
     registry.register(Arc::new(io::synthetic_stream::Factory));
+    registry.register(Arc::new(io::world_stream::Factory));
     registry.register(Arc::new(io::mvsnet_scene::Factory));
     registry.register(Arc::new(io::colmap_scene::Factory));
     registry.register(Arc::new(io::pfm_writer::Factory));

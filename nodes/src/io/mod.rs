@@ -13,6 +13,7 @@ pub mod ply_writer;
 pub mod synthetic_scene;
 pub mod synthetic_stream;
 pub mod view_select;
+pub mod world_stream;
 
 /// Where a per-item writer puts an item's file: `dir/<item name>.<ext>`, or
 /// `dir/<fallback>.<ext>` when the node runs once (no item).

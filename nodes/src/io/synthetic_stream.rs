@@ -12,7 +12,7 @@ use mvsflow_core::{
 };
 
 use crate::io::synthetic_scene::{SceneScale, item_scale};
-use crate::scene::{DepthMap, View, ViewSet};
+use crate::scene::{Camera, DepthMap, View, ViewSet};
 use crate::synthetic::{SceneParams, SyntheticScene};
 
 const VIEWS: Port<ViewSet> = Port::new(
@@ -66,29 +66,7 @@ impl NodeFactory for Factory {
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
         let p = SyntheticStreamParams::from_params(params)?;
         let (w, h) = (p.width, p.height);
-        let crop = (
-            if p.crop_width == 0 { w } else { p.crop_width },
-            if p.crop_height == 0 { h } else { p.crop_height },
-        );
-        let min_scale = if p.augment { 2f64.powf(-0.15) } else { 1.0 };
-        if (crop.0 as f64) > w as f64 * min_scale || (crop.1 as f64) > h as f64 * min_scale {
-            return Err(NodeError::msg(format!(
-                "crop {}x{} does not fit the {w}x{h} images{}; make width/height larger or the crop smaller",
-                crop.0,
-                crop.1,
-                if p.augment {
-                    " at the smallest random scale (x0.90)"
-                } else {
-                    ""
-                }
-            )));
-        }
-        if crop.0 % 8 != 0 || crop.1 % 8 != 0 {
-            return Err(NodeError::msg(format!(
-                "crop {}x{}: width and height must be multiples of 8 (the network's 1/4-resolution pyramid)",
-                crop.0, crop.1
-            )));
-        }
+        let crop = check_crop((w, h), (p.crop_width, p.crop_height), p.augment)?;
         Ok(NodeImpl::Source(Box::new(TrainStream {
             base: SceneParams {
                 width: w,
@@ -132,30 +110,15 @@ impl TrainStream {
         };
         let scene = SyntheticScene::new(params);
         let reference = (rng.next_u64() % scene.cameras.len() as u64) as usize;
-        let (w, h) = (self.base.width as f64, self.base.height as f64);
-        let (cw, ch) = (self.crop.0 as f64, self.crop.1 as f64);
-        // Never smaller than the crop.
-        let smallest = (cw / w).max(ch / h);
-        let f = if self.augment {
-            2f64.powf(rng.range(-0.15, 0.5)).max(smallest)
-        } else {
-            1.0f64.max(smallest)
-        };
-        let (sw, sh) = ((w * f).floor(), (h * f).floor());
-        let x0 = (rng.unit() * (sw - cw + 1.0)).floor().clamp(0.0, sw - cw);
-        let y0 = (rng.unit() * (sh - ch + 1.0)).floor().clamp(0.0, sh - ch);
+        let window = ScaleCrop::draw(
+            &mut rng,
+            (self.base.width, self.base.height),
+            self.crop,
+            self.augment,
+        );
         let render = |i: usize| -> Result<Arc<View>, NodeError> {
-            let mut cam = scene.cameras[i].clone();
-            let m = &mut cam.pixel_from_cam;
-            // Scale about pixel centres (0.5 offsets), then crop.
-            m[(0, 0)] *= f;
-            m[(1, 1)] *= f;
-            m[(0, 2)] = (m[(0, 2)] + 0.5) * f - 0.5 - x0;
-            m[(1, 2)] = (m[(1, 2)] + 0.5) * f - 0.5 - y0;
-            cam.width = self.crop.0;
-            cam.height = self.crop.1;
             scene
-                .render_with(i, cam)
+                .render_with(i, window.apply(&scene.cameras[i]))
                 .map(Arc::new)
                 .ok_or_else(|| NodeError::msg(format!("synthetic sample {k} has no view {i}")))
         };
@@ -188,5 +151,89 @@ impl SourceNode for TrainStream {
     fn load(&self, _ctx: &RunCtx, item: &ItemKey) -> Result<Outputs, NodeError> {
         let (views, depth) = self.sample(item.index)?;
         Ok(Outputs::new().with(VIEWS, views).with_arc(DEPTH, depth))
+    }
+}
+
+/// The crop of a stream whose images are `size` (0 = the whole image),
+/// checked: it must fit at the smallest random scale and be a multiple of
+/// 8 (the network's 1/4-resolution pyramid).
+pub(crate) fn check_crop(
+    size: (u32, u32),
+    crop: (u32, u32),
+    augment: bool,
+) -> Result<(u32, u32), NodeError> {
+    let (w, h) = size;
+    let crop = (
+        if crop.0 == 0 { w } else { crop.0 },
+        if crop.1 == 0 { h } else { crop.1 },
+    );
+    let min_scale = if augment {
+        2f64.powf(MIN_SCALE_LOG2)
+    } else {
+        1.0
+    };
+    if (crop.0 as f64) > w as f64 * min_scale || (crop.1 as f64) > h as f64 * min_scale {
+        return Err(NodeError::msg(format!(
+            "crop {}x{} does not fit the {w}x{h} images{}; make width/height larger or the crop smaller",
+            crop.0,
+            crop.1,
+            if augment {
+                " at the smallest random scale (x0.90)"
+            } else {
+                ""
+            }
+        )));
+    }
+    if crop.0 % 8 != 0 || crop.1 % 8 != 0 {
+        return Err(NodeError::msg(format!(
+            "crop {}x{}: width and height must be multiples of 8 (the network's 1/4-resolution pyramid)",
+            crop.0, crop.1
+        )));
+    }
+    Ok(crop)
+}
+
+/// log2 of the reference augmentation's scale range, 2^U(-0.15, 0.5).
+const MIN_SCALE_LOG2: f64 = -0.15;
+const MAX_SCALE_LOG2: f64 = 0.5;
+
+/// One sample's augmentation, as the reference augments DTU: every view
+/// scaled by `f` (never below the crop) and cropped to the same window.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct ScaleCrop {
+    f: f64,
+    x0: f64,
+    y0: f64,
+    crop: (u32, u32),
+}
+
+impl ScaleCrop {
+    pub fn draw(rng: &mut SplitMix64, size: (u32, u32), crop: (u32, u32), augment: bool) -> Self {
+        let (w, h) = (size.0 as f64, size.1 as f64);
+        let (cw, ch) = (crop.0 as f64, crop.1 as f64);
+        let smallest = (cw / w).max(ch / h);
+        let f = if augment {
+            2f64.powf(rng.range(MIN_SCALE_LOG2, MAX_SCALE_LOG2))
+                .max(smallest)
+        } else {
+            1.0f64.max(smallest)
+        };
+        let (sw, sh) = ((w * f).floor(), (h * f).floor());
+        let x0 = (rng.unit() * (sw - cw + 1.0)).floor().clamp(0.0, sw - cw);
+        let y0 = (rng.unit() * (sh - ch + 1.0)).floor().clamp(0.0, sh - ch);
+        ScaleCrop { f, x0, y0, crop }
+    }
+
+    /// `camera` scaled about pixel centres (0.5 offsets), then cropped.
+    pub fn apply(&self, camera: &Camera) -> Camera {
+        let mut cam = camera.clone();
+        let m = &mut cam.pixel_from_cam;
+        m[(0, 0)] *= self.f;
+        m[(1, 1)] *= self.f;
+        m[(0, 2)] = (m[(0, 2)] + 0.5) * self.f - 0.5 - self.x0;
+        m[(1, 2)] = (m[(1, 2)] + 0.5) * self.f - 0.5 - self.y0;
+        cam.width = self.crop.0;
+        cam.height = self.crop.1;
+        cam
     }
 }

@@ -5,7 +5,7 @@
 //! `io.synthetic_stream`.
 
 mod geometry;
-mod texture;
+pub(crate) mod texture;
 
 use std::f64::consts::PI;
 use std::sync::Arc;
@@ -328,7 +328,7 @@ pub fn view_name(index: usize) -> String {
 
 /// Three independent N(0, std²) samples from a hash (Box–Muller), so noise
 /// depends only on (seed, view, pixel), never on thread scheduling.
-fn gaussian3(key: u64, std: f64) -> (f64, f64, f64) {
+pub(crate) fn gaussian3(key: u64, std: f64) -> (f64, f64, f64) {
     let h1 = mix64(key);
     let h2 = mix64(h1 ^ GOLDEN);
     let u1 = unit_from_hash(h1).max(1e-300);
@@ -346,7 +346,7 @@ fn gaussian3(key: u64, std: f64) -> (f64, f64, f64) {
 
 /// `cam_from_world` of a camera at `eye` looking at `target`, world z up:
 /// x right, y down, z forward (formats.md).
-fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>) -> Matrix4<f64> {
+pub(crate) fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>) -> Matrix4<f64> {
     let forward = (target - eye).normalize();
     let right = forward.cross(&Vector3::z()).normalize();
     let down = forward.cross(&right);

@@ -54,6 +54,7 @@ use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
 mod conv_bench;
 mod stitch_bench;
+mod world_bench;
 
 #[derive(Parser, Debug)]
 #[command(about = "Benchmark the CER-MVS network: seconds per view and peak memory (JSON lines)")]
@@ -97,6 +98,36 @@ struct Args {
     /// when python3 has torch, instead of the whole network.
     #[arg(long)]
     convs: bool,
+    /// Time the photoreal training world (`io.world_stream`) instead:
+    /// seconds per sample per scene kind at the training crop.
+    #[arg(long)]
+    world: bool,
+    /// Scene kinds for `--world`.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "table,facade,room,terrain"
+    )]
+    world_kinds: Vec<String>,
+    /// Samples per kind for `--world`.
+    #[arg(long, default_value_t = 6)]
+    world_samples: usize,
+    /// Rendered size HxW for `--world`, before the random scale and crop.
+    #[arg(long, default_value = "480x640")]
+    world_render: String,
+    /// Crop HxW for `--world` (the training graph's).
+    #[arg(long, default_value = "192x256")]
+    world_crop: String,
+    /// Neighbours per sample for `--world`.
+    #[arg(long, default_value_t = 2)]
+    world_neighbours: usize,
+    /// Rays per pixel along each axis for `--world`.
+    #[arg(long, default_value_t = 2)]
+    world_supersample: u32,
+    /// Write a contact sheet of the `--world` samples (PNG): reference,
+    /// neighbours and coloured depth, one row per sample.
+    #[arg(long)]
+    world_sheet: Option<std::path::PathBuf>,
     /// Internal: run one configuration in this process.
     #[arg(long, hide = true)]
     single: Option<String>,
@@ -120,7 +151,7 @@ pub fn cpu_model() -> String {
 }
 
 /// The SIMD extensions the kernels dispatch on, as this CPU has them.
-fn simd() -> &'static str {
+pub fn simd() -> &'static str {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
@@ -361,6 +392,41 @@ fn run_child_with(
     }
 }
 
+fn world(args: &Args) -> ExitCode {
+    let sizes = parse_size(&args.world_render).and_then(|r| Ok((r, parse_size(&args.world_crop)?)));
+    let ((rh, rw), (ch, cw)) = match sizes {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads)
+        .build_global()
+    {
+        eprintln!("error: thread pool: {e}");
+        return ExitCode::FAILURE;
+    }
+    let bench = world_bench::WorldBench {
+        kinds: &args.world_kinds,
+        samples: args.world_samples.max(1),
+        size: (rw as u32, rh as u32),
+        crop: (cw as u32, ch as u32),
+        neighbours: args.world_neighbours,
+        supersample: args.world_supersample,
+        threads: args.threads,
+        sheet: args.world_sheet.as_deref(),
+    };
+    match world_bench::run(&bench) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let args = Args::parse();
     if let Some(spec) = &args.single_stitch {
@@ -371,6 +437,9 @@ fn main() -> ExitCode {
     }
     if let Some(spec) = &args.single {
         return report(run_single(spec, args.repeats));
+    }
+    if args.world {
+        return world(&args);
     }
     if args.convs {
         let size = match parse_size(&args.sizes[0]) {

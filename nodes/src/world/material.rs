@@ -1,0 +1,447 @@
+//! Materials of the world: solid (3D) procedural patterns with
+//! natural-image statistics at several scales — fractal noise, stripes,
+//! bricks, cells, checkers, dot grids, near-uniform paint and mixtures —
+//! under a fine multiplicative grain, plus a Blinn–Phong specular lobe.
+//!
+//! Every pattern is band-limited by the pixel footprint (the world size of
+//! one pixel at the hit): edges are blurred over a pixel and periods under
+//! two pixels fade to their mean. Unresolvable detail would alias
+//! differently in each view, which no camera does and no stereo method can
+//! match.
+
+use std::f64::consts::PI;
+
+use nalgebra::{Rotation3, Vector3};
+
+use mvsflow_core::rng::{SplitMix64, mix64, unit_f64};
+
+use crate::synthetic::texture::{fbm, value_noise};
+
+type V = Vector3<f64>;
+
+/// A surface's look.
+#[derive(Clone, Debug)]
+pub(crate) struct Material {
+    pattern: Pattern,
+    /// Texture coordinates: `frame * world + offset`.
+    frame: Rotation3<f64>,
+    offset: V,
+    /// Amplitude and frequency of the multiplicative grain.
+    grain: (f64, f64),
+    grain_seed: u64,
+    /// Blinn–Phong specular strength (0 = matte) and exponent.
+    pub specular: f32,
+    pub shininess: f32,
+}
+
+#[derive(Clone, Debug)]
+enum Pattern {
+    Noise {
+        colors: [V; 3],
+        freq: f64,
+        seed: u64,
+    },
+    Stripes {
+        colors: [V; 2],
+        freq: f64,
+        warp: f64,
+        seed: u64,
+    },
+    Bricks {
+        brick: V,
+        mortar: V,
+        size: (f64, f64),
+        joint: f64,
+        seed: u64,
+    },
+    Cells {
+        palette: [V; 3],
+        size: f64,
+        seed: u64,
+    },
+    Checker {
+        colors: [V; 2],
+        size: f64,
+    },
+    Dots {
+        ground: V,
+        dot: V,
+        spacing: f64,
+        radius: f64,
+    },
+    Plain {
+        color: V,
+        seed: u64,
+    },
+    Mix {
+        a: Box<Pattern>,
+        b: Box<Pattern>,
+        freq: f64,
+        seed: u64,
+    },
+}
+
+/// A colour as photographed surfaces have them: mostly desaturated, earthy
+/// or grey, sometimes vivid; linear reflectance in [0.03, 0.9].
+fn natural_color(rng: &mut SplitMix64) -> V {
+    let h = rng.unit() * 2.0 * PI;
+    let s = if rng.unit() < 0.2 {
+        rng.range(0.4, 0.9)
+    } else {
+        rng.range(0.0, 0.4)
+    };
+    let v = rng.range(0.06, 0.85);
+    let tint = V::new(
+        0.5 + 0.5 * h.cos(),
+        0.5 + 0.5 * (h - 2.0 * PI / 3.0).cos(),
+        0.5 + 0.5 * (h + 2.0 * PI / 3.0).cos(),
+    );
+    (V::repeat(1.0 - s) + tint * s) * v + V::repeat(0.03)
+}
+
+/// A colour near `base` (same family, other lightness).
+fn variant(rng: &mut SplitMix64, base: &V) -> V {
+    let k = rng.range(0.45, 1.6);
+    let jitter = V::new(
+        rng.range(0.9, 1.1),
+        rng.range(0.9, 1.1),
+        rng.range(0.9, 1.1),
+    );
+    (base.component_mul(&jitter) * k).map(|c| c.clamp(0.02, 0.92))
+}
+
+fn smoothstep(e0: f64, e1: f64, x: f64) -> f64 {
+    let t = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// How well a period of `period` world units is resolved at `footprint`:
+/// 0 below two pixels, 1 from four.
+fn resolved(period: f64, footprint: f64) -> f64 {
+    ((period / footprint.max(1e-12) - 2.0) / 2.0).clamp(0.0, 1.0)
+}
+
+/// Coverage of a band `|x| < half` around 0 of a coordinate blurred over
+/// one pixel (`footprint`), for lines of mortar, stripes, dots.
+fn band(x: f64, half: f64, footprint: f64) -> f64 {
+    let w = footprint.max(1e-12);
+    1.0 - smoothstep(half - w, half + w, x.abs())
+}
+
+impl Pattern {
+    /// `scale` = typical object size in world units: pattern periods are
+    /// drawn relative to it, over about two orders of magnitude.
+    fn random(rng: &mut SplitMix64, scale: f64, depth: u32) -> Self {
+        let period = |rng: &mut SplitMix64| scale * 10f64.powf(rng.range(-2.0, -0.3));
+        let base = natural_color(rng);
+        let kind = rng.unit();
+        if depth == 0 && kind < 0.15 {
+            return Pattern::Mix {
+                a: Box::new(Pattern::random(rng, scale, 1)),
+                b: Box::new(Pattern::random(rng, scale, 1)),
+                freq: 1.0 / period(rng).max(scale * 0.05),
+                seed: rng.next_u64(),
+            };
+        }
+        match (kind * 100.0) as u32 {
+            0..=29 => Pattern::Noise {
+                colors: [base, variant(rng, &base), natural_color(rng)],
+                freq: 1.0 / period(rng),
+                seed: rng.next_u64(),
+            },
+            30..=41 => Pattern::Stripes {
+                colors: [base, variant(rng, &base)],
+                freq: 1.0 / period(rng),
+                warp: rng.range(0.0, 0.5),
+                seed: rng.next_u64(),
+            },
+            42..=55 => {
+                let w = period(rng).max(scale * 0.03);
+                let mortar = natural_color(rng);
+                Pattern::Bricks {
+                    brick: base,
+                    mortar: variant(rng, &mortar),
+                    size: (w, w * rng.range(0.3, 0.6)),
+                    joint: w * rng.range(0.03, 0.08),
+                    seed: rng.next_u64(),
+                }
+            }
+            56..=69 => Pattern::Cells {
+                palette: [base, variant(rng, &base), variant(rng, &base)],
+                size: period(rng),
+                seed: rng.next_u64(),
+            },
+            70..=77 => Pattern::Checker {
+                colors: [base, variant(rng, &base)],
+                size: period(rng),
+            },
+            78..=85 => {
+                let spacing = period(rng).max(scale * 0.02);
+                Pattern::Dots {
+                    ground: base,
+                    dot: natural_color(rng),
+                    spacing,
+                    radius: spacing * rng.range(0.15, 0.4),
+                }
+            }
+            _ => Pattern::Plain {
+                color: base,
+                seed: rng.next_u64(),
+            },
+        }
+    }
+
+    fn eval(&self, q: &V, fp: f64) -> V {
+        match self {
+            Pattern::Noise { colors, freq, seed } => {
+                let n1 = fbm(*q, *freq, *seed, fp);
+                let n2 = fbm(*q, freq * 2.7, seed ^ 0x9E37, fp);
+                let c = colors[0].lerp(&colors[1], n1);
+                c.lerp(&colors[2], smoothstep(0.55, 0.75, n2) * 0.8)
+            }
+            Pattern::Stripes {
+                colors,
+                freq,
+                warp,
+                seed,
+            } => {
+                let w = warp * (fbm(*q, freq * 0.3, *seed, fp) - 0.5);
+                let s = (2.0 * PI * (q.x * freq + w)).sin();
+                let r = resolved(1.0 / freq, fp);
+                let mix = 0.5 + 0.5 * r * s;
+                colors[0].lerp(&colors[1], mix)
+            }
+            Pattern::Bricks {
+                brick,
+                mortar,
+                size,
+                joint,
+                seed,
+            } => {
+                let row = (q.z / size.1).floor();
+                let shift = if (row as i64).rem_euclid(2) == 1 {
+                    0.5
+                } else {
+                    0.0
+                };
+                let u = q.x / size.0 + shift;
+                let col = u.floor();
+                // Distance to the nearest joint, in world units.
+                let du = (u - col - 0.5).abs();
+                let dv = (q.z / size.1 - row - 0.5).abs();
+                let ju = (0.5 - du) * size.0;
+                let jv = (0.5 - dv) * size.1;
+                let half = joint / 2.0;
+                let m = band(ju, half, fp).max(band(jv, half, fp)) * resolved(size.1, fp);
+                let cell = mix64(
+                    seed ^ (row as i64 as u64).wrapping_mul(0x9E37_79B9) ^ (col as i64 as u64),
+                );
+                let tone = 0.75
+                    + 0.5 * unit_f64(cell) * resolved(size.1, fp)
+                    + 0.5 * (1.0 - resolved(size.1, fp)) * 0.5;
+                (brick * tone).lerp(mortar, m)
+            }
+            Pattern::Cells {
+                palette,
+                size,
+                seed,
+            } => {
+                let (id, edge) = worley(&(q / *size), *seed);
+                let r = resolved(*size, fp);
+                let pick = palette[(id % 3) as usize] * (0.8 + 0.4 * unit_f64(id));
+                let mean = (palette[0] + palette[1] + palette[2]) / 3.0;
+                let c = mean.lerp(&pick, r);
+                c * (1.0 - 0.35 * band(edge * size, size * 0.03, fp) * r)
+            }
+            Pattern::Checker { colors, size } => {
+                let f = |x: f64| {
+                    // Signed distance to the nearest cell edge along one axis.
+                    let t = x / size - (x / size).floor();
+                    (t.min(1.0 - t) * size, (x / size).floor() as i64)
+                };
+                let (dx, ix) = f(q.x);
+                let (dy, iy) = f(q.y);
+                let (dz, iz) = f(q.z);
+                let parity = (ix + iy + iz).rem_euclid(2) as f64;
+                let edge = band(dx.min(dy).min(dz), 0.0, fp);
+                let r = resolved(*size, fp);
+                let m = 0.5 + (parity - 0.5) * (1.0 - edge) * r;
+                colors[0].lerp(&colors[1], m)
+            }
+            Pattern::Dots {
+                ground,
+                dot,
+                spacing,
+                radius,
+            } => {
+                let cell = q.map(|x| (x / spacing - (x / spacing).round()) * spacing);
+                let d = cell
+                    .x
+                    .hypot(cell.z)
+                    .min(cell.y.hypot(cell.z))
+                    .min(cell.x.hypot(cell.y));
+                let r = resolved(*spacing, fp);
+                let cover = band(d, *radius, fp) * r
+                    + (1.0 - r) * (PI * radius * radius / (spacing * spacing)).min(1.0);
+                ground.lerp(dot, cover)
+            }
+            Pattern::Plain { color, seed } => color * (0.93 + 0.14 * fbm(*q, 0.5, *seed, fp)),
+            Pattern::Mix { a, b, freq, seed } => {
+                let m = smoothstep(0.4, 0.6, fbm(*q, *freq, *seed, fp));
+                a.eval(q, fp).lerp(&b.eval(q, fp), m)
+            }
+        }
+    }
+}
+
+/// Worley noise on the unit lattice: the nearest feature point's cell hash
+/// and the distance gap to the second nearest (0 on a cell border).
+fn worley(p: &V, seed: u64) -> (u64, f64) {
+    let base = p.map(f64::floor);
+    let (mut d1, mut d2, mut id) = (f64::INFINITY, f64::INFINITY, 0u64);
+    for dz in -1..=1 {
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                let c = base + V::new(dx as f64, dy as f64, dz as f64);
+                let h = mix64(
+                    seed ^ (c.x as i64 as u64).wrapping_mul(0x8CB9_2BA7_2F3D_8DD7)
+                        ^ (c.y as i64 as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
+                        ^ (c.z as i64 as u64).wrapping_mul(0xA076_1D64_78BD_642F),
+                );
+                let f = c + V::new(unit_f64(h), unit_f64(mix64(h ^ 1)), unit_f64(mix64(h ^ 2)));
+                let d = (f - p).norm();
+                if d < d1 {
+                    (d2, d1, id) = (d1, d, h);
+                } else if d < d2 {
+                    d2 = d;
+                }
+            }
+        }
+    }
+    (id, (d2 - d1) / 2.0)
+}
+
+impl Material {
+    /// A random material for surfaces about `scale` world units in size.
+    pub fn random(rng: &mut SplitMix64, scale: f64) -> Self {
+        let pattern = Pattern::random(rng, scale, 0);
+        let axis = V::new(
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        );
+        let frame = if axis.norm() > 1e-3 {
+            Rotation3::new(axis.normalize() * rng.range(0.0, PI))
+        } else {
+            Rotation3::identity()
+        };
+        Self::with_pattern(rng, pattern, frame, scale)
+    }
+
+    /// A random material whose pattern axes follow `frame` (bricks laid
+    /// along a wall: pattern x along the wall, z up).
+    pub fn aligned(rng: &mut SplitMix64, scale: f64, frame: Rotation3<f64>) -> Self {
+        let pattern = Pattern::random(rng, scale, 0);
+        Self::with_pattern(rng, pattern, frame, scale)
+    }
+
+    fn with_pattern(
+        rng: &mut SplitMix64,
+        pattern: Pattern,
+        frame: Rotation3<f64>,
+        scale: f64,
+    ) -> Self {
+        let offset = V::new(
+            rng.range(0.0, 97.0),
+            rng.range(0.0, 97.0),
+            rng.range(0.0, 97.0),
+        ) * scale;
+        let glossy = rng.unit();
+        let (specular, shininess) = if glossy < 0.55 {
+            (rng.range(0.0, 0.04) as f32, 8.0)
+        } else if glossy < 0.9 {
+            (rng.range(0.05, 0.25) as f32, rng.range(10.0, 60.0) as f32)
+        } else {
+            (rng.range(0.3, 0.7) as f32, rng.range(60.0, 300.0) as f32)
+        };
+        Material {
+            pattern,
+            frame,
+            offset,
+            grain: (
+                rng.range(0.0, 0.25),
+                1.0 / (scale * 10f64.powf(rng.range(-2.7, -1.7))),
+            ),
+            grain_seed: rng.next_u64(),
+            specular,
+            shininess,
+        }
+    }
+
+    /// Diffuse reflectance at a world point, band-limited by `footprint`.
+    pub fn albedo(&self, point: &V, footprint: f64) -> V {
+        let q = self.frame * point + self.offset;
+        let c = self.pattern.eval(&q, footprint);
+        let g = if self.grain.0 > 0.0 {
+            1.0 + self.grain.0 * 2.0 * (fbm(q, self.grain.1, self.grain_seed, footprint) - 0.5)
+        } else {
+            1.0
+        };
+        (c * g).map(|x| x.clamp(0.0, 1.0))
+    }
+}
+
+/// Value noise exported for the world's geometry (terrain, rocks).
+pub(crate) fn noise3(p: V, seed: u64) -> f64 {
+    value_noise(p, seed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn albedo_is_deterministic_bounded_and_varied() {
+        let mut rng = SplitMix64::new(3);
+        let mut spreads = Vec::new();
+        for _ in 0..60 {
+            let m = Material::random(&mut rng, 1.0);
+            let mut rng2 = SplitMix64::new(9);
+            let samples: Vec<f64> = (0..200)
+                .map(|_| {
+                    let p = V::new(
+                        rng2.range(-2.0, 2.0),
+                        rng2.range(-2.0, 2.0),
+                        rng2.range(-2.0, 2.0),
+                    );
+                    let a = m.albedo(&p, 1e-3);
+                    assert_eq!(a, m.albedo(&p, 1e-3));
+                    assert!(a.iter().all(|c| (0.0..=1.0).contains(c)));
+                    a.sum() / 3.0
+                })
+                .collect();
+            let mean = samples.iter().sum::<f64>() / 200.0;
+            spreads.push((samples.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / 200.0).sqrt());
+        }
+        let textured = spreads.iter().filter(|&&s| s > 0.02).count();
+        let plain = spreads.iter().filter(|&&s| s < 0.02).count();
+        assert!(
+            textured >= 35,
+            "most materials are textured: {textured} of 60"
+        );
+        assert!(plain >= 1, "some are near-uniform: {plain} of 60");
+    }
+
+    #[test]
+    fn unresolved_detail_fades_to_a_constant() {
+        // Viewed from far away (a pixel covers 10 world units) every pattern
+        // is a near-constant colour: nothing left to alias.
+        let mut rng = SplitMix64::new(5);
+        for _ in 0..40 {
+            let m = Material::random(&mut rng, 1.0);
+            let a = m.albedo(&V::new(0.1, 0.2, 0.3), 10.0);
+            let b = m.albedo(&V::new(0.37, -0.21, 0.9), 10.0);
+            assert!((a - b).norm() < 0.02, "{a} vs {b}");
+        }
+    }
+}

@@ -1,0 +1,394 @@
+//! The photoreal training world: random scenes of several kinds (objects
+//! on a table, building facades, rooms, outdoor terrain) built from
+//! triangle meshes, lit by a sun, lamps and the sky with soft shadows and
+//! specular highlights, seen by camera rigs like real captures, ray traced
+//! with supersampling and developed by a camera model (exposure, white
+//! balance, vignetting, blur, sensor noise, JPEG). Exact depth per pixel;
+//! deterministic from a seed. `io.world_stream` streams it for training.
+//!
+//! The toy world of [`crate::synthetic`] stays the test fixture; this one
+//! is what a model must learn from to work on photos.
+
+mod bvh;
+mod layout;
+mod material;
+mod mesh;
+mod rig;
+mod sensor;
+#[cfg(test)]
+mod tests;
+
+use std::sync::Arc;
+
+use nalgebra::{Matrix4, Vector3};
+use rayon::prelude::*;
+
+use mvsflow_core::rng::{GOLDEN_GAMMA as GOLDEN, mix64, unit_f64};
+
+use crate::io::view_select::triangulation_weight;
+use crate::scene::{Camera, DepthMap, View};
+use crate::synthetic::view_name;
+use bvh::{Bvh, Ray, V3};
+pub use layout::SceneKind;
+use material::Material;
+pub use sensor::Sensor;
+
+/// The sun: direction towards it, radiance and angular radius (soft shadows).
+#[derive(Clone, Debug)]
+struct Sun {
+    dir: V3,
+    color: V3,
+    spread: f32,
+}
+
+/// A spherical lamp: centre, intensity at distance 1 and radius.
+#[derive(Clone, Debug)]
+struct Lamp {
+    pos: V3,
+    color: V3,
+    radius: f32,
+}
+
+/// Everything that lights the scene, and what a ray that leaves it sees.
+#[derive(Clone, Debug)]
+struct Lighting {
+    sun: Option<Sun>,
+    lamps: Vec<Lamp>,
+    /// Ambient light from above and from below (sky and ground bounce).
+    ambient_up: V3,
+    ambient_down: V3,
+    /// Radiance of the background at the horizon and the zenith.
+    horizon: V3,
+    zenith: V3,
+}
+
+/// One random scene: geometry, materials, lights and a rig of cameras.
+pub struct World {
+    pub kind: SceneKind,
+    pub seed: u64,
+    pub cameras: Vec<Camera>,
+    bvh: Bvh,
+    normals: Vec<[V3; 3]>,
+    material_of: Vec<u16>,
+    materials: Vec<Material>,
+    lighting: Lighting,
+}
+
+/// What a render saw, for rejecting degenerate samples.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RenderStats {
+    /// Share of pixels with a surface (the rest is sky).
+    pub valid: f64,
+    /// Share of pixels whose surface faces away from the camera (the camera
+    /// is inside or under something).
+    pub back_facing: f64,
+}
+
+impl World {
+    /// The scene of `kind` from `seed`, with `views` cameras rendering
+    /// `width` x `height` images.
+    pub fn generate(kind: SceneKind, seed: u64, views: usize, width: u32, height: u32) -> World {
+        let built = layout::build(kind, seed, views.max(1), width.max(1), height.max(1));
+        let bvh = Bvh::new(&built.soup.positions);
+        World {
+            kind,
+            seed,
+            cameras: built.cameras,
+            bvh,
+            normals: built.soup.normals,
+            material_of: built.soup.materials,
+            materials: built.materials,
+            lighting: built.lighting,
+        }
+    }
+
+    pub fn triangles(&self) -> usize {
+        self.bvh.triangles()
+    }
+
+    /// Ray through (sub-)pixel (col, row) with camera-frame z = 1, so the
+    /// hit's ray parameter is its planar depth.
+    fn pixel_ray(camera: &Camera, world_from_cam: &Matrix4<f64>, col: f64, row: f64) -> Ray {
+        let k = &camera.pixel_from_cam;
+        let d = Vector3::new(
+            (col - k[(0, 2)]) / k[(0, 0)],
+            (row - k[(1, 2)]) / k[(1, 1)],
+            1.0,
+        );
+        let r = world_from_cam.fixed_view::<3, 3>(0, 0);
+        let o = world_from_cam.fixed_view::<3, 1>(0, 3);
+        Ray::new(o.into_owned().cast::<f32>(), (r * d).cast::<f32>())
+    }
+
+    /// Background radiance along a direction.
+    fn sky(&self, dir: &V3) -> V3 {
+        let up = (dir.z / dir.norm()).max(0.0).sqrt();
+        self.lighting.horizon.lerp(&self.lighting.zenith, up)
+    }
+
+    /// Radiance leaving the hit towards the camera, and whether the surface
+    /// faces away from it. `key` seeds the soft-shadow samples.
+    fn shade(
+        &self,
+        ray: &Ray,
+        t: f32,
+        tri: u32,
+        u: f32,
+        v: f32,
+        footprint: f64,
+        key: u64,
+    ) -> (V3, bool) {
+        let p = ray.origin + ray.dir * t;
+        let view = -ray.dir.normalize();
+        let mut ng = self.bvh.geometric_normal(tri);
+        let back = ng.dot(&view) < 0.0;
+        if back {
+            ng = -ng;
+        }
+        let [n0, n1, n2] = self.normals[tri as usize];
+        let mut n = (n0 * (1.0 - u - v) + n1 * u + n2 * v).normalize();
+        if n.dot(&ng) < 0.0 || !n.x.is_finite() {
+            n = ng;
+        }
+        let material = &self.materials[self.material_of[tri as usize] as usize];
+        let cos_view = n.dot(&view).abs().max(0.2) as f64;
+        let albedo = material
+            .albedo(&p.cast::<f64>(), footprint / cos_view)
+            .cast::<f32>();
+        let l = &self.lighting;
+        let up = 0.5 + 0.5 * n.z;
+        let mut radiance = albedo.component_mul(&(l.ambient_up * up + l.ambient_down * (1.0 - up)));
+        let origin = p + ng * (1e-4 * t + 1e-4);
+        let mut light = |dir: V3, dist: f32, color: V3| {
+            let cos = n.dot(&dir);
+            if cos <= 0.0 || ng.dot(&dir) <= 0.0 {
+                return;
+            }
+            if self.bvh.occluded(&Ray::new(origin, dir), dist) {
+                return;
+            }
+            let h = (dir + view).normalize();
+            let spec = material.specular * n.dot(&h).max(0.0).powf(material.shininess);
+            radiance += (albedo * cos + V3::repeat(spec * cos.sqrt())).component_mul(&color);
+        };
+        if let Some(sun) = &l.sun {
+            let dir = (sun.dir + jitter(key) * sun.spread).normalize();
+            light(dir, f32::INFINITY, sun.color);
+        }
+        for (i, lamp) in l.lamps.iter().enumerate() {
+            let target = lamp.pos + jitter(key ^ (i as u64 + 1).wrapping_mul(GOLDEN)) * lamp.radius;
+            let to = target - p;
+            let d2 = to.norm_squared().max(lamp.radius * lamp.radius);
+            let dist = to.norm();
+            light(to / dist, dist * 0.999, lamp.color / d2);
+        }
+        (radiance, back)
+    }
+
+    /// Render view `index` through `camera` (the rig's camera or a rescaled,
+    /// cropped copy of it) with `supersample`² rays per pixel, developed by
+    /// `sensor`. Depth is exact at pixel centres.
+    pub fn render(
+        &self,
+        index: usize,
+        camera: Camera,
+        sensor: &Sensor,
+        supersample: u32,
+    ) -> Option<(View, RenderStats)> {
+        let world_from_cam = camera.world_from_cam()?;
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        let s = supersample.max(1) as usize;
+        let fx = camera.pixel_from_cam[(0, 0)];
+        let mut rgb = vec![0f32; w * h * 3];
+        let mut depth = vec![0f32; w * h];
+        let seed = mix64(self.seed ^ mix64(index as u64 + 0x5EED));
+        let counts: (usize, usize) = rgb
+            .par_chunks_mut(w * 3)
+            .zip(depth.par_chunks_mut(w))
+            .enumerate()
+            .map(|(row, (rgb_row, d_row))| {
+                let (mut valid, mut back) = (0, 0);
+                for col in 0..w {
+                    let centre = Self::pixel_ray(&camera, &world_from_cam, col as f64, row as f64);
+                    let hit = self.bvh.closest(&centre, f32::INFINITY);
+                    if let Some(hit) = hit {
+                        d_row[col] = hit.t;
+                        valid += 1;
+                        back += (self.bvh.geometric_normal(hit.triangle).dot(&centre.dir) > 0.0)
+                            as usize;
+                    }
+                    let mut acc = V3::zeros();
+                    for sy in 0..s {
+                        for sx in 0..s {
+                            let key = seed
+                                ^ (((row * w + col) * s * s + sy * s + sx) as u64)
+                                    .wrapping_mul(GOLDEN);
+                            let (ray, hit) = if s == 1 {
+                                (centre, hit)
+                            } else {
+                                // Stratified, jittered within each cell.
+                                let jx = (sx as f64 + unit_f64(mix64(key))) / s as f64 - 0.5;
+                                let jy = (sy as f64 + unit_f64(mix64(key ^ 1))) / s as f64 - 0.5;
+                                let ray = Self::pixel_ray(
+                                    &camera,
+                                    &world_from_cam,
+                                    col as f64 + jx,
+                                    row as f64 + jy,
+                                );
+                                (ray, self.bvh.closest(&ray, f32::INFINITY))
+                            };
+                            acc += match hit {
+                                Some(hit) => {
+                                    let footprint = hit.t as f64 / fx / s as f64;
+                                    self.shade(
+                                        &ray,
+                                        hit.t,
+                                        hit.triangle,
+                                        hit.u,
+                                        hit.v,
+                                        footprint,
+                                        key,
+                                    )
+                                    .0
+                                }
+                                None => self.sky(&ray.dir),
+                            };
+                        }
+                    }
+                    let px = acc / (s * s) as f32;
+                    rgb_row[col * 3..col * 3 + 3].copy_from_slice(px.as_slice());
+                }
+                (valid, back)
+            })
+            .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        let image = sensor.develop(&mut rgb, w, h);
+        let depth = DepthMap {
+            width: camera.width,
+            height: camera.height,
+            data: depth,
+        };
+        let n = (w * h).max(1) as f64;
+        let stats = RenderStats {
+            valid: counts.0 as f64 / n,
+            back_facing: counts.1 as f64 / n,
+        };
+        let depth_range = depth.valid_range().map(|(lo, hi)| (lo as f64, hi as f64));
+        Some((
+            View {
+                index,
+                name: view_name(index),
+                image: Arc::new(image),
+                camera,
+                depth_range,
+                gt_depth: Some(Arc::new(depth)),
+            },
+            stats,
+        ))
+    }
+
+    /// Linear gain that puts the median radiance seen by `camera` at
+    /// middle grey (auto-exposure metering on a coarse grid).
+    pub fn exposure(&self, camera: &Camera) -> f32 {
+        let Some(world_from_cam) = camera.world_from_cam() else {
+            return 1.0;
+        };
+        let fx = camera.pixel_from_cam[(0, 0)];
+        let mut lum: Vec<f32> = grid(camera, 24, 18)
+            .map(|(col, row)| {
+                let ray = Self::pixel_ray(camera, &world_from_cam, col, row);
+                let key = mix64(self.seed ^ ((col * 7.0 + row * 131.0) as u64));
+                let c = match self.bvh.closest(&ray, f32::INFINITY) {
+                    Some(h) => {
+                        self.shade(&ray, h.t, h.triangle, h.u, h.v, h.t as f64 / fx, key)
+                            .0
+                    }
+                    None => self.sky(&ray.dir),
+                };
+                0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+            })
+            .collect();
+        lum.sort_by(f32::total_cmp);
+        let median = lum[lum.len() / 2].max(1e-4);
+        0.18 / median
+    }
+
+    /// Pair scores of the views against `reference`, as the MVSNet
+    /// converter scores SfM points: for points seen by the reference (a
+    /// coarse grid of its pixels) and also visible from view j, the sum of
+    /// the triangulation-angle prior. Views with a score of under 5 % of
+    /// the points' count are left out (no usable overlap).
+    pub fn neighbour_scores(&self, reference: usize) -> Vec<(usize, f64)> {
+        let cam = &self.cameras[reference];
+        let Some(world_from_cam) = cam.world_from_cam() else {
+            return Vec::new();
+        };
+        let points: Vec<Vector3<f64>> = grid(cam, 32, 24)
+            .filter_map(|(col, row)| {
+                let ray = Self::pixel_ray(cam, &world_from_cam, col, row);
+                let h = self.bvh.closest(&ray, f32::INFINITY)?;
+                Some((ray.origin + ray.dir * h.t).cast::<f64>())
+            })
+            .collect();
+        let c_ref = cam.center();
+        let mut scores: Vec<(usize, f64)> = (0..self.cameras.len())
+            .filter(|&j| j != reference)
+            .map(|j| {
+                let other = &self.cameras[j];
+                let c = other.center();
+                let score: f64 = points
+                    .iter()
+                    .filter(|p| self.visible(other, &c, p))
+                    .map(|p| {
+                        let (a, b) = ((c_ref - p).normalize(), (c - p).normalize());
+                        triangulation_weight(a.dot(&b).clamp(-1.0, 1.0).acos().to_degrees())
+                    })
+                    .sum();
+                (j, score)
+            })
+            .filter(|&(_, s)| s > 0.05 * points.len() as f64)
+            .collect();
+        scores.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        scores
+    }
+
+    /// Whether world point `p` is inside `camera`'s image and unoccluded.
+    fn visible(&self, camera: &Camera, centre: &Vector3<f64>, p: &Vector3<f64>) -> bool {
+        let Some((col, row, _)) = camera.project(p) else {
+            return false;
+        };
+        if col < -0.5
+            || row < -0.5
+            || col > camera.width as f64 - 0.5
+            || row > camera.height as f64 - 0.5
+        {
+            return false;
+        }
+        let to = (p - centre).cast::<f32>();
+        let dist = to.norm();
+        !self
+            .bvh
+            .occluded(&Ray::new(centre.cast::<f32>(), to / dist), dist * 0.999)
+    }
+}
+
+/// A `nx` x `ny` grid of pixel centres spread over the camera's image.
+fn grid(camera: &Camera, nx: usize, ny: usize) -> impl Iterator<Item = (f64, f64)> + '_ {
+    (0..ny).flat_map(move |j| {
+        (0..nx).map(move |i| {
+            (
+                (i as f64 + 0.5) / nx as f64 * camera.width as f64 - 0.5,
+                (j as f64 + 0.5) / ny as f64 * camera.height as f64 - 0.5,
+            )
+        })
+    })
+}
+
+/// A point in the unit ball from a hash (soft-shadow sample).
+fn jitter(key: u64) -> V3 {
+    let h = mix64(key ^ 0x0053_4841_444F_5753);
+    let (a, b, c) = (unit_f64(h), unit_f64(mix64(h ^ 1)), unit_f64(mix64(h ^ 2)));
+    let z = 2.0 * a - 1.0;
+    let phi = 2.0 * std::f64::consts::PI * b;
+    let r = (1.0 - z * z).max(0.0).sqrt();
+    V3::new((r * phi.cos()) as f32, (r * phi.sin()) as f32, z as f32) * c.cbrt() as f32
+}
