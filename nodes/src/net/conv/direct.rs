@@ -130,6 +130,46 @@ fn give_buffer(v: Vec<f32>) {
     });
 }
 
+/// dX of the convolution `g` for output gradient `dy`, when `g` has stride
+/// 1 and the direct kernel suits the transposed convolution: dY padded by
+/// `dilation·(k - 1) - pad` and convolved with the weights flipped in space
+/// and transposed in channels gives dX exactly. `None` otherwise (the
+/// caller uses im2col + GEMM).
+pub(super) fn input_gradient(weight: &[f32], dy: &[f32], g: &Geometry) -> Option<Vec<f32>> {
+    let reach = |k: usize, d: usize, p: usize| (d * (k - 1)).checked_sub(p);
+    let t = Geometry {
+        batch: g.batch,
+        c_in: g.c_out,
+        height: g.out_h,
+        width: g.out_w,
+        c_out: g.c_in,
+        kh: g.kh,
+        kw: g.kw,
+        stride: [1, 1],
+        dilation: g.dilation,
+        pad: [
+            reach(g.kh, g.dilation[0], g.pad[0])?,
+            reach(g.kw, g.dilation[1], g.pad[1])?,
+        ],
+        out_h: g.height,
+        out_w: g.width,
+    };
+    if g.stride != [1, 1] || !suits(&t) {
+        return None;
+    }
+    let taps = g.kh * g.kw;
+    let mut flipped = vec![0.0f32; weight.len()];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            for t_ in 0..taps {
+                flipped[(ci * g.c_out + co) * taps + (taps - 1 - t_)] =
+                    weight[(co * g.c_in + ci) * taps + t_];
+            }
+        }
+    }
+    Some(conv2d_direct(dy, &pack_weights(&flipped, &t), None, &t))
+}
+
 /// Input channels per pass over an output row: their weights (c·kh·kw·16
 /// values, 18 KiB for 3x3) stay in L1 while the row's pixel blocks use them.
 const CI_CHUNK: usize = 32;

@@ -33,6 +33,12 @@ pub(super) fn conv2d_grads_host(
     let plane = g.height * g.width;
     let mut dw = vec![0.0f32; g.c_out * k];
     let mut db = vec![0.0f32; g.c_out];
+    // dX of a stride-1 convolution is itself a convolution (of dY with the
+    // flipped, transposed weights): the direct kernel, no im2col matrices.
+    let direct_dx = need_x
+        .then(|| super::direct::input_gradient(w, dy, g))
+        .flatten();
+    let need_x = need_x && direct_dx.is_none();
     let mut dx = need_x.then(|| vec![0.0f32; g.batch * g.c_in * plane]);
     let mut cols = vec![0.0f32; k * pixels];
     let mut dcols = if need_x {
@@ -111,7 +117,7 @@ pub(super) fn conv2d_grads_host(
                 .for_each(|(dst, rows)| col2im_channel(rows, g, dst));
         }
     }
-    (dx, dw, db)
+    (dx.or(direct_dx), dw, db)
 }
 
 /// im2col of a whole image (k x pixels), channels split over threads.

@@ -67,7 +67,7 @@ fn fast_conv_matches_burn() {
     }
 }
 
-/// Under autodiff the GEMM convolution's output and gradients (input,
+/// Under autodiff the fast convolution's output and gradients (input,
 /// weight, bias) equal burn's differentiable convolution.
 #[test]
 fn autodiff_conv_gradients_match_burn() {
@@ -79,6 +79,10 @@ fn autodiff_conv_gradients_match_burn() {
         ([2, 5, 9, 11], 4, 1, 1, 0, 1, true),
         ([1, 3, 15, 13], 2, 3, 1, 2, 2, true),
         ([1, 4, 8, 9], 3, 1, 2, 0, 1, true),
+        // Stride 1 with at least 8 input channels: dX by the direct kernel.
+        ([2, 16, 9, 11], 9, 3, 1, 2, 2, true),
+        ([1, 20, 6, 7], 5, 1, 1, 0, 1, false),
+        ([1, 12, 7, 10], 17, 3, 1, 1, 1, true),
     ];
     for &(dims, c_out, k, s, p, d, bias) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
