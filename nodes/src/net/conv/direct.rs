@@ -94,17 +94,19 @@ impl Drop for Padded {
 }
 
 thread_local! {
-    /// Padded-input buffers this thread used before, for the next call (a
-    /// fresh buffer per call costs page faults on every convolution).
+    /// Buffers this thread used before (padded inputs, the backward's
+    /// im2col matrices), for the next call: a fresh buffer per call costs
+    /// page faults on every convolution.
     static BUFFERS: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// Buffers kept per thread.
-const KEPT_BUFFERS: usize = 1;
+/// Buffers kept per thread (a padded input and an im2col matrix of the
+/// backward).
+const KEPT_BUFFERS: usize = 2;
 
 /// A buffer of `len` values (contents unspecified), reused when this thread
 /// has one large enough.
-fn take_buffer(len: usize) -> Vec<f32> {
+pub(super) fn take_buffer(len: usize) -> Vec<f32> {
     let reused = BUFFERS.with(|b| {
         let mut b = b.borrow_mut();
         let i = b.iter().position(|v| v.capacity() >= len)?;
@@ -115,7 +117,7 @@ fn take_buffer(len: usize) -> Vec<f32> {
     v
 }
 
-fn give_buffer(v: Vec<f32>) {
+pub(super) fn give_buffer(v: Vec<f32>) {
     if v.capacity() == 0 {
         return;
     }

@@ -20,7 +20,8 @@ fn row_blocks(rows: usize) -> Vec<(usize, usize)> {
 
 /// The gradients of the convolution for output gradient `dy` (NCHW):
 /// (dx if asked, dweight, dbias), per image of the batch:
-/// `dW += dY · colsᵀ`, `dcols = Wᵀ · dY`, `dx = col2im(dcols)`.
+/// `dWᵀ += cols · dYᵀ`, and dx by the direct kernel (stride 1) or
+/// `dcols = Wᵀ · dY`, `dx = col2im(dcols)`.
 pub(super) fn conv2d_grads_host(
     x: &[f32],
     w: &[f32],
@@ -40,7 +41,8 @@ pub(super) fn conv2d_grads_host(
         .flatten();
     let need_x = need_x && direct_dx.is_none();
     let mut dx = need_x.then(|| vec![0.0f32; g.batch * g.c_in * plane]);
-    let mut cols = vec![0.0f32; k * pixels];
+    // Reused between calls: k x pixels is tens of MB for the GRU's convs.
+    let mut cols = super::direct::take_buffer(k * pixels);
     let mut dcols = if need_x {
         vec![0.0f32; k * pixels]
     } else {
@@ -54,22 +56,26 @@ pub(super) fn conv2d_grads_host(
         }
         im2col_parallel(xb, g, &mut cols);
         let dw_addr = dw.as_mut_ptr() as usize;
-        row_blocks(g.c_out).into_par_iter().for_each(|(r0, r1)| {
-            // SAFETY: disjoint row blocks of dW (c_out x k, row stride k);
-            // dY rows r0..r1 (stride pixels) and cols (k x pixels) are read only.
+        // dWᵀ (k x c_out) += cols · dYᵀ, split over rows of cols: each
+        // thread packs only its share of the large matrix (split over
+        // c_out, every thread would pack all of cols).
+        row_blocks(k).into_par_iter().for_each(|(r0, r1)| {
+            // SAFETY: rows r0..r1 of dWᵀ are columns r0..r1 of dW (c_out x
+            // k, row stride k), disjoint between blocks; cols rows r0..r1
+            // (stride pixels) and dY (c_out x pixels) are read only.
             unsafe {
                 gemm::gemm(
                     r1 - r0,
-                    k,
+                    g.c_out,
                     pixels,
-                    (dw_addr as *mut f32).add(r0 * k),
-                    1,
+                    (dw_addr as *mut f32).add(r0),
                     k as isize,
+                    1,
                     true,
-                    dyb.as_ptr().add(r0 * pixels),
+                    cols.as_ptr().add(r0 * pixels),
                     1,
                     pixels as isize,
-                    cols.as_ptr(),
+                    dyb.as_ptr(),
                     pixels as isize,
                     1,
                     1.0,
@@ -117,6 +123,7 @@ pub(super) fn conv2d_grads_host(
                 .for_each(|(dst, rows)| col2im_channel(rows, g, dst));
         }
     }
+    super::direct::give_buffer(cols);
     (dx.or(direct_dx), dw, db)
 }
 
