@@ -50,7 +50,7 @@ mvsflow_core::node_params! {
         pub crop_height: u32 = 0, in [0, 8192];
         /// Random scale 2^U(-0.15, 0.5) of every sample before the crop (reference augmentation)
         pub augment: bool = true;
-        /// Rays per pixel along each axis (2 = 4 rays, anti-aliased edges as a lens gives)
+        /// Rays per pixel along each axis at silhouettes and material edges (1 = no anti-aliasing; 2 = 4 rays there)
         pub supersample: u32 = 2, in [1, 4];
         /// Camera effects per view: exposure and white-balance changes, vignetting, blur, sensor noise, JPEG (false = ideal camera)
         pub photometric: bool = true;

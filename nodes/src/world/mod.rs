@@ -186,8 +186,9 @@ impl World {
     }
 
     /// Render view `index` through `camera` (the rig's camera or a rescaled,
-    /// cropped copy of it) with `supersample`² rays per pixel, developed by
-    /// `sensor`. Depth is exact at pixel centres.
+    /// cropped copy of it), developed by `sensor`: one ray per pixel, and
+    /// `supersample`² more on the pixels at silhouettes and material
+    /// edges (adaptive anti-aliasing). Depth is exact at pixel centres.
     pub fn render(
         &self,
         index: usize,
@@ -201,32 +202,70 @@ impl World {
         let fx = camera.pixel_from_cam[(0, 0)];
         let mut rgb = vec![0f32; w * h * 3];
         let mut depth = vec![0f32; w * h];
+        // The surface each pixel centre sees (material, u16::MAX = sky),
+        // to find the edges that need more rays.
+        let mut surface = vec![u16::MAX; w * h];
         let seed = mix64(self.seed ^ mix64(index as u64 + 0x5EED));
+        let radiance = |ray: &Ray, hit: Option<bvh::Hit>, footprint_px: f64, key: u64| match hit {
+            Some(hit) => {
+                let footprint = hit.t as f64 / fx * footprint_px;
+                self.shade(ray, hit.t, hit.triangle, hit.u, hit.v, footprint, key)
+                    .0
+            }
+            None => self.sky(&ray.dir),
+        };
+        // Pass 1: one ray through every pixel centre (textures are band-
+        // limited to the pixel footprint, so inside a surface that is the
+        // pixel's average already).
         let counts: (usize, usize) = rgb
             .par_chunks_mut(w * 3)
             .zip(depth.par_chunks_mut(w))
+            .zip(surface.par_chunks_mut(w))
             .enumerate()
-            .map(|(row, (rgb_row, d_row))| {
+            .map(|(row, ((rgb_row, d_row), s_row))| {
                 let (mut valid, mut back) = (0, 0);
                 for col in 0..w {
                     let centre = Self::pixel_ray(&camera, &world_from_cam, col as f64, row as f64);
                     let hit = self.bvh.closest(&centre, f32::INFINITY);
                     if let Some(hit) = hit {
                         d_row[col] = hit.t;
+                        s_row[col] = self.material_of[hit.triangle as usize];
                         valid += 1;
                         back += (self.bvh.geometric_normal(hit.triangle).dot(&centre.dir) > 0.0)
                             as usize;
                     }
-                    let mut acc = V3::zeros();
-                    for sy in 0..s {
-                        for sx in 0..s {
-                            let key = seed
-                                ^ (((row * w + col) * s * s + sy * s + sx) as u64)
-                                    .wrapping_mul(GOLDEN);
-                            let (ray, hit) = if s == 1 {
-                                (centre, hit)
-                            } else {
-                                // Stratified, jittered within each cell.
+                    let key = seed ^ ((row * w + col) as u64).wrapping_mul(GOLDEN);
+                    let px = radiance(&centre, hit, 1.0, key);
+                    rgb_row[col * 3..col * 3 + 3].copy_from_slice(px.as_slice());
+                }
+                (valid, back)
+            })
+            .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        // Pass 2: pixels on an edge (another surface or a depth step next
+        // to them) get `s`² stratified, jittered rays, as a lens integrates
+        // over the pixel.
+        if s > 1 {
+            let edge = |col: usize, row: usize| {
+                let i = row * w + col;
+                let (m, d) = (surface[i], depth[i]);
+                let lo = |v: usize| v.saturating_sub(1);
+                (lo(row)..(row + 2).min(h)).any(|r| {
+                    (lo(col)..(col + 2).min(w)).any(|c| {
+                        let j = r * w + c;
+                        surface[j] != m || (depth[j] - d).abs() > 0.02 * d.max(depth[j])
+                    })
+                })
+            };
+            rgb.par_chunks_mut(w * 3)
+                .enumerate()
+                .for_each(|(row, rgb_row)| {
+                    for col in (0..w).filter(|&c| edge(c, row)) {
+                        let mut acc = V3::zeros();
+                        for sy in 0..s {
+                            for sx in 0..s {
+                                let key = seed
+                                    ^ ((((row * w + col) * s * s + sy * s + sx) as u64) << 1 | 1)
+                                        .wrapping_mul(GOLDEN);
                                 let jx = (sx as f64 + unit_f64(mix64(key))) / s as f64 - 0.5;
                                 let jy = (sy as f64 + unit_f64(mix64(key ^ 1))) / s as f64 - 0.5;
                                 let ray = Self::pixel_ray(
@@ -235,32 +274,15 @@ impl World {
                                     col as f64 + jx,
                                     row as f64 + jy,
                                 );
-                                (ray, self.bvh.closest(&ray, f32::INFINITY))
-                            };
-                            acc += match hit {
-                                Some(hit) => {
-                                    let footprint = hit.t as f64 / fx / s as f64;
-                                    self.shade(
-                                        &ray,
-                                        hit.t,
-                                        hit.triangle,
-                                        hit.u,
-                                        hit.v,
-                                        footprint,
-                                        key,
-                                    )
-                                    .0
-                                }
-                                None => self.sky(&ray.dir),
-                            };
+                                let hit = self.bvh.closest(&ray, f32::INFINITY);
+                                acc += radiance(&ray, hit, 1.0 / s as f64, key);
+                            }
                         }
+                        let px = acc / (s * s) as f32;
+                        rgb_row[col * 3..col * 3 + 3].copy_from_slice(px.as_slice());
                     }
-                    let px = acc / (s * s) as f32;
-                    rgb_row[col * 3..col * 3 + 3].copy_from_slice(px.as_slice());
-                }
-                (valid, back)
-            })
-            .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+                });
+        }
         let image = sensor.develop(&mut rgb, w, h);
         let depth = DepthMap {
             width: camera.width,
