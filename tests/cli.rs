@@ -1,6 +1,8 @@
 //! The command line: validate, nodes, run options and messages.
 
-use crate::common::{expect_clean_failure, mvsflow, mvsflow_in, stderr, stdout, write_graph};
+use crate::common::{
+    expect_clean_failure, mvsflow, mvsflow_in, project_root, stderr, stdout, write_graph,
+};
 
 #[test]
 fn validate_prints_five_mistakes_with_locations() {
@@ -170,4 +172,46 @@ fn memory_budget_and_resume_flags() {
     let o = run(&["--memory-budget", "lots"]);
     let err = expect_clean_failure(&o);
     assert!(err.contains("expected a size like 512M or 4G"), "{err}");
+}
+
+/// Paths given with `--set` resolve against the current directory, as
+/// every CLI's arguments do; paths written in a graph file stay relative
+/// to that file (README "Reconstruct your own photos" relies on both).
+#[test]
+fn set_paths_resolve_against_the_current_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = crate::common::small_scene(3);
+    crate::common::write_mvsnet(&dir.path().join("work/scene"), &scene);
+    std::fs::copy(
+        project_root().join("models/demo-synthetic.safetensors"),
+        dir.path().join("model.safetensors"),
+    )
+    .unwrap();
+    let graph = project_root().join("graphs/cer-mvs-dtu.toml");
+    let graph = graph.to_str().unwrap();
+    let o = mvsflow_in(
+        dir.path(),
+        &[
+            "validate",
+            graph,
+            "--set",
+            "scene=work/scene",
+            "--set",
+            "weights=model.safetensors",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The same relative path from another directory is not found, and the
+    // message says where it was looked for.
+    let o = mvsflow(&["validate", graph, "--set", "scene=work/scene"]);
+    let err = expect_clean_failure(&o);
+    assert!(
+        err.contains("resolve relative to the current directory"),
+        "{err}"
+    );
+    // A graph's own relative paths (demo.toml's weights) still resolve
+    // against the graph file from anywhere.
+    let demo = project_root().join("graphs/demo.toml");
+    let o = mvsflow_in(dir.path(), &["validate", demo.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
 }

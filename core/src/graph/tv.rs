@@ -13,6 +13,10 @@ use crate::diag::FileId;
 pub struct Loc {
     pub file: FileId,
     pub span: Range<usize>,
+    /// Where relative input paths in this value resolve when not against
+    /// the graph file's directory: the current directory for values given
+    /// on the command line (`--set`), as every CLI resolves its arguments.
+    pub base: Option<std::sync::Arc<std::path::Path>>,
 }
 
 impl Loc {
@@ -20,6 +24,7 @@ impl Loc {
         Loc {
             file,
             span: span.unwrap_or(0..0),
+            base: None,
         }
     }
     pub fn pair(&self) -> Option<(FileId, Range<usize>)> {

@@ -223,7 +223,7 @@ pub(super) fn convert(
             if s.is_empty() || *kind == PathKind::Output {
                 return Some(ParamValue::Path(s.into()));
             }
-            let p = graph_dir.join(s);
+            let p = v.loc.base.as_deref().unwrap_or(graph_dir).join(s);
             let ok = match kind {
                 PathKind::InputFile => p.is_file(),
                 PathKind::InputDir => p.is_dir(),
@@ -246,7 +246,11 @@ pub(super) fn convert(
                         p.display()
                     ))
                     .at_opt(v.loc.pair())
-                    .label("paths resolve relative to the graph file"),
+                    .label(if v.loc.base.is_some() {
+                        "paths given with --set resolve relative to the current directory"
+                    } else {
+                        "paths resolve relative to the graph file"
+                    }),
                 );
                 return None;
             }

@@ -167,6 +167,7 @@ impl<'a> Loader<'a> {
             raw = merged;
             overrides = child_params;
         }
+        let cwd: Option<std::sync::Arc<Path>> = std::env::current_dir().ok().map(Into::into);
         for (k, v) in sets {
             let kind = tv::parse_cli_value(v);
             if tv::entry(&raw.params, k).is_none() {
@@ -186,7 +187,10 @@ impl<'a> Loader<'a> {
                 key_loc: Loc::new(raw.file, None),
                 value: Tv {
                     kind,
-                    loc: Loc::new(usize::MAX, None),
+                    loc: Loc {
+                        base: cwd.clone(),
+                        ..Loc::new(usize::MAX, None)
+                    },
                 },
             });
         }

@@ -42,7 +42,12 @@ impl Loader<'_> {
             match kind {
                 Some(kind) => {
                     let loc = if o.value.loc.file == usize::MAX {
-                        default.loc.clone()
+                        // Diagnostics point at the default; paths resolve
+                        // where the value came from.
+                        Loc {
+                            base: o.value.loc.base.clone(),
+                            ..default.loc.clone()
+                        }
                     } else {
                         o.value.loc.clone()
                     };
@@ -106,7 +111,7 @@ impl Loader<'_> {
                     );
                 }
                 Some((p, loc)) => {
-                    let path = raw.dir.join(&p);
+                    let path = loc.base.as_deref().unwrap_or(&raw.dir).join(&p);
                     if !path.is_file() && !parent.contains_key(&w.key) {
                         self.diags.push(
                             Diagnostic::error(format!(
@@ -115,7 +120,11 @@ impl Loader<'_> {
                                 path.display()
                             ))
                             .at_opt(loc.pair())
-                            .label("resolved relative to this graph file"),
+                            .label(if loc.base.is_some() {
+                                "given with --set: resolved relative to the current directory"
+                            } else {
+                                "resolved relative to this graph file"
+                            }),
                         );
                     }
                     scope.insert(
@@ -162,7 +171,10 @@ impl Loader<'_> {
                     return match params.get(name) {
                         Some(p) => Tv {
                             kind: p.kind.clone(),
-                            loc: value.loc.clone(),
+                            loc: Loc {
+                                base: p.loc.base.clone(),
+                                ..value.loc.clone()
+                            },
                         },
                         None => {
                             self.unknown_param(name, &value.loc, params);
@@ -172,6 +184,9 @@ impl Loader<'_> {
                 }
                 let mut out = String::new();
                 let mut rest = s.as_str();
+                // A string that starts with a parameter is a path under it
+                // when it is one: it resolves where that parameter's does.
+                let mut base = None;
                 while let Some(start) = rest.find("${") {
                     out.push_str(&rest[..start]);
                     let after = &rest[start + 2..];
@@ -179,7 +194,12 @@ impl Loader<'_> {
                         Some(end) => {
                             let name = &after[..end];
                             match params.get(name) {
-                                Some(p) => out.push_str(&p.to_string()),
+                                Some(p) => {
+                                    if out.is_empty() && start == 0 {
+                                        base = p.loc.base.clone();
+                                    }
+                                    out.push_str(&p.to_string())
+                                }
                                 None => {
                                     self.unknown_param(name, &value.loc, params);
                                     out.push_str(&rest[start..start + 3 + end]);
@@ -201,7 +221,10 @@ impl Loader<'_> {
                 out.push_str(rest);
                 Tv {
                     kind: TvKind::Str(out),
-                    loc: value.loc.clone(),
+                    loc: Loc {
+                        base,
+                        ..value.loc.clone()
+                    },
                 }
             }
             TvKind::Array(items) => Tv {
