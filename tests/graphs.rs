@@ -270,3 +270,58 @@ fn colmap_graph_without_a_scene_says_so() {
         "{err}"
     );
 }
+
+/// The held-out evaluation graph runs on a tiny MVSNet folder with exact
+/// depth and a GT cloud (the layout scripts/heldout/render_scene.py writes)
+/// and writes both metric reports.
+#[test]
+fn heldout_evaluation_runs_on_a_tiny_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene_dir = dir.path().join("scene");
+    let scene = small_scene(3);
+    write_mvsnet(&scene_dir, &scene);
+    std::fs::create_dir_all(scene_dir.join("depths")).unwrap();
+    let views: Vec<_> = (0..3).map(|i| scene.render(i).unwrap()).collect();
+    for (i, view) in views.iter().enumerate() {
+        let depth = view.gt_depth.as_ref().unwrap();
+        let mut f = std::fs::File::create(scene_dir.join(format!("depths/{i:08}.pfm"))).unwrap();
+        pfm::write_pfm(&mut f, depth).unwrap();
+    }
+    let items: Vec<_> = views
+        .iter()
+        .map(|v| (v.gt_depth.as_deref().unwrap(), v))
+        .collect();
+    let cloud = mvsflow_nodes::fusion::backproject::backproject(&items, 2).unwrap();
+    let mut f = std::fs::File::create(scene_dir.join("gt.ply")).unwrap();
+    ply::write_ply(&mut f, &cloud).unwrap();
+    let out = dir.path().join("out");
+    let file = project_root().join("graphs/eval-heldout.toml");
+    let o = mvsflow(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        &format!("scene={}", scene_dir.display()),
+        "--set",
+        &format!("gt={}", scene_dir.join("gt.ply").display()),
+        "--set",
+        "neighbours=2",
+        "--set",
+        "iterations=2",
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let depth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval/depth.json")).unwrap())
+            .unwrap();
+    assert_eq!(depth["views"], 3);
+    let cloud: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval/pointcloud.json")).unwrap())
+            .unwrap();
+    assert!(
+        cloud["fscore"]
+            .as_f64()
+            .is_some_and(|f| (0.0..=1.0).contains(&f))
+    );
+}
