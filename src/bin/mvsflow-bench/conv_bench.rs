@@ -82,6 +82,26 @@ fn network_shapes(views: usize, height: usize, width: usize) -> Vec<Shape> {
     ]
 }
 
+/// FLOP of the network's convolutions for one reference view at `height`
+/// x `width` with `views` images and `iterations` GRU iterations in all
+/// (both stages): the encoders once, the update block once per iteration.
+pub fn network_conv_flop(views: usize, height: usize, width: usize, iterations: usize) -> f64 {
+    network_shapes(views, height, width)
+        .iter()
+        .map(|s| {
+            let per_iteration = ["update.", "gru.", "head"]
+                .iter()
+                .any(|p| s.name.starts_with(p));
+            s.flop()
+                * if per_iteration {
+                    iterations as f64
+                } else {
+                    1.0
+                }
+        })
+        .sum()
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -128,6 +148,11 @@ pub fn run(
     threads: usize,
 ) -> Result<(), String> {
     let device = Device::flex();
+    let (peak, width) = super::peak::fma_peak_gflops(threads);
+    println!(
+        "{}",
+        serde_json::json!({"bench": "fma_peak", "gflops": peak, "vector": width, "threads": threads, "cpu": super::cpu_model()})
+    );
     let shapes = network_shapes(views, size.0, size.1);
     let torch = torch_seconds(&shapes, threads, repeats);
     if let Err(why) = &torch {
@@ -186,6 +211,7 @@ pub fn run(
             json[format!("{name}_seconds")] = best.into();
             json[format!("{name}_median_seconds")] = median(t).into();
             json[format!("{name}_gflops")] = (shape.flop() / best / 1e9).into();
+            json[format!("{name}_fraction_of_peak")] = (shape.flop() / best / 1e9 / peak).into();
             if *name == "auto" {
                 auto_seconds = Some(best);
             }

@@ -1,6 +1,8 @@
 //! `mvsflow-bench`: seconds per reference view and peak memory of the
 //! CER-MVS network (test mode, two stages of 8 iterations, the published
-//! configuration) on a synthetic scene, one JSON line per configuration.
+//! configuration) on a synthetic scene, one JSON line per configuration,
+//! with the convolutions' achieved GFLOP/s as a fraction of this machine's
+//! FMA peak, measured by a microkernel in the same process (`peak.rs`).
 //!
 //! Every configuration runs in a fresh child process so its peak resident
 //! memory (`VmHWM`) is its own. Every line names the CPU it ran on
@@ -53,6 +55,7 @@ use mvsflow_nodes::scene::ViewSet;
 use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
 mod conv_bench;
+mod peak;
 mod stitch_bench;
 mod world_bench;
 
@@ -327,14 +330,26 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
     );
 
     let seconds = median(times.clone());
+    let threads = std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|t| t.parse::<usize>().ok());
+    let (peak, vector) = peak::fma_peak_gflops(threads.unwrap_or(1));
+    // Both stages of 8 iterations; the convolutions are nearly all of the
+    // arithmetic (correlation and the rest are memory-bound).
+    let conv_gflop = conv_bench::network_conv_flop(neighbours + 1, height, width, 16) / 1e9;
     let json = serde_json::json!({
         "bench": "cer-mvs forward, 2 stages x 8 iterations",
         "height": height,
         "width": width,
         "neighbours": neighbours,
         "device": device_name,
-        "threads": std::env::var("RAYON_NUM_THREADS").ok().and_then(|t| t.parse::<usize>().ok()),
+        "threads": threads,
         "seconds_per_view": seconds,
+        "conv_gflop_per_view": conv_gflop,
+        "achieved_conv_gflops": conv_gflop / seconds,
+        "fma_peak_gflops": peak,
+        "fma_peak_vector": vector,
+        "fraction_of_peak": conv_gflop / seconds / peak,
         "runs": times,
         "correlation_seconds": corr_auto,
         "correlation_composed_seconds": corr_composed,
