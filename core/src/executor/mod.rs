@@ -93,6 +93,11 @@ pub enum ExecError {
         item: Option<String>,
         message: String,
     },
+    #[error(
+        "another mvsflow ({holder}) is writing to `{}`: wait for it to finish, or pass another --out",
+        path.display()
+    )]
+    Busy { path: PathBuf, holder: String },
     #[error("{0}")]
     Plan(String),
 }
@@ -167,6 +172,16 @@ fn run_with(
     if let Err(e) = check_out_dir(&opts.out_dir) {
         return Err(fail(e, report, &log));
     }
+    // Shards of one run write side by side; anything else has the
+    // directory to itself.
+    let lock_name = match &scale {
+        ScaleOut::Shard(shard, _) => format!(".mvsflow-shard-{}.lock", shard.index),
+        _ => LOCK_FILE.to_string(),
+    };
+    let _lock = match lock_out_dir(&opts.out_dir, &lock_name) {
+        Ok(l) => l,
+        Err(e) => return Err(fail(e, report, &log)),
+    };
     let placements = place(graph);
     let in_run = scale.nodes_in_run(graph);
     // The run's resources: created here, shared by its nodes, dropped with it.
@@ -258,6 +273,63 @@ fn build_node(
             node: n.id.clone(),
             source,
         })
+}
+
+/// The lock file of a run's output directory.
+pub const LOCK_FILE: &str = ".mvsflow.lock";
+
+/// Held while a run or training writes to its output directory: an
+/// exclusive advisory lock on a file in it (released by the OS when the
+/// process ends, however it ends), so a second run into the same `--out`
+/// refuses instead of interleaving files with the first.
+pub struct OutDirLock {
+    _file: Option<std::fs::File>,
+}
+
+pub fn lock_out_dir(dir: &Path, name: &str) -> Result<OutDirLock, ExecError> {
+    use std::io::{Read, Seek, Write};
+    let path = dir.join(name);
+    let err = |source| ExecError::OutputDir {
+        path: path.clone(),
+        source,
+    };
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(err)?;
+    match file.try_lock() {
+        Ok(()) => {
+            file.set_len(0).map_err(err)?;
+            file.rewind().map_err(err)?;
+            writeln!(file, "pid {}", std::process::id()).map_err(err)?;
+            Ok(OutDirLock { _file: Some(file) })
+        }
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut holder = String::new();
+            let _ = file.read_to_string(&mut holder);
+            let holder = holder.trim();
+            Err(ExecError::Busy {
+                path: dir.to_path_buf(),
+                holder: if holder.is_empty() {
+                    "another process".into()
+                } else {
+                    holder.into()
+                },
+            })
+        }
+        // A file system without locks (some network mounts): run unguarded
+        // rather than not at all.
+        Err(std::fs::TryLockError::Error(e)) => {
+            tracing::warn!(
+                "cannot lock `{}` ({e}); two runs into this directory would not be stopped",
+                path.display()
+            );
+            Ok(OutDirLock { _file: None })
+        }
+    }
 }
 
 fn check_out_dir(dir: &Path) -> Result<(), ExecError> {

@@ -102,6 +102,7 @@ fn train_inner(
         )));
     }
     check_out_dir(&opts.out_dir)?;
+    let _lock = super::lock_out_dir(&opts.out_dir, super::LOCK_FILE)?;
     let resources = Arc::new(Resources::new());
     trainer
         .begin(&train_params, resources.clone())

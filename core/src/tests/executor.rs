@@ -244,3 +244,27 @@ fn gpu_capable_nodes_run_on_auto_device() {
     r.expect("run");
     assert!(dir.path().join("out/total/scene.txt").exists());
 }
+
+/// A second run into an output directory another run holds refuses, naming
+/// the holder; once the first is done (its lock dropped, as the OS drops it
+/// when a process ends in any way) the directory is free again.
+#[test]
+fn a_busy_output_directory_is_refused() {
+    let (dir, first) = run_graph(&chain("busy", 2, ""), |_| {});
+    assert!(first.is_ok());
+    let out = dir.path().join("out");
+    let held = executor::lock_out_dir(&out, executor::LOCK_FILE).expect("free after the run");
+    let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
+    let mut o = ExecOptions::new(&out);
+    o.progress = false;
+    let err = executor::run(loaded.graph.as_ref().unwrap(), &o).unwrap_err();
+    match &err.error {
+        ExecError::Busy { holder, .. } => {
+            assert_eq!(holder, &format!("pid {}", std::process::id()))
+        }
+        other => panic!("expected Busy, got {other}"),
+    }
+    assert!(err.error.to_string().contains("pass another --out"), "{}", err.error);
+    drop(held);
+    assert!(executor::run(loaded.graph.as_ref().unwrap(), &o).is_ok());
+}
