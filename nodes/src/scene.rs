@@ -1,6 +1,6 @@
 //! The values scene nodes exchange: cameras, views, view sets (a reference
 //! view with its neighbours), depth maps and point clouds, with the port
-//! types that name them. Conventions (formats.md): x right, y down, z
+//! types that name them. Conventions (docs/formats.md): x right, y down, z
 //! forward; poses are `cam_from_world`; depth is planar z; pixel (col,row)
 //! has its centre at integer coordinates (MVSNet/OpenCV).
 
@@ -130,7 +130,7 @@ pub struct View {
 pub struct ViewSet {
     pub reference: Arc<View>,
     pub neighbours: Vec<Arc<View>>,
-    /// Scene scale `s` (cer-mvs-reference.md "Input preparation"): pose
+    /// Scene scale `s` (docs/reproduction.md): pose
     /// translations are multiplied by it before the network runs.
     pub scale: f64,
 }
@@ -235,7 +235,7 @@ impl TypedValue for PointCloud {
 
 mvsflow_core::param_enum! {
     /// How a scene loader chooses the scene scale `s` of an item
-    /// (cer-mvs-reference.md "Input preparation"): 1, or Tanks and Temples'
+    /// (docs/reproduction.md): 1, or Tanks and Temples'
     /// `400 / depth_min` of the reference view.
     pub enum ScaleRule {
         Unit = "unit",

@@ -283,7 +283,18 @@ pub const LOCK_FILE: &str = ".mvsflow.lock";
 /// process ends, however it ends), so a second run into the same `--out`
 /// refuses instead of interleaving files with the first.
 pub struct OutDirLock {
-    _file: Option<std::fs::File>,
+    held: Option<(std::fs::File, PathBuf)>,
+}
+
+impl Drop for OutDirLock {
+    /// A run that ends normally leaves no lock file behind (one killed
+    /// leaves it unlocked: the next run takes it over).
+    fn drop(&mut self) {
+        if let Some((file, path)) = self.held.take() {
+            let _ = std::fs::remove_file(&path);
+            drop(file);
+        }
+    }
 }
 
 pub fn lock_out_dir(dir: &Path, name: &str) -> Result<OutDirLock, ExecError> {
@@ -305,7 +316,9 @@ pub fn lock_out_dir(dir: &Path, name: &str) -> Result<OutDirLock, ExecError> {
             file.set_len(0).map_err(err)?;
             file.rewind().map_err(err)?;
             writeln!(file, "pid {}", std::process::id()).map_err(err)?;
-            Ok(OutDirLock { _file: Some(file) })
+            Ok(OutDirLock {
+                held: Some((file, path)),
+            })
         }
         Err(std::fs::TryLockError::WouldBlock) => {
             let mut holder = String::new();
@@ -327,7 +340,7 @@ pub fn lock_out_dir(dir: &Path, name: &str) -> Result<OutDirLock, ExecError> {
                 "cannot lock `{}` ({e}); two runs into this directory would not be stopped",
                 path.display()
             );
-            Ok(OutDirLock { _file: None })
+            Ok(OutDirLock { held: None })
         }
     }
 }

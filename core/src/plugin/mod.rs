@@ -83,7 +83,7 @@ unsafe impl Sync for Library {}
 
 /// Every library opened by this process, so opening one twice calls its
 /// entry once. Process state, not run state: a loaded library stays mapped
-/// for the life of the process (design.md "Plugins": never unloaded).
+/// for the life of the process (docs/architecture.md "Plugins": never unloaded).
 pub(super) fn libraries() -> &'static Mutex<Vec<Arc<Library>>> {
     static L: std::sync::OnceLock<Mutex<Vec<Arc<Library>>>> = std::sync::OnceLock::new();
     L.get_or_init(Default::default)

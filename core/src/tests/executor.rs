@@ -264,7 +264,11 @@ fn a_busy_output_directory_is_refused() {
         }
         other => panic!("expected Busy, got {other}"),
     }
-    assert!(err.error.to_string().contains("pass another --out"), "{}", err.error);
+    assert!(
+        err.error.to_string().contains("pass another --out"),
+        "{}",
+        err.error
+    );
     drop(held);
     assert!(executor::run(loaded.graph.as_ref().unwrap(), &o).is_ok());
 }

@@ -1,6 +1,6 @@
 //! Evaluation against ground truth: per-view depth metrics (`eval.depth`,
 //! summarised by `eval.depth_summary`) and point-cloud accuracy,
-//! completeness and F-score (`eval.pointcloud`, formats.md "Evaluation
+//! completeness and F-score (`eval.pointcloud`, docs/formats.md "Evaluation
 //! protocols"), with the values they hand to writers and figures.
 
 use std::fmt::Write as _;

@@ -1,4 +1,4 @@
-//! The MVSNet scene files (formats.md): `cam.txt` (extrinsic, intrinsic,
+//! The MVSNet scene files (docs/formats.md): `cam.txt` (extrinsic, intrinsic,
 //! depth line) and `pair.txt` (ranked neighbours per reference view), and
 //! the file-name template of ground-truth depth maps.
 
@@ -47,7 +47,7 @@ fn parse_number<T: FromStr>(
 }
 
 /// Parse a `cam.txt`: `extrinsic` + 4x4, `intrinsic` + 3x3, then the depth
-/// line `DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]` (formats.md).
+/// line `DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]` (docs/formats.md).
 ///
 /// The depth range is read as follows:
 /// - 4 numbers: (DEPTH_MIN, DEPTH_MAX), the T&T files.

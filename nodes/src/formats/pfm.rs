@@ -1,6 +1,6 @@
 //! PFM (portable float map) depth files, as the MVSNet tools write them:
 //! `Pf`, `W H`, a scale whose sign gives the byte order, then float32 rows
-//! bottom-to-top (formats.md "PFM").
+//! bottom-to-top (docs/formats.md "PFM").
 
 use std::io::{self, Write};
 use std::path::Path;

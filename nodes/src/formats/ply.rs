@@ -1,4 +1,4 @@
-//! PLY point clouds (formats.md "PLY"): written as binary little-endian with
+//! PLY point clouds (docs/formats.md "PLY"): written as binary little-endian with
 //! `float x y z` and `uchar red green blue` in true RGB order; read from
 //! binary little-endian or ASCII files, skipping properties we do not use.
 

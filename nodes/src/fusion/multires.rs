@@ -1,4 +1,4 @@
-//! `fusion.multires`: the multi-resolution fusion of CER-MVS (paper Sec. 3.4;
+//! `fusion.multires`: the multi-resolution fusion of CER-MVS (paper Sec. 3.3;
 //! reference `multires.py`): the low-resolution depth map (network at
 //! rescale 1) is resized bilinearly to the high-resolution map's size
 //! (rescale 2) and each pixel takes the high-resolution depth where the two

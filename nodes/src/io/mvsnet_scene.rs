@@ -1,7 +1,7 @@
 //! `io.mvsnet_scene`: a scene in the MVSNet folder layout (DTU, Tanks and
 //! Temples, BlendedMVS): `images/%08d.jpg`, `cams/%08d_cam.txt`, `pair.txt`
-//! (formats.md), one item per `pair.txt` reference view, with the scene-scale
-//! rule of cer-mvs-reference.md "Input preparation".
+//! (docs/formats.md), one item per `pair.txt` reference view, with the scene-scale
+//! rule of docs/reproduction.md.
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -26,7 +26,7 @@ const DEPTH: Port<DepthMap> = Port::new(
 pub const NODE_TYPE: &str = "io.mvsnet_scene";
 
 /// Tanks-and-Temples scene scale: `s = TNT_SCALE_DEPTH / depth_min` of the
-/// reference view (cer-mvs-reference.md "Input preparation").
+/// reference view (docs/reproduction.md).
 const TNT_SCALE_DEPTH: f64 = 400.0;
 
 /// Image extensions tried for `%08d`, in order (the datasets ship `.jpg`).

@@ -1,5 +1,5 @@
 //! `io.ply_writer`: writes a point cloud as a binary little-endian PLY with
-//! true-RGB colours (formats.md "PLY"; see `formats::ply`), usually once per scene.
+//! true-RGB colours (docs/formats.md "PLY"; see `formats::ply`), usually once per scene.
 
 use std::path::{Path, PathBuf};
 

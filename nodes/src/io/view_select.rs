@@ -1,7 +1,7 @@
 //! What the scene loaders share: the planned scene (cameras, image paths and
 //! each reference view's neighbours, parsed once at build), image decoding
 //! with a cache that keeps only views still in use, and the view-selection
-//! math of the MVSNet converter (`colmap2mvsnet.py`, formats.md).
+//! math of the MVSNet converter (`colmap2mvsnet.py`, docs/formats.md).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

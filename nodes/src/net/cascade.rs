@@ -1,5 +1,5 @@
 //! `net.cascade`: plans the disparity hypotheses of a cascade stage
-//! (cer-mvs-reference.md "Epipolar cost volume"). Without a previous state
+//! (docs/reproduction.md). Without a previous state
 //! it is stage 1: the origin is shifted so the hypotheses are exactly
 //! k·increment (reference cascade stage 1); with one, the hypotheses centre
 //! on the previous stage's disparity, detached.

@@ -1,5 +1,4 @@
-//! The feature and context encoders (cer-mvs-reference.md "Feature and
-//! context encoders"): RAFT's BasicEncoder at base width 32 in the "HR"
+//! The feature and context encoders (docs/reproduction.md): RAFT's BasicEncoder at base width 32 in the "HR"
 //! variant, (B,3,H,W) images in [-1,1] -> (B,C,H/4,W/4) maps.
 
 use burn::module::Module;

@@ -1,6 +1,6 @@
 //! `net.epipolar_volume`: the correlation pyramid of one stage from the
 //! reference and neighbour features, their cameras and the planned
-//! hypotheses (cer-mvs-reference.md "Epipolar cost volume"), with the
+//! hypotheses (docs/reproduction.md), with the
 //! neighbour aggregations the lookup will use (paper ablation: mean, max,
 //! std, stacked as extra 33-channel blocks).
 

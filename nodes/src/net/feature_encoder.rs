@@ -1,6 +1,5 @@
 //! `net.feature_encoder`: RAFT BasicEncoder features of every view of an
-//! item at 1/4 resolution (cer-mvs-reference.md "Feature and context
-//! encoders", `fnet`: instance norm, 64 channels).
+//! item at 1/4 resolution (docs/reproduction.md, `fnet`: instance norm, 64 channels).
 
 use burn::tensor::{Device, Tensor};
 use mvsflow_core::image_store::{ImageId, ImageStore};

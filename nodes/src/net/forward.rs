@@ -1,7 +1,6 @@
 //! The whole CER-MVS forward pass for one reference view (test mode),
 //! composed from the encoders, the correlation pyramid of each cascade stage
-//! and the update operator (cer-mvs-reference.md, sections "Epipolar cost
-//! volume" to "Update operator"). The graph nodes run the same pieces one
+//! and the update operator (docs/reproduction.md to "Update operator"). The graph nodes run the same pieces one
 //! node per box; this function is what the parity tests and tools call.
 
 use burn::tensor::{Device, Tensor};

@@ -1,5 +1,5 @@
 //! `net.gru_iterator`: the update iterations of one cascade stage
-//! (cer-mvs-reference.md "Lookup" and "Update operator"): lookup at the
+//! (docs/reproduction.md): lookup at the
 //! current disparity, shared correlation encoder and ConvGRU, the stage's
 //! disparity head, disparity detached before every iteration.
 

@@ -1,5 +1,4 @@
-//! Network inputs from a view set (cer-mvs-reference.md "Input
-//! preparation"): images as BGR in [-1, 1], optionally resized by the
+//! Network inputs from a view set (docs/reproduction.md): images as BGR in [-1, 1], optionally resized by the
 //! multi-resolution `rescale`; poses with translations times the scene
 //! scale; intrinsics scaled by `rescale` and divided by 4 for the 1/4
 //! resolution feature maps.

@@ -1,4 +1,4 @@
-//! The CER-MVS depth network (cer-mvs-reference.md): RAFT-style feature and
+//! The CER-MVS depth network (docs/reproduction.md): RAFT-style feature and
 //! context encoders, the epipolar correlation volume with its cascade of
 //! hypotheses, and the GRU update operator, on burn tensors so the same code
 //! runs on the CPU (flex), on wgpu and under autodiff.

@@ -1,4 +1,4 @@
-//! The whole CER-MVS network as one module tree (cer-mvs-reference.md): the
+//! The whole CER-MVS network as one module tree (docs/reproduction.md): the
 //! feature encoder, the context encoder and the update operator, with field
 //! paths equal to the published checkpoint keys after stripping `module.`.
 

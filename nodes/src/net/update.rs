@@ -1,4 +1,4 @@
-//! The update operator (cer-mvs-reference.md "Update operator"): the
+//! The update operator (docs/reproduction.md): the
 //! correlation encoder and ConvGRU shared by both cascade stages, and one
 //! disparity head per stage. Field paths mirror the checkpoint keys
 //! (`update_block.gru.convz.weight`, `update_block.delta0.2.bias`, ...;

@@ -345,7 +345,7 @@ pub(crate) fn gaussian3(key: u64, std: f64) -> (f64, f64, f64) {
 }
 
 /// `cam_from_world` of a camera at `eye` looking at `target`, world z up:
-/// x right, y down, z forward (formats.md).
+/// x right, y down, z forward (docs/formats.md).
 pub(crate) fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>) -> Matrix4<f64> {
     let forward = (target - eye).normalize();
     let right = forward.cross(&Vector3::z()).normalize();

@@ -1,5 +1,5 @@
 //! `train.augment`: the reference training augmentation for any scene
-//! source (cer-mvs-reference.md "Training loss": random scale
+//! source (docs/reproduction.md: random scale
 //! `2^U(-0.15, 0.5)`, images bilinear and depth nearest, then a random crop),
 //! so DTU / BlendedMVS folders read by `io.mvsnet_scene` train like the
 //! published code. Every view of a sample gets the same scale and crop; the

@@ -1,4 +1,4 @@
-//! The CER-MVS sequence loss (cer-mvs-reference.md "Training loss"; reference
+//! The CER-MVS sequence loss (docs/reproduction.md; reference
 //! `loss.sequence_loss`): every iteration's disparity is upsampled to the GT
 //! resolution (bilinear, align corners), compared in disparity and in
 //! truncated depth, blended by a weight `w`, and summed over iterations with

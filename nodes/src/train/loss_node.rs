@@ -1,4 +1,4 @@
-//! `train.loss`: the CER-MVS sequence loss of one sample (cer-mvs-reference.md
+//! `train.loss`: the CER-MVS sequence loss of one sample (docs/reproduction.md
 //! "Training loss"): every GRU prediction of the state against the
 //! ground-truth depth, with the paper's four supervision variants.
 

@@ -15,7 +15,7 @@ use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
 use super::{Args, median, peak_rss_bytes};
 
-/// The published Python fusion on this machine type (issue 4): seconds
+/// The published Python fusion on this machine type (docs/reproduction.md "Reference timings"): seconds
 /// for the 5-view public set, i.e. 0.029 s per 96x128 view.
 const REFERENCE_PUBLIC_SECONDS: f64 = 0.145;
 const REFERENCE_SECONDS_PER_VIEW: f64 = 0.029;

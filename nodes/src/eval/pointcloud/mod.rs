@@ -1,6 +1,6 @@
 //! `eval.pointcloud`: a predicted cloud against a ground-truth cloud, in the
 //! shape of the DTU protocol (accuracy, completeness, overall) and of Tanks
-//! and Temples (precision, recall, F-score at τ); formats.md "Evaluation
+//! and Temples (precision, recall, F-score at τ); docs/formats.md "Evaluation
 //! protocols".
 //!
 //! Steps, in order:

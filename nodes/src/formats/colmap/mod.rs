@@ -1,5 +1,5 @@
 //! Reader for COLMAP sparse models: `cameras`, `images` and `points3D`, text
-//! or binary (formats.md). Like COLMAP's `Reconstruction::Read`, a folder
+//! or binary (docs/formats.md). Like COLMAP's `Reconstruction::Read`, a folder
 //! holding both is read as binary; errors name the file and line or byte.
 
 use std::collections::BTreeMap;

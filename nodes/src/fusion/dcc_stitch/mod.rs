@@ -1,7 +1,6 @@
 //! `fusion.dcc_stitch`: the point-cloud stitch of CER-MVS — dynamic
 //! consistency check with an adaptive threshold (paper Sec. 3.4; reference
-//! `fusion.py`, after D2HC-RMVSNet). cer-mvs-reference.md "Point-cloud
-//! stitching" lists the behaviour reproduced here.
+//! `fusion.py`, after D2HC-RMVSNet). docs/reproduction.md lists the behaviour reproduced here.
 //!
 //! For reference view r and each source view s of its pair list, r's pixels
 //! are projected with their depth into s, s's depth is sampled there

@@ -1,7 +1,7 @@
 //! `io.colmap_scene`: a scene from an undistorted COLMAP workspace (`images/`
 //! and a sparse model), one item per registered image in name order. Depth
 //! ranges and neighbours follow the MVSNet converter `colmap2mvsnet.py`;
-//! intrinsics are shifted by half a pixel to the MVSNet convention (formats.md).
+//! intrinsics are shifted by half a pixel to the MVSNet convention (docs/formats.md).
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs;
@@ -31,7 +31,7 @@ pub const NODE_TYPE: &str = "io.colmap_scene";
 /// (colmap2mvsnet: 1% and 99%, robust to a few outlier points).
 const DEPTH_PERCENTILES: (f64, f64) = (1.0, 99.0);
 
-/// Tanks-and-Temples scene scale `s = 400 / depth_min` (cer-mvs-reference.md
+/// Tanks-and-Temples scene scale `s = 400 / depth_min` (docs/reproduction.md
 /// "Input preparation"); T&T's own depth_min came from COLMAP as here.
 const TNT_SCALE_DEPTH: f64 = 400.0;
 

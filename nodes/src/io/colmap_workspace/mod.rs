@@ -1,5 +1,5 @@
 //! `io.colmap_workspace`: mvsflow's depth maps as a COLMAP dense workspace
-//! (formats.md "COLMAP dense workspace"), so `colmap stereo_fusion` and
+//! (docs/formats.md "COLMAP dense workspace"), so `colmap stereo_fusion` and
 //! COLMAP's meshers run on them unchanged: `images/`, a text sparse model,
 //! `stereo/{depth,normal}_maps/NAME.geometric.bin`, `stereo/fusion.cfg`.
 //!

@@ -4,8 +4,7 @@ use super::*;
 
 /// Whether a pyramid keeps one volume per neighbour or their mean. The
 /// pyramid and the lookup are linear in the volume, so for mean aggregation
-/// the mean can be taken when the volume is built (design.md "Performance
-/// directions"): exact up to rounding, and memory independent of N. Max and
+/// the mean can be taken when the volume is built: exact up to rounding, and memory independent of N. Max and
 /// std are not linear and need every neighbour's volume.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Neighbours {

@@ -1,4 +1,4 @@
-//! The epipolar cost volume of CER-MVS and its lookup (cer-mvs-reference.md
+//! The epipolar cost volume of CER-MVS and its lookup (docs/reproduction.md
 //! "Epipolar cost volume" and "Lookup"; reference `core/corr.py`: `CorrBlock`,
 //! `DirectCorr`): cascade hypotheses, plane-sweep correlation per neighbour,
 //! the hypothesis-axis pyramid, and the per-iteration lookup with aggregation.

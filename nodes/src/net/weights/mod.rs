@@ -344,7 +344,7 @@ pub fn load_cer_mvs(
 /// parameter names and shapes of the module).
 type SharedKey = (PathBuf, String, DeviceKey, TypeId, String);
 
-/// The run's loaded checkpoints (a run resource, design.md "Nodes"): every
+/// The run's loaded checkpoints (a run resource, docs/architecture.md "State belongs to a run"): every
 /// node that names the same checkpoint, key prefix and device gets the same
 /// loaded module.
 #[derive(Default)]
