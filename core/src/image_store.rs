@@ -17,7 +17,7 @@
 
 use std::any::Any;
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 /// Bytes the store may hold when the run sets no memory budget.
@@ -110,6 +110,8 @@ impl StoreStats {
 pub struct ImageStore {
     capacity: u64,
     inner: Mutex<Inner>,
+    /// Signalled whenever a pending value is stored or released.
+    settled: Condvar,
 }
 
 impl Default for ImageStore {
@@ -134,6 +136,7 @@ impl ImageStore {
         ImageStore {
             capacity,
             inner: Mutex::new(Inner::default()),
+            settled: Condvar::new(),
         }
     }
 
@@ -172,66 +175,95 @@ impl ImageStore {
     /// positions in `images` (it returns each value and its size in bytes,
     /// in that order).
     ///
-    /// A value another worker is computing at that moment is computed here
-    /// too, not waited for: workers run on the executor's thread pool,
-    /// where a blocked worker can hold up the very computation it waits for
-    /// (rayon runs other jobs while it joins: a wait inside such a nested
-    /// job deadlocked in testing, whether or not the worker was itself
-    /// computing a stored value). Such races happen while the first items of
-    /// a run load together, and are counted.
+    /// A value another worker is computing at that moment is waited for,
+    /// after this caller has computed the values that are its own (so a
+    /// waiting caller holds no pending value, and waits cannot form a
+    /// cycle). The executor runs node jobs on threads of their own, never
+    /// on the compute pool, so a wait never holds up the computation it
+    /// waits for. Called from a compute-pool thread instead (where rayon
+    /// may have nested the call inside another computation's join), it
+    /// computes such values itself rather than wait, and counts the race.
     pub fn get_or_compute_many<T: Any + Send + Sync, E>(
         &self,
         images: &[ImageId],
         slot: &str,
         mut compute: impl FnMut(&[usize]) -> Result<Vec<(T, u64)>, E>,
     ) -> Result<Vec<Arc<T>>, E> {
-        let found: Vec<Found> = {
-            let mut guard = self.lock();
-            images.iter().map(|&id| guard.find(id, slot)).collect()
-        };
-        let mut values: Vec<Option<Arc<T>>> = found
-            .iter()
-            .map(|f| match f {
-                Found::Hit(v) => Some(downcast(v.clone())),
-                _ => None,
-            })
-            .collect();
-        let missing: Vec<usize> = (0..images.len()).filter(|&i| values[i].is_none()).collect();
-        if missing.is_empty() {
-            return Ok(values.into_iter().flatten().collect());
-        }
-        let mine: Vec<usize> = missing
-            .iter()
-            .copied()
-            .filter(|&i| matches!(found[i], Found::Mine))
-            .collect();
-        let start = Instant::now();
-        let made = match self.unwind_safe(images, slot, &mine, || compute(&missing)) {
-            Ok(made) => made,
-            Err(e) => {
-                self.release(images, slot, &mine);
-                return Err(e);
+        let mut values: Vec<Option<Arc<T>>> = vec![None; images.len()];
+        let mut todo: Vec<usize> = (0..images.len()).collect();
+        // Round 1 computes this caller's own values; round 2 re-checks the
+        // ones another worker was computing and computes what is left.
+        for round in 0..2 {
+            let found: Vec<(usize, Found)> = {
+                let mut guard = self.lock();
+                todo.iter()
+                    .map(|&i| (i, guard.find(images[i], slot)))
+                    .collect()
+            };
+            let mut waiting = Vec::new();
+            let mut batch = Vec::new();
+            for (i, f) in found {
+                match f {
+                    Found::Hit(v) => values[i] = Some(downcast(v)),
+                    Found::Mine => batch.push((i, true)),
+                    Found::Wait if round == 0 => waiting.push(i),
+                    // Still pending after round 1: this is a compute-pool
+                    // thread, which does not wait; compute it here too.
+                    Found::Wait => batch.push((i, false)),
+                }
             }
-        };
-        assert_eq!(made.len(), missing.len(), "one value per missing image");
-        let cost = start.elapsed() / missing.len() as u32;
+            if !batch.is_empty() {
+                let positions: Vec<usize> = batch.iter().map(|&(i, _)| i).collect();
+                let mine: Vec<usize> = batch.iter().filter(|b| b.1).map(|b| b.0).collect();
+                let start = Instant::now();
+                let made = match self.unwind_safe(images, slot, &mine, || compute(&positions)) {
+                    Ok(made) => made,
+                    Err(e) => {
+                        self.release(images, slot, &mine);
+                        return Err(e);
+                    }
+                };
+                assert_eq!(made.len(), positions.len(), "one value per missing image");
+                let cost = start.elapsed() / positions.len() as u32;
+                let mut guard = self.lock();
+                self.settled.notify_all();
+                for (&(i, own), (value, bytes)) in batch.iter().zip(made) {
+                    let value = Arc::new(value);
+                    if own {
+                        guard.store(images[i], slot, value.clone(), bytes, cost, self.capacity);
+                    } else {
+                        guard.stats.raced += 1;
+                    }
+                    values[i] = Some(value);
+                }
+            }
+            if waiting.is_empty() {
+                break;
+            }
+            if rayon::current_thread_index().is_none() {
+                self.wait_settled(images, slot, &waiting);
+            }
+            todo = waiting;
+        }
+        Ok(values
+            .into_iter()
+            .map(|v| v.expect("every image has its value"))
+            .collect())
+    }
+
+    /// Block until none of `images[i]` (i in `which`) is pending.
+    fn wait_settled(&self, images: &[ImageId], slot: &str, which: &[usize]) {
         let mut guard = self.lock();
-        for (&i, (value, bytes)) in missing.iter().zip(made) {
-            let value = Arc::new(value);
-            if matches!(found[i], Found::Mine) {
-                guard.store(images[i], slot, value.clone(), bytes, cost, self.capacity);
-            } else {
-                guard.stats.raced += 1;
-            }
-            values[i] = Some(value);
+        while which.iter().any(|&i| guard.is_pending(images[i], slot)) {
+            guard = self.settled.wait(guard).unwrap_or_else(|p| p.into_inner());
         }
-        Ok(values.into_iter().flatten().collect())
     }
 
     /// Drop the pending marks of `mine` (their computation failed), so a
     /// later lookup computes them.
     fn release(&self, images: &[ImageId], slot: &str, mine: &[usize]) {
         let mut guard = self.lock();
+        self.settled.notify_all();
         for &i in mine {
             let k = key(images[i], slot);
             // An evicted value's entry keeps its cost (for the recompute
@@ -270,6 +302,12 @@ impl ImageStore {
 }
 
 impl Inner {
+    fn is_pending(&self, image: ImageId, slot: &str) -> bool {
+        self.entries
+            .get(&key(image, slot))
+            .is_some_and(|e| matches!(e.state, State::Pending))
+    }
+
     /// Look `image`'s `slot` up; a missing (or evicted) one becomes
     /// pending, for the caller to compute.
     fn find(&mut self, image: ImageId, slot: &str) -> Found {
@@ -458,6 +496,44 @@ mod tests {
             .unwrap();
         assert_eq!(asked, [0, 1, 3]);
         assert_eq!(got.iter().map(|v| **v).collect::<Vec<_>>(), [0, 10, 20, 30]);
+    }
+
+    #[test]
+    fn a_worker_computes_its_own_values_before_taking_over_anothers() {
+        // A is computing images 0 and 1 when B asks for 0, 1 and 2: B makes
+        // 2 first, and finds 0 and 1 stored by A when it looks again.
+        let store = ImageStore::new(1 << 20);
+        let ids: Vec<_> = (0..3).map(ImageId).collect();
+        let (go_tx, go_rx) = std::sync::mpsc::channel::<()>();
+        let (started_tx, started_rx) = std::sync::mpsc::channel::<()>();
+        std::thread::scope(|s| {
+            let (store, ids) = (&store, &ids);
+            s.spawn(move || {
+                store
+                    .get_or_compute_many(&ids[..2], "f", |missing: &[usize]| {
+                        started_tx.send(()).unwrap();
+                        go_rx.recv().unwrap();
+                        Ok::<_, ()>(missing.iter().map(|&i| (i as u64, 8)).collect())
+                    })
+                    .unwrap();
+            });
+            started_rx.recv().unwrap();
+            let mut asked = vec![];
+            let got = store
+                .get_or_compute_many(ids, "f", |missing: &[usize]| {
+                    asked.push(missing.to_vec());
+                    go_tx.send(()).unwrap();
+                    while store.stats().computed < 2 {
+                        std::thread::yield_now();
+                    }
+                    Ok::<_, ()>(missing.iter().map(|&i| (i as u64, 8)).collect())
+                })
+                .unwrap();
+            assert_eq!(asked, [vec![2]], "only its own image");
+            assert_eq!(got.iter().map(|v| **v).collect::<Vec<_>>(), [0, 1, 2]);
+        });
+        let st = store.stats();
+        assert_eq!((st.computed, st.raced), (3, 0));
     }
 
     #[test]

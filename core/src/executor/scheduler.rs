@@ -1,5 +1,5 @@
-//! The scheduler: ready (node, item) pairs run on the CPU pool or the GPU
-//! queue, items admitted within `--max-in-flight` and the memory budget,
+//! The scheduler: ready (node, item) pairs run on the node threads (their
+//! kernels on the rayon compute pool) or the GPU queue, items admitted within `--max-in-flight` and the memory budget,
 //! values retired when no consumer needs them.
 
 use super::*;
@@ -121,11 +121,14 @@ impl<'g> Scheduler<'g> {
         } else {
             self.opts.threads
         };
-        let pool = rayon::ThreadPoolBuilder::new()
+        // The compute pool (rayon's global pool: kernels parallelise on it
+        // from any thread) has `threads` workers if this process has not
+        // started it yet; node jobs run on threads of their own.
+        let _ = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("mvsflow-cpu-{i}"))
-            .build()
-            .map_err(|e| ExecError::Plan(format!("cannot start {threads} worker threads: {e}")))?;
+            .build_global();
+        let pool = NodePool::new(threads)?;
         let gpu_thread = if self.placements.iter().any(Placement::is_gpu) {
             // The GPU queue: one thread submits GPU nodes in order, so the
             // device sees one command stream while the CPU pool works on.
@@ -157,7 +160,7 @@ impl<'g> Scheduler<'g> {
         result
     }
 
-    pub(super) fn main_loop(&mut self, pool: &rayon::ThreadPool) -> Result<(), ExecError> {
+    pub(super) fn main_loop(&mut self, pool: &NodePool) -> Result<(), ExecError> {
         let mut failure: Option<ExecError> = None;
         loop {
             if failure.is_none() {
@@ -319,7 +322,7 @@ impl<'g> Scheduler<'g> {
         needed
     }
 
-    pub(super) fn schedule(&mut self, pool: &rayon::ThreadPool) {
+    pub(super) fn schedule(&mut self, pool: &NodePool) {
         // Per-item nodes, oldest item first so items drain in order.
         let mut ready: Vec<(usize, usize, Inputs)> = Vec::new();
         for (&idx, state) in &self.active {
@@ -390,7 +393,7 @@ impl<'g> Scheduler<'g> {
 
     pub(super) fn spawn(
         &mut self,
-        pool: &rayon::ThreadPool,
+        pool: &NodePool,
         i: usize,
         item: Option<usize>,
         input: TaskInput,
@@ -458,7 +461,7 @@ impl<'g> Scheduler<'g> {
                     (e.into_inner())();
                 }
             }
-            _ => pool.spawn(job),
+            _ => pool.spawn(Box::new(job)),
         }
     }
 
@@ -575,5 +578,58 @@ pub(super) fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
         s.clone()
     } else {
         "unknown panic payload".into()
+    }
+}
+
+/// The threads node jobs run on: plain threads, not the compute pool's.
+/// A node job may wait (the per-image store waits for a value another job
+/// is computing); on a compute-pool thread such a wait can sit inside the
+/// join of the very computation it waits for (rayon runs queued jobs while
+/// a worker joins), and deadlock. Here a waiting job holds no compute
+/// worker, and no compute worker ever runs a node job.
+pub(super) struct NodePool {
+    tx: Option<crossbeam_channel::Sender<Job>>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl NodePool {
+    pub(super) fn new(threads: usize) -> Result<Self, ExecError> {
+        let (tx, rx) = crossbeam_channel::unbounded::<Job>();
+        let threads = (0..threads.max(1))
+            .map(|i| {
+                let rx = rx.clone();
+                std::thread::Builder::new()
+                    .name(format!("mvsflow-node-{i}"))
+                    .spawn(move || {
+                        for job in rx {
+                            job();
+                        }
+                    })
+                    .map_err(|e| ExecError::Plan(format!("cannot start the node threads: {e}")))
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(NodePool {
+            tx: Some(tx),
+            threads,
+        })
+    }
+
+    pub(super) fn spawn(&self, job: Job) {
+        if let Some(tx) = &self.tx
+            && let Err(e) = tx.send(job)
+        {
+            // Every node thread is gone (they end only when the pool is
+            // dropped); run the job here rather than lose it.
+            (e.into_inner())();
+        }
+    }
+}
+
+impl Drop for NodePool {
+    fn drop(&mut self) {
+        self.tx = None;
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
     }
 }
