@@ -163,11 +163,13 @@ pub(crate) fn check_crop(
     augment: bool,
 ) -> Result<(u32, u32), NodeError> {
     let (w, h) = size;
+    // The whole image: the random scale never goes below it (ScaleCrop).
+    let whole = crop.0 == 0 && crop.1 == 0;
     let crop = (
         if crop.0 == 0 { w } else { crop.0 },
         if crop.1 == 0 { h } else { crop.1 },
     );
-    let min_scale = if augment {
+    let min_scale = if augment && !whole {
         2f64.powf(MIN_SCALE_LOG2)
     } else {
         1.0

@@ -33,7 +33,22 @@ pub(crate) fn value_noise(p: Vector3<f64>, seed: u64) -> f64 {
 /// fade out: unresolvable detail would alias differently in each view and
 /// break the photo-consistency stereo relies on.
 pub(crate) fn fbm(p: Vector3<f64>, base_freq: f64, seed: u64, footprint: f64) -> f64 {
-    const OCTAVES: u32 = 7;
+    octaves(p, base_freq, seed, footprint, false)
+}
+
+/// [`fbm`] normalised by every octave's amplitude, resolved or not: a faded
+/// octave contributes its mean, so the coarse contrast does not change
+/// with the footprint and a surface point has one albedo from near and
+/// far (the photoreal world's; the toy world keeps [`fbm`], which its
+/// fixtures and the demo model were made with).
+pub(crate) fn fbm_lowpass(p: Vector3<f64>, base_freq: f64, seed: u64, footprint: f64) -> f64 {
+    octaves(p, base_freq, seed, footprint, true)
+}
+
+const OCTAVES: u32 = 7;
+const GAIN: f64 = 0.55;
+
+fn octaves(p: Vector3<f64>, base_freq: f64, seed: u64, footprint: f64, fixed_norm: bool) -> f64 {
     let (mut sum, mut norm, mut freq, mut amp) = (0.0, 0.0, base_freq, 1.0);
     for o in 0..OCTAVES {
         let pixels_per_wave = 1.0 / (freq * footprint.max(1e-12));
@@ -46,7 +61,10 @@ pub(crate) fn fbm(p: Vector3<f64>, base_freq: f64, seed: u64, footprint: f64) ->
             * w
             * (value_noise(p * freq, seed.wrapping_add((o as u64).wrapping_mul(GOLDEN))) - 0.5);
         freq *= 2.03;
-        amp *= 0.55;
+        amp *= GAIN;
+    }
+    if fixed_norm {
+        norm = (0..OCTAVES).map(|o| GAIN.powi(o as i32)).sum();
     }
     (0.5 + 2.2 * sum / norm).clamp(0.0, 1.0)
 }

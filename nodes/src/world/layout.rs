@@ -68,6 +68,15 @@ impl Scene<'_> {
         self.push(m)
     }
 
+    /// A material for a floor or street: the pattern's x along world x and
+    /// its z (brick rows) along world y, so bricks and tiles lie flat
+    /// rather than turning into stripes.
+    fn floor(&mut self, scale: f32) -> u16 {
+        let frame = Rotation3::from_axis_angle(&V::x_axis(), -std::f64::consts::FRAC_PI_2);
+        let m = Material::aligned(self.rng, scale as f64, frame);
+        self.push(m)
+    }
+
     fn push(&mut self, m: Material) -> u16 {
         self.materials.push(m);
         (self.materials.len() - 1).min(u16::MAX as usize) as u16
@@ -208,15 +217,19 @@ fn lamps(rng: &mut SplitMix64, lo: V3, hi: V3) -> Lighting {
     let tint = rng.range(-0.3, 0.3) as f32;
     let lamps = (0..n)
         .map(|_| {
+            // The whole ball inside the box: no shadow sample behind a wall.
+            let radius = rng.range(0.05, 0.3) as f32;
+            let margin = V3::repeat(radius + 0.05);
+            let (lo, hi) = (lo + margin, (hi - margin).sup(&(lo + margin)));
             let t = V3::new(
                 rng.unit() as f32,
                 rng.unit() as f32,
-                rng.range(0.8, 0.95) as f32,
+                rng.range(0.8, 1.0) as f32,
             );
             Lamp {
                 pos: lo + (hi - lo).component_mul(&t),
                 color: V3::new(1.0 + tint, 1.0, 1.0 - tint) * rng.range(2.0, 6.0) as f32,
-                radius: rng.range(0.05, 0.3) as f32,
+                radius,
             }
         })
         .collect();
@@ -452,7 +465,7 @@ fn facade(s: &mut Scene, views: usize) -> Layout {
         4,
         wall,
     );
-    let street = s.aligned(0.6, 0.0);
+    let street = s.floor(0.6);
     s.soup.quad(
         V3::new(x0 - 30.0, -40.0, 0.0),
         V3::new(width + 60.0, 0.0, 0.0),
@@ -471,14 +484,19 @@ fn facade(s: &mut Scene, views: usize) -> Layout {
     let eye_z = if s.chance(0.7) {
         s.rng.range(1.4, 2.0)
     } else {
-        s.rng.range(2.0, height as f64)
+        s.rng.range(2.0, (height as f64 - 1.0).max(2.0))
     };
     let poses = if s.chance(0.65) {
         // Walking along the facade, looking at it.
         let angle = s.rng.range(3.0, 8.0).to_radians();
         let step = dist * angle.tan();
         let yaw = s.rng.range(-30.0, 30.0).to_radians();
-        let pitch = s.rng.range(0.0, 20.0).to_radians();
+        // Look up at most so far that the wall's top stays in the frame.
+        let up_to = ((height as f64 - eye_z) / dist)
+            .atan()
+            .to_degrees()
+            .clamp(0.0, 20.0);
+        let pitch = s.rng.range(0.0, up_to).to_radians();
         let look = V::new(
             yaw.sin() * pitch.cos(),
             yaw.cos() * pitch.cos(),
@@ -499,7 +517,7 @@ fn facade(s: &mut Scene, views: usize) -> Layout {
 
 fn room(s: &mut Scene, views: usize) -> Layout {
     let (lx, ly, lz) = (s.r(3.0, 8.0), s.r(3.0, 8.0), s.r(2.4, 3.5));
-    let floor = s.aligned(0.8, 0.0);
+    let floor = s.floor(0.8);
     let wall = s.aligned(1.0, 0.0);
     let ceiling = s.material(1.0);
     // Inward-facing box: floor, ceiling, four walls.
@@ -552,6 +570,15 @@ fn room(s: &mut Scene, views: usize) -> Layout {
         if s.chance(0.5) {
             // A table with things on it.
             let (tw, td, th) = (s.r(0.5, 1.0), s.r(0.4, 0.8), s.r(0.45, 0.95));
+            // Inside the room: `tw` and `td` are half extents.
+            let fit = |v: f32, half: f32, len: f32| {
+                if len > 2.0 * half + 0.1 {
+                    v.clamp(half + 0.05, len - half - 0.05)
+                } else {
+                    len / 2.0
+                }
+            };
+            let (x, y) = (fit(x, tw, lx), fit(y, td, ly));
             let m = s.material(0.5);
             s.soup
                 .cuboid(V3::new(tw, td, 0.025), &Place::at(V3::new(x, y, th)), m);
@@ -617,10 +644,20 @@ fn decorate(s: &mut Scene, lx: f32, ly: f32, lz: f32) {
     ];
     for (origin, along, inward, len) in walls {
         let yaw = along.y.atan2(along.x);
+        // Pictures never overlap (coplanar faces would z-fight).
+        let mut placed: Vec<(f32, f32, f32, f32)> = Vec::new();
         for _ in 0..(s.rng.next_u64() % 4) {
             let (w, h) = (s.r(0.3, 1.4), s.r(0.3, 1.0));
             let t = s.r(0.1, 0.9) * (len - w).max(0.0) + w / 2.0;
             let z = s.r(0.9, (lz - h / 2.0 - 0.1).max(1.0) as f64);
+            let rect = (t - w / 2.0, t + w / 2.0, z - h / 2.0, z + h / 2.0);
+            if placed
+                .iter()
+                .any(|r| rect.0 < r.1 && r.0 < rect.1 && rect.2 < r.3 && r.2 < rect.3)
+            {
+                continue;
+            }
+            placed.push(rect);
             let m = s.material(w.min(h));
             let centre = origin + along * t + inward * 0.02 + V3::new(0.0, 0.0, z);
             s.soup.cuboid(
@@ -634,8 +671,9 @@ fn decorate(s: &mut Scene, lx: f32, ly: f32, lz: f32) {
             let width = s.r(0.8, 2.0).min(len * 0.8);
             let t0 = s.r(0.05, 0.95) * (len - width).max(0.0);
             let board = s.material(0.5);
+            let spacing = s.r(0.33, 0.42);
             for level in 0..(2 + s.rng.next_u64() % 3) {
-                let z = 0.3 + level as f32 * s.r(0.3, 0.4);
+                let z = 0.3 + level as f32 * spacing;
                 let c = origin + along * (t0 + width / 2.0) + inward * 0.15 + V3::new(0.0, 0.0, z);
                 s.soup.cuboid(
                     V3::new(width / 2.0, 0.15, 0.015),

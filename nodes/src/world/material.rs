@@ -15,7 +15,7 @@ use nalgebra::{Rotation3, Vector3};
 
 use mvsflow_core::rng::{SplitMix64, mix64, unit_f64};
 
-use crate::synthetic::texture::{fbm, value_noise};
+use crate::synthetic::texture::{fbm_lowpass as fbm, value_noise};
 
 type V = Vector3<f64>;
 
@@ -263,9 +263,9 @@ impl Pattern {
                 let (dy, iy) = f(q.y);
                 let (dz, iz) = f(q.z);
                 let parity = (ix + iy + iz).rem_euclid(2) as f64;
-                let edge = band(dx.min(dy).min(dz), 0.0, fp);
+                // Blurred over a pixel at every cell border.
                 let r = resolved(*size, fp);
-                let m = 0.5 + (parity - 0.5) * (1.0 - edge) * r;
+                let m = 0.5 + (parity - 0.5) * smoothstep(0.0, fp, dx.min(dy).min(dz)) * r;
                 colors[0].lerp(&colors[1], m)
             }
             Pattern::Dots {

@@ -126,63 +126,87 @@ impl World {
         self.lighting.horizon.lerp(&self.lighting.zenith, up)
     }
 
-    /// Radiance leaving the hit towards the camera, and whether the surface
-    /// faces away from it. `key` seeds the soft-shadow samples.
-    fn shade(
-        &self,
-        ray: &Ray,
-        t: f32,
-        tri: u32,
-        u: f32,
-        v: f32,
-        footprint: f64,
-        key: u64,
-    ) -> (V3, bool) {
-        let p = ray.origin + ray.dir * t;
+    /// Radiance leaving the hit towards the camera. Everything but the
+    /// specular lobe depends on the surface point alone, never on the view
+    /// or the pixel: soft shadows average a fixed, scene-wide set of
+    /// samples on each light, so a point is lit alike in every view.
+    fn shade(&self, ray: &Ray, hit: &bvh::Hit, footprint: f64) -> V3 {
+        let point = ray.origin + ray.dir * hit.t;
         let view = -ray.dir.normalize();
-        let mut ng = self.bvh.geometric_normal(tri);
-        let back = ng.dot(&view) < 0.0;
-        if back {
-            ng = -ng;
+        let mut geo_normal = self.bvh.geometric_normal(hit.triangle);
+        if geo_normal.dot(&view) < 0.0 {
+            geo_normal = -geo_normal;
         }
-        let [n0, n1, n2] = self.normals[tri as usize];
-        let mut n = (n0 * (1.0 - u - v) + n1 * u + n2 * v).normalize();
-        if n.dot(&ng) < 0.0 || !n.x.is_finite() {
-            n = ng;
+        let [n0, n1, n2] = self.normals[hit.triangle as usize];
+        let mut normal = (n0 * (1.0 - hit.u - hit.v) + n1 * hit.u + n2 * hit.v).normalize();
+        if normal.dot(&geo_normal) < 0.0 || !normal.x.is_finite() {
+            normal = geo_normal;
         }
-        let material = &self.materials[self.material_of[tri as usize] as usize];
-        let cos_view = n.dot(&view).abs().max(0.2) as f64;
+        let material = &self.materials[self.material_of[hit.triangle as usize] as usize];
+        let cos_view = normal.dot(&view).abs().max(0.2) as f64;
         let albedo = material
-            .albedo(&p.cast::<f64>(), footprint / cos_view)
+            .albedo(&point.cast::<f64>(), footprint / cos_view)
             .cast::<f32>();
         let l = &self.lighting;
-        let up = 0.5 + 0.5 * n.z;
+        let up = 0.5 + 0.5 * normal.z;
         let mut radiance = albedo.component_mul(&(l.ambient_up * up + l.ambient_down * (1.0 - up)));
-        let origin = p + ng * (1e-4 * t + 1e-4);
-        let mut light = |dir: V3, dist: f32, color: V3| {
-            let cos = n.dot(&dir);
-            if cos <= 0.0 || ng.dot(&dir) <= 0.0 {
+        let origin = point + geo_normal * (1e-4 * hit.t + 1e-4);
+        // Direct light from `dir` (unit, towards the light's centre) times
+        // the share of the light's samples `target(s)` (a direction and
+        // its distance) that the point sees.
+        let mut light = |dir: V3, color: V3, target: &dyn Fn(usize) -> (V3, f32)| {
+            let cos = normal.dot(&dir);
+            if cos <= 0.0 || geo_normal.dot(&dir) <= 0.0 {
                 return;
             }
-            if self.bvh.occluded(&Ray::new(origin, dir), dist) {
+            let seen = |s: usize| {
+                let (d, dist) = target(s);
+                !self.bvh.occluded(&Ray::new(origin, d), dist)
+            };
+            // A few samples first: when they agree (fully lit or fully in
+            // shadow, most points) the rest would too.
+            let first = (0..FIRST_LIGHT_SAMPLES).filter(|&s| seen(s)).count();
+            let lit = if first == 0 || first == FIRST_LIGHT_SAMPLES {
+                first as f32 / FIRST_LIGHT_SAMPLES as f32
+            } else {
+                let rest = (FIRST_LIGHT_SAMPLES..LIGHT_SAMPLES)
+                    .filter(|&s| seen(s))
+                    .count();
+                (first + rest) as f32 / LIGHT_SAMPLES as f32
+            };
+            if lit == 0.0 {
                 return;
             }
             let h = (dir + view).normalize();
-            let spec = material.specular * n.dot(&h).max(0.0).powf(material.shininess);
-            radiance += (albedo * cos + V3::repeat(spec * cos.sqrt())).component_mul(&color);
+            let spec = material.specular * normal.dot(&h).max(0.0).powf(material.shininess);
+            radiance += (albedo * cos + V3::repeat(spec * cos.sqrt())).component_mul(&color) * lit;
         };
         if let Some(sun) = &l.sun {
-            let dir = (sun.dir + jitter(key) * sun.spread).normalize();
-            light(dir, f32::INFINITY, sun.color);
+            let target = |s: usize| {
+                let d = (sun.dir + self.light_sample(0, s) * sun.spread).normalize();
+                (d, f32::INFINITY)
+            };
+            light(sun.dir, sun.color, &target);
         }
         for (i, lamp) in l.lamps.iter().enumerate() {
-            let target = lamp.pos + jitter(key ^ (i as u64 + 1).wrapping_mul(GOLDEN)) * lamp.radius;
-            let to = target - p;
+            let to = lamp.pos - point;
             let d2 = to.norm_squared().max(lamp.radius * lamp.radius);
-            let dist = to.norm();
-            light(to / dist, dist * 0.999, lamp.color / d2);
+            let target = |s: usize| {
+                let to = lamp.pos + self.light_sample(i as u64 + 1, s) * lamp.radius - point;
+                let dist = to.norm();
+                (to / dist, dist * 0.999)
+            };
+            light(to.normalize(), lamp.color / d2, &target);
         }
-        (radiance, back)
+        radiance
+    }
+
+    /// Sample `s` of light `light`'s fixed set: a point in the unit ball,
+    /// the same for every pixel of every view.
+    fn light_sample(&self, light: u64, s: usize) -> V3 {
+        jitter(mix64(
+            self.seed ^ light.wrapping_mul(GOLDEN) ^ (s as u64 + 1).wrapping_mul(0x5EED),
+        ))
     }
 
     /// Render view `index` through `camera` (the rig's camera or a rescaled,
@@ -206,12 +230,8 @@ impl World {
         // to find the edges that need more rays.
         let mut surface = vec![u16::MAX; w * h];
         let seed = mix64(self.seed ^ mix64(index as u64 + 0x5EED));
-        let radiance = |ray: &Ray, hit: Option<bvh::Hit>, footprint_px: f64, key: u64| match hit {
-            Some(hit) => {
-                let footprint = hit.t as f64 / fx * footprint_px;
-                self.shade(ray, hit.t, hit.triangle, hit.u, hit.v, footprint, key)
-                    .0
-            }
+        let radiance = |ray: &Ray, hit: Option<bvh::Hit>, footprint_px: f64| match hit {
+            Some(hit) => self.shade(ray, &hit, hit.t as f64 / fx * footprint_px),
             None => self.sky(&ray.dir),
         };
         // Pass 1: one ray through every pixel centre (textures are band-
@@ -234,8 +254,7 @@ impl World {
                         back += (self.bvh.geometric_normal(hit.triangle).dot(&centre.dir) > 0.0)
                             as usize;
                     }
-                    let key = seed ^ ((row * w + col) as u64).wrapping_mul(GOLDEN);
-                    let px = radiance(&centre, hit, 1.0, key);
+                    let px = radiance(&centre, hit, 1.0);
                     rgb_row[col * 3..col * 3 + 3].copy_from_slice(px.as_slice());
                 }
                 (valid, back)
@@ -275,7 +294,7 @@ impl World {
                                     row as f64 + jy,
                                 );
                                 let hit = self.bvh.closest(&ray, f32::INFINITY);
-                                acc += radiance(&ray, hit, 1.0 / s as f64, key);
+                                acc += radiance(&ray, hit, 1.0 / s as f64);
                             }
                         }
                         let px = acc / (s * s) as f32;
@@ -318,12 +337,8 @@ impl World {
         let mut lum: Vec<f32> = grid(camera, 24, 18)
             .map(|(col, row)| {
                 let ray = Self::pixel_ray(camera, &world_from_cam, col, row);
-                let key = mix64(self.seed ^ ((col * 7.0 + row * 131.0) as u64));
                 let c = match self.bvh.closest(&ray, f32::INFINITY) {
-                    Some(h) => {
-                        self.shade(&ray, h.t, h.triangle, h.u, h.v, h.t as f64 / fx, key)
-                            .0
-                    }
+                    Some(h) => self.shade(&ray, &h, h.t as f64 / fx),
                     None => self.sky(&ray.dir),
                 };
                 0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
@@ -404,6 +419,10 @@ fn grid(camera: &Camera, nx: usize, ny: usize) -> impl Iterator<Item = (f64, f64
         })
     })
 }
+
+/// Shadow samples per light, and how many are tried first.
+const LIGHT_SAMPLES: usize = 12;
+const FIRST_LIGHT_SAMPLES: usize = 4;
 
 /// A point in the unit ball from a hash (soft-shadow sample).
 fn jitter(key: u64) -> V3 {

@@ -196,3 +196,84 @@ fn supersampling_smooths_edges_but_keeps_the_picture() {
         / a.image.as_raw().len() as f64;
     assert!(diff > 0.0 && diff < 20.0, "mean abs difference {diff}");
 }
+
+/// Bilinear colour of `img` at (col, row), or `None` outside.
+fn sample_rgb(img: &image::RgbImage, col: f64, row: f64) -> Option<[f64; 3]> {
+    let (x0, y0) = (col.floor(), row.floor());
+    if x0 < 0.0 || y0 < 0.0 || x0 + 1.0 >= img.width() as f64 || y0 + 1.0 >= img.height() as f64 {
+        return None;
+    }
+    let (fx, fy) = (col - x0, row - y0);
+    let px = |x: f64, y: f64| img.get_pixel(x as u32, y as u32).0.map(|v| v as f64);
+    let (a, b, c, d) = (
+        px(x0, y0),
+        px(x0 + 1.0, y0),
+        px(x0, y0 + 1.0),
+        px(x0 + 1.0, y0 + 1.0),
+    );
+    Some(std::array::from_fn(|k| {
+        (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
+    }))
+}
+
+/// A surface point looks the same from two views (ideal camera, specular
+/// lobes off): textures are solid, shading and soft shadows depend on the
+/// point alone. Stereo has nothing to match otherwise.
+#[test]
+fn a_surface_point_has_one_colour_in_every_view() {
+    for kind in KINDS {
+        let mut world = World::generate(kind, 21, 6, 128, 96);
+        world.materials.iter_mut().for_each(|m| m.specular = 0.0);
+        let (r, n) = (2, 3);
+        let gain = world.exposure(&world.cameras[r]);
+        let sensor = |v| Sensor::draw(world.seed, v, gain, false);
+        let (vr, _) = world
+            .render(r, world.cameras[r].clone(), &sensor(r), 1)
+            .unwrap();
+        let (vn, _) = world
+            .render(n, world.cameras[n].clone(), &sensor(n), 1)
+            .unwrap();
+        let (dr, dn) = (vr.gt_depth.unwrap(), vn.gt_depth.unwrap());
+        let (cam_r, cam_n) = (&world.cameras[r], &world.cameras[n]);
+        let wfc = cam_r.world_from_cam().unwrap();
+        let k = cam_r.pixel_from_cam;
+        let mut diffs = Vec::new();
+        for row in (2..94).step_by(2) {
+            for col in (2..126).step_by(2) {
+                let d = dr.data[row * 128 + col] as f64;
+                if d <= 0.0 {
+                    continue;
+                }
+                let pc = nalgebra::Vector4::new(
+                    (col as f64 - k[(0, 2)]) / k[(0, 0)] * d,
+                    (row as f64 - k[(1, 2)]) / k[(1, 1)] * d,
+                    d,
+                    1.0,
+                );
+                let pw = wfc * pc;
+                let Some((c, rr, z)) = cam_n.project(&Vector3::new(pw.x, pw.y, pw.z)) else {
+                    continue;
+                };
+                // Visible in the neighbour, inside one smooth surface.
+                let Some(dz) = sample_depth(&dn, c, rr) else {
+                    continue;
+                };
+                if (dz - z).abs() > 1e-3 * z {
+                    continue;
+                }
+                let a = vr.image.get_pixel(col as u32, row as u32).0;
+                if let Some(b) = sample_rgb(&vn.image, c, rr) {
+                    diffs.push((0..3).map(|i| (a[i] as f64 - b[i]).abs()).sum::<f64>() / 3.0);
+                }
+            }
+        }
+        assert!(diffs.len() > 100, "{kind:?}: overlap ({})", diffs.len());
+        diffs.sort_by(f64::total_cmp);
+        let median = diffs[diffs.len() / 2];
+        let p90 = diffs[diffs.len() * 9 / 10];
+        assert!(
+            median < 1.5 && p90 < 6.0,
+            "{kind:?}: colour differences median {median:.1}, 90th percentile {p90:.1} (8-bit levels)"
+        );
+    }
+}
