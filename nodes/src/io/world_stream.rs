@@ -169,17 +169,19 @@ impl WorldStream {
         let kind = p.kinds[(rng.next_u64() % p.kinds.len() as u64) as usize];
         let world = World::generate(kind, rng.next_u64(), p.views, p.width, p.height);
         let reference = (rng.next_u64() % p.views as u64) as usize;
-        let scores = world.neighbour_scores(reference);
+        let window = ScaleCrop::draw(&mut rng, (p.width, p.height), self.crop, p.augment);
+        // Neighbours as the crops see the scene: overlap within the window.
+        let cropped: Vec<_> = world.cameras.iter().map(|c| window.apply(c)).collect();
+        let scores = world.neighbour_scores(&cropped, reference);
         if scores.len() < p.neighbours {
             return Ok(Err(Skip::Neighbours(scores.len())));
         }
-        let window = ScaleCrop::draw(&mut rng, (p.width, p.height), self.crop, p.augment);
         let gain =
             world.exposure(&world.cameras[reference]) * 2f64.powf(rng.range(-0.4, 0.4)) as f32;
         let render = |i: usize| {
             let sensor = Sensor::draw(world.seed, i, gain, p.photometric);
             world
-                .render(i, window.apply(&world.cameras[i]), &sensor, p.supersample)
+                .render(i, cropped[i].clone(), &sensor, p.supersample)
                 .ok_or_else(|| {
                     NodeError::msg(format!("world sample {k}: camera {i} has no inverse pose"))
                 })

@@ -353,9 +353,11 @@ impl World {
     /// converter scores SfM points: for points seen by the reference (a
     /// coarse grid of its pixels) and also visible from view j, the sum of
     /// the triangulation-angle prior. Views with a score of under 5 % of
-    /// the points' count are left out (no usable overlap).
-    pub fn neighbour_scores(&self, reference: usize) -> Vec<(usize, f64)> {
-        let cam = &self.cameras[reference];
+    /// the points' count are left out (no usable overlap). `cameras` are
+    /// the rig's cameras as the sample sees them (scaled and cropped, so a
+    /// neighbour must overlap the reference's crop in its own).
+    pub fn neighbour_scores(&self, cameras: &[Camera], reference: usize) -> Vec<(usize, f64)> {
+        let cam = &cameras[reference];
         let Some(world_from_cam) = cam.world_from_cam() else {
             return Vec::new();
         };
@@ -367,10 +369,10 @@ impl World {
             })
             .collect();
         let c_ref = cam.center();
-        let mut scores: Vec<(usize, f64)> = (0..self.cameras.len())
+        let mut scores: Vec<(usize, f64)> = (0..cameras.len())
             .filter(|&j| j != reference)
             .map(|j| {
-                let other = &self.cameras[j];
+                let other = &cameras[j];
                 let c = other.center();
                 let score: f64 = points
                     .iter()

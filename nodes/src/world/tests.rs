@@ -155,7 +155,7 @@ fn depth_is_consistent_across_views() {
 fn neighbours_are_scored_like_mvsnet_pairs() {
     for kind in KINDS {
         let world = World::generate(kind, 5, 8, 64, 48);
-        let scores = world.neighbour_scores(3);
+        let scores = world.neighbour_scores(&world.cameras, 3);
         assert!(
             !scores.iter().any(|&(j, _)| j == 3),
             "{kind:?}: never the reference itself"
@@ -171,7 +171,7 @@ fn neighbours_are_scored_like_mvsnet_pairs() {
     let c = world.cameras[0].clone();
     world.cameras = vec![c.clone(), c.clone(), c];
     assert!(
-        world.neighbour_scores(0).is_empty(),
+        world.neighbour_scores(&world.cameras, 0).is_empty(),
         "zero baseline scores nothing"
     );
 }
