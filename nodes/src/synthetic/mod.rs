@@ -226,7 +226,7 @@ impl SyntheticScene {
 
     /// Ray of pixel (col, row): origin and direction with camera-frame z = 1,
     /// so the ray parameter of a hit is its planar depth.
-    fn pixel_ray(
+    pub(crate) fn pixel_ray(
         camera: &Camera,
         world_from_cam: &Matrix4<f64>,
         col: f64,

@@ -27,7 +27,7 @@ use mvsflow_core::rng::{GOLDEN_GAMMA as GOLDEN, mix64, unit_f64};
 
 use crate::io::view_select::triangulation_weight;
 use crate::scene::{Camera, DepthMap, View};
-use crate::synthetic::view_name;
+use crate::synthetic::{SyntheticScene, view_name};
 use bvh::{Bvh, Ray, V3};
 pub use layout::SceneKind;
 use material::Material;
@@ -107,17 +107,10 @@ impl World {
     }
 
     /// Ray through (sub-)pixel (col, row) with camera-frame z = 1, so the
-    /// hit's ray parameter is its planar depth.
+    /// hit's ray parameter is its planar depth (the toy world's, in f32).
     fn pixel_ray(camera: &Camera, world_from_cam: &Matrix4<f64>, col: f64, row: f64) -> Ray {
-        let k = &camera.pixel_from_cam;
-        let d = Vector3::new(
-            (col - k[(0, 2)]) / k[(0, 0)],
-            (row - k[(1, 2)]) / k[(1, 1)],
-            1.0,
-        );
-        let r = world_from_cam.fixed_view::<3, 3>(0, 0);
-        let o = world_from_cam.fixed_view::<3, 1>(0, 3);
-        Ray::new(o.into_owned().cast::<f32>(), (r * d).cast::<f32>())
+        let (o, d) = SyntheticScene::pixel_ray(camera, world_from_cam, col, row);
+        Ray::new(o.cast::<f32>(), d.cast::<f32>())
     }
 
     /// Background radiance along a direction.

@@ -46,6 +46,26 @@ fn sample_depth(d: &DepthMap, col: f64, row: f64) -> Option<f64> {
     )
 }
 
+/// Pixel (col, row) of `from` at depth `d`, seen by `to`: its pixel there
+/// and its depth in `to`.
+fn reproject(
+    from: &Camera,
+    to: &Camera,
+    col: usize,
+    row: usize,
+    d: f64,
+) -> Option<(f64, f64, f64)> {
+    let k = from.pixel_from_cam;
+    let pc = nalgebra::Vector4::new(
+        (col as f64 - k[(0, 2)]) / k[(0, 0)] * d,
+        (row as f64 - k[(1, 2)]) / k[(1, 1)] * d,
+        d,
+        1.0,
+    );
+    let pw = from.world_from_cam()? * pc;
+    to.project(&Vector3::new(pw.x, pw.y, pw.z))
+}
+
 #[test]
 fn deterministic_from_seed() {
     for kind in KINDS {
@@ -108,10 +128,7 @@ fn depth_is_consistent_across_views() {
             .render(n, world.cameras[n].clone(), &ideal(&world, n), 1)
             .unwrap();
         let (dr, dn) = (vr.gt_depth.unwrap(), vn.gt_depth.unwrap());
-        let cam_r = &world.cameras[r];
-        let cam_n = &world.cameras[n];
-        let wfc = cam_r.world_from_cam().unwrap();
-        let k = cam_r.pixel_from_cam;
+        let (cam_r, cam_n) = (&world.cameras[r], &world.cameras[n]);
         let mut errors = Vec::new();
         for row in (0..72).step_by(3) {
             for col in (0..96).step_by(3) {
@@ -119,14 +136,7 @@ fn depth_is_consistent_across_views() {
                 if d <= 0.0 {
                     continue;
                 }
-                let pc = nalgebra::Vector4::new(
-                    (col as f64 - k[(0, 2)]) / k[(0, 0)] * d,
-                    (row as f64 - k[(1, 2)]) / k[(1, 1)] * d,
-                    d,
-                    1.0,
-                );
-                let pw = wfc * pc;
-                let Some((c, rr, z)) = cam_n.project(&Vector3::new(pw.x, pw.y, pw.z)) else {
+                let Some((c, rr, z)) = reproject(cam_r, cam_n, col, row, d) else {
                     continue;
                 };
                 if let Some(dz) = sample_depth(&dn, c, rr) {
@@ -235,8 +245,6 @@ fn a_surface_point_has_one_colour_in_every_view() {
             .unwrap();
         let (dr, dn) = (vr.gt_depth.unwrap(), vn.gt_depth.unwrap());
         let (cam_r, cam_n) = (&world.cameras[r], &world.cameras[n]);
-        let wfc = cam_r.world_from_cam().unwrap();
-        let k = cam_r.pixel_from_cam;
         let mut diffs = Vec::new();
         for row in (2..94).step_by(2) {
             for col in (2..126).step_by(2) {
@@ -244,14 +252,7 @@ fn a_surface_point_has_one_colour_in_every_view() {
                 if d <= 0.0 {
                     continue;
                 }
-                let pc = nalgebra::Vector4::new(
-                    (col as f64 - k[(0, 2)]) / k[(0, 0)] * d,
-                    (row as f64 - k[(1, 2)]) / k[(1, 1)] * d,
-                    d,
-                    1.0,
-                );
-                let pw = wfc * pc;
-                let Some((c, rr, z)) = cam_n.project(&Vector3::new(pw.x, pw.y, pw.z)) else {
+                let Some((c, rr, z)) = reproject(cam_r, cam_n, col, row, d) else {
                     continue;
                 };
                 // Visible in the neighbour, inside one smooth surface.
