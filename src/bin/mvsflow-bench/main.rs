@@ -407,23 +407,30 @@ fn run_child_with(
     }
 }
 
-fn world(args: &Args) -> ExitCode {
-    let sizes = parse_size(&args.world_render).and_then(|r| Ok((r, parse_size(&args.world_crop)?)));
-    let ((rh, rw), (ch, cw)) = match sizes {
-        Ok(s) => s,
+/// `result`'s exit code, its error on stderr.
+fn exit(result: Result<(), String>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
-            return ExitCode::FAILURE;
+            ExitCode::FAILURE
         }
-    };
-    if let Err(e) = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads)
-        .build_global()
-    {
-        eprintln!("error: thread pool: {e}");
-        return ExitCode::FAILURE;
     }
-    let bench = world_bench::WorldBench {
+}
+
+/// This process's compute pool with `threads` workers.
+fn compute_threads(threads: usize) -> Result<(), String> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .map_err(|e| format!("thread pool: {e}"))
+}
+
+fn world(args: &Args) -> Result<(), String> {
+    let (rh, rw) = parse_size(&args.world_render)?;
+    let (ch, cw) = parse_size(&args.world_crop)?;
+    compute_threads(args.threads)?;
+    world_bench::run(&world_bench::WorldBench {
         kinds: &args.world_kinds,
         samples: args.world_samples.max(1),
         size: (rw as u32, rh as u32),
@@ -432,14 +439,7 @@ fn world(args: &Args) -> ExitCode {
         supersample: args.world_supersample,
         threads: args.threads,
         sheet: args.world_sheet.as_deref(),
-    };
-    match world_bench::run(&bench) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    })
 }
 
 fn main() -> ExitCode {
@@ -454,30 +454,13 @@ fn main() -> ExitCode {
         return report(run_single(spec, args.repeats));
     }
     if args.world {
-        return world(&args);
+        return exit(world(&args));
     }
     if args.convs {
-        let size = match parse_size(&args.sizes[0]) {
-            Ok(s) => s,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return ExitCode::FAILURE;
-            }
-        };
-        if let Err(e) = rayon::ThreadPoolBuilder::new()
-            .num_threads(args.threads)
-            .build_global()
-        {
-            eprintln!("error: thread pool: {e}");
-            return ExitCode::FAILURE;
-        }
-        return match conv_bench::run(size, args.neighbours + 1, args.repeats, args.threads) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("error: {e}");
-                ExitCode::FAILURE
-            }
-        };
+        return exit(parse_size(&args.sizes[0]).and_then(|size| {
+            compute_threads(args.threads)?;
+            conv_bench::run(size, args.neighbours + 1, args.repeats, args.threads)
+        }));
     }
     for s in &args.sizes {
         if let Err(e) = parse_size(s) {
