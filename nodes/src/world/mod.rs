@@ -295,7 +295,13 @@ impl World {
                     }
                 });
         }
-        let image = sensor.develop(&mut rgb, w, h);
+        let k = &camera.pixel_from_cam;
+        let image = sensor.develop(
+            &mut rgb,
+            w,
+            h,
+            (k[(0, 2)] as f32, k[(1, 2)] as f32, k[(0, 0)] as f32),
+        );
         let depth = DepthMap {
             width: camera.width,
             height: camera.height,

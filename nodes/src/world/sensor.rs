@@ -17,7 +17,9 @@ use crate::synthetic::gaussian3;
 pub struct Sensor {
     /// Linear gain per channel: exposure times white balance.
     pub gain: [f32; 3],
-    /// Vignetting strength: gain `1 - v r²`, `r` = 1 at the image corner.
+    /// Vignetting strength v: gain `1 - v + v cos⁴θ`, θ the angle of the
+    /// pixel's ray to the optical axis (natural vignetting, as strong in a
+    /// crop as in the full frame).
     pub vignette: f32,
     /// Gaussian blur, pixels (0 = sharp).
     pub blur: f32,
@@ -77,13 +79,23 @@ impl Sensor {
         }
     }
 
-    /// Develop a linear radiance image (`rgb`, w*h*3) into the 8-bit image.
-    pub fn develop(&self, rgb: &mut [f32], width: usize, height: usize) -> RgbImage {
-        let (cx, cy) = ((width as f32 - 1.0) / 2.0, (height as f32 - 1.0) / 2.0);
-        let r2_corner = (cx * cx + cy * cy).max(1.0);
+    /// Develop a linear radiance image (`rgb`, w*h*3) into the 8-bit image;
+    /// `optics` = (cx, cy, f): the principal point and focal length in this
+    /// image's pixels (of a crop: where the full frame's axis falls).
+    pub fn develop(
+        &self,
+        rgb: &mut [f32],
+        width: usize,
+        height: usize,
+        optics: (f32, f32, f32),
+    ) -> RgbImage {
+        let (cx, cy, f) = optics;
+        let f2 = (f * f).max(1e-6);
         for (i, px) in rgb.chunks_exact_mut(3).enumerate() {
             let (x, y) = ((i % width) as f32 - cx, (i / width) as f32 - cy);
-            let v = 1.0 - self.vignette * (x * x + y * y) / r2_corner;
+            // cos²θ = f² / (f² + r²).
+            let cos2 = f2 / (f2 + x * x + y * y);
+            let v = 1.0 - self.vignette + self.vignette * cos2 * cos2;
             for c in 0..3 {
                 px[c] *= self.gain[c] * v;
             }
@@ -183,7 +195,7 @@ mod tests {
     fn ideal_sensor_is_gamma_only() {
         let s = Sensor::draw(1, 0, 1.0, false);
         let mut rgb = vec![0.0, 0.2158, 1.0, 0.5, 0.5, 0.5];
-        let img = s.develop(&mut rgb, 2, 1);
+        let img = s.develop(&mut rgb, 2, 1, (0.5, 0.0, 100.0));
         assert_eq!(img.as_raw()[..3], [0, 128, 250]);
     }
 
@@ -195,8 +207,8 @@ mod tests {
         assert_ne!(a.gain, b.gain);
         assert_eq!(a.vignette, b.vignette, "the lens is the scene's");
         let mut rgb = vec![0.3f32; 32 * 24 * 3];
-        let img = a.develop(&mut rgb.clone(), 32, 24);
-        assert_eq!(img, a.develop(&mut rgb, 32, 24));
+        let img = a.develop(&mut rgb.clone(), 32, 24, (15.5, 11.5, 30.0));
+        assert_eq!(img, a.develop(&mut rgb, 32, 24, (15.5, 11.5, 30.0)));
         let mean = img.as_raw().iter().map(|&v| v as f64).sum::<f64>() / (32.0 * 24.0 * 3.0);
         assert!(
             (100.0..190.0).contains(&mean),
