@@ -64,6 +64,10 @@ pub(crate) enum Command {
         graph: PathBuf,
         #[arg(long = "set", value_name = "NAME=VALUE", value_parser = parse_set)]
         sets: Vec<(String, String)>,
+        /// Also list every file and folder the graph reads and writes (check
+        /// a graph someone sent you before running it).
+        #[arg(long)]
+        files: bool,
     },
     /// List node types with their ports and parameters.
     Nodes {

@@ -69,9 +69,12 @@ fn main() -> ExitCode {
         }
     };
     match cli.command {
-        Command::Validate { graph, sets } => match load(&graph, &sets, &reg) {
-            Some(_) => {
+        Command::Validate { graph, sets, files } => match load(&graph, &sets, &reg) {
+            Some(g) => {
                 println!("ok");
+                if files {
+                    print_files(&g);
+                }
                 ExitCode::SUCCESS
             }
             None => ExitCode::FAILURE,
@@ -409,4 +412,29 @@ fn nodes(reg: &Registry, name: Option<&str>, json: bool, markdown: bool) -> Exit
         }
     }
     ExitCode::SUCCESS
+}
+
+/// `validate --files`: what the graph reads (resolved) and writes (inside
+/// the run's output directory), one line each.
+fn print_files(g: &mvsflow_core::graph::Graph) {
+    use mvsflow_core::param::PathKind;
+    let files = g.files();
+    let width = files.iter().map(|f| f.by.len()).max().unwrap_or(0);
+    for (title, writes) in [
+        ("reads:", false),
+        ("writes (inside the output directory):", true),
+    ] {
+        let these: Vec<_> = files
+            .iter()
+            .filter(|f| (f.kind == PathKind::Output) == writes)
+            .collect();
+        println!("{title}{}", if these.is_empty() { " nothing" } else { "" });
+        for f in these {
+            let what = match f.kind {
+                PathKind::InputDir => " (folder)",
+                _ => "",
+            };
+            println!("  {:width$}  {}{what}", f.by, f.path.display());
+        }
+    }
 }

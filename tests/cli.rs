@@ -215,3 +215,27 @@ fn set_paths_resolve_against_the_current_directory() {
     let o = mvsflow_in(dir.path(), &["validate", demo.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+/// `validate --files` lists what a graph reads (resolved) and writes (inside
+/// the output directory), so a graph from someone else can be checked
+/// before it runs.
+#[test]
+fn validate_lists_the_files_a_graph_reads_and_writes() {
+    let o = mvsflow(&["validate", "graphs/demo.toml", "--files"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    let reads = text.find("reads:").expect("a reads section");
+    let writes = text
+        .find("writes (inside the output directory):")
+        .expect("a writes section");
+    assert!(text.starts_with("ok\n") && reads < writes, "{text}");
+    assert!(
+        text[reads..writes].contains("[weights.cer]")
+            && text[reads..writes].contains("demo-synthetic.safetensors"),
+        "{text}"
+    );
+    assert!(
+        text[writes..].contains("fused_ply.file") && text[writes..].contains("fused.ply"),
+        "{text}"
+    );
+}

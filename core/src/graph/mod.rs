@@ -174,3 +174,51 @@ pub fn load(path: &Path, sets: &[(String, String)], registry: &Registry) -> Load
         graph,
     }
 }
+
+/// A file or folder a graph reads or writes, and who names it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FileUse {
+    /// `node.param`, or `[weights.NAME]`.
+    pub by: String,
+    pub path: PathBuf,
+    pub kind: crate::param::PathKind,
+}
+
+impl Graph {
+    /// Every file and folder the graph's nodes read (inputs as resolved,
+    /// checkpoints) and write (relative to the run's output directory),
+    /// in node order: what `mvsflow validate --files` shows before a
+    /// stranger's graph runs.
+    pub fn files(&self) -> Vec<FileUse> {
+        use crate::param::{ParamType, ParamValue, PathKind};
+        let mut out = Vec::new();
+        let mut weights_seen = std::collections::HashSet::new();
+        for n in &self.nodes {
+            for spec in &n.descriptor.params {
+                let ParamType::Path { path: kind } = spec.ty else {
+                    continue;
+                };
+                if let Some(ParamValue::Path(p)) = n.params.get(&spec.name)
+                    && !p.as_os_str().is_empty()
+                {
+                    out.push(FileUse {
+                        by: format!("{}.{}", n.id, spec.name),
+                        path: p.clone(),
+                        kind,
+                    });
+                }
+            }
+            if let Some(w) = &n.weights
+                && !w.path.as_os_str().is_empty()
+                && weights_seen.insert(w.path.clone())
+            {
+                out.push(FileUse {
+                    by: format!("[weights.{}]", w.resource),
+                    path: w.path.clone(),
+                    kind: PathKind::InputFile,
+                });
+            }
+        }
+        out
+    }
+}
