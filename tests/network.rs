@@ -371,6 +371,27 @@ fn truncated_or_foreign_pth_fails_validation() {
     );
 }
 
+/// A `.pth` whose pickle names a callable (the classic `os.system`
+/// payload) is refused and nothing runs: checkpoints are parsed as data,
+/// never unpickled by executing what they name.
+#[test]
+fn a_pickle_that_names_a_callable_is_refused_and_not_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let marker = dir.path().join("pwned");
+    // Protocol 0: GLOBAL posix.system, a tuple of one string, REDUCE, STOP.
+    let payload = format!("cposix\nsystem\n(S'touch {}'\ntR.", marker.display());
+    for name in ["evil.pth", "evil.pt"] {
+        let path = dir.path().join(name);
+        std::fs::write(&path, payload.as_bytes()).unwrap();
+        let err = validate_with_weights(&path);
+        assert!(
+            err.contains(name) && err.contains("cannot read checkpoint"),
+            "{err}"
+        );
+        assert!(!marker.exists(), "the payload ran");
+    }
+}
+
 #[test]
 fn non_finite_weights_fail_validation() {
     let Some(weights) = parity_weights() else {
