@@ -202,6 +202,13 @@ fn ablation_graph_filters_the_network_depth() {
         &format!("seed={seed}"),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // A graph's plugin is announced before it loads (it is code with the
+    // user's rights).
+    assert!(
+        stderr(&o).contains(&format!("loading plugin `{}`", lib.display())),
+        "{}",
+        stderr(&o)
+    );
     assert!(
         stdout(&o).contains("3 views; wrote 9 files"),
         "{}",
@@ -478,6 +485,13 @@ type = "io.synthetic_scene"
     );
     let o = mvsflow_in(dir.path(), &["validate", "main.toml"]);
     let err = expect_clean_failure(&o);
+    // The announcement of a plugin about to load (tested with the ablation
+    // graph) carries a timestamp.
+    let err: String = err
+        .lines()
+        .filter(|l| !l.contains("loading plugin"))
+        .map(|l| format!("{l}\n"))
+        .collect();
     let root = dir.path().canonicalize().unwrap();
     let err = err
         .replace(s(&root), "<dir>")

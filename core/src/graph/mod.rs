@@ -84,6 +84,14 @@ fn load_plugins(
 ) -> Registry {
     let mut registry = registry.clone();
     for p in plugins {
+        // A plugin is native code with the user's rights: say which one a
+        // graph file brings in before it runs.
+        if p.path.is_file() {
+            tracing::warn!(
+                "loading plugin `{}`, named by the graph's [plugins] (native code that runs with your rights)",
+                p.path.display()
+            );
+        }
         if let Err(e) = crate::plugin::load_plugin(&mut registry, &p.path) {
             let d = Diagnostic::error(e.to_string()).at_opt(p.loc.pair());
             diagnostics.push(match e {
