@@ -5,6 +5,7 @@ mod bad_input;
 mod cli;
 mod colmap;
 mod common;
+mod crash;
 mod eval;
 mod graphs;
 mod network;

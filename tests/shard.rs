@@ -80,7 +80,7 @@ fn ok(o: &std::process::Output) {
 }
 
 /// Every file under `root` except the shard store, relative, sorted.
-fn files(root: &Path) -> Vec<String> {
+pub fn files(root: &Path) -> Vec<String> {
     fn walk(root: &Path, dir: &Path, out: &mut Vec<String>) {
         for e in std::fs::read_dir(dir).unwrap() {
             let p = e.unwrap().path();
