@@ -17,10 +17,19 @@ pub(crate) struct Ray {
 
 impl Ray {
     pub fn new(origin: V3, dir: V3) -> Self {
+        // A zero component gets a huge finite reciprocal, not infinity: an
+        // origin on a box's plane would otherwise give 0 * inf = NaN.
+        let inv = |c: f32| {
+            1.0 / if c.abs() < 1e-30 {
+                1e-30f32.copysign(c)
+            } else {
+                c
+            }
+        };
         Ray {
             origin,
             dir,
-            inv: V3::new(1.0 / dir.x, 1.0 / dir.y, 1.0 / dir.z),
+            inv: V3::new(inv(dir.x), inv(dir.y), inv(dir.z)),
         }
     }
 }
@@ -365,6 +374,41 @@ mod tests {
             hits += fast.is_some() as usize;
         }
         assert!(hits > 1000, "the test rays should mostly hit: {hits}");
+    }
+
+    /// Shadow rays start inside the scene, often along an axis (walls,
+    /// floors): the same hits, at the same distance, as brute force.
+    #[test]
+    fn rays_from_inside_and_along_axes_equal_brute_force() {
+        let soup = random_soup(1500, 3);
+        let bvh = Bvh::new(&soup);
+        let mut rng = SplitMix64::new(5);
+        let axes = [V3::x(), -V3::x(), V3::y(), -V3::y(), V3::z(), -V3::z()];
+        for k in 0..3000 {
+            let o = V3::new(
+                rng.range(-5.0, 5.0) as f32,
+                rng.range(-5.0, 5.0) as f32,
+                rng.range(-5.0, 5.0) as f32,
+            );
+            let dir = if k % 2 == 0 {
+                axes[k / 2 % 6]
+            } else {
+                V3::new(
+                    rng.range(-1.0, 1.0) as f32,
+                    rng.range(-1.0, 1.0) as f32,
+                    rng.range(-1.0, 1.0) as f32,
+                )
+                .normalize()
+            };
+            let ray = Ray::new(o, dir);
+            let (fast, slow) = (bvh.closest(&ray, 7.0), bvh.brute_force(&ray, 7.0, false));
+            assert_eq!(fast.map(|h| h.triangle), slow.map(|h| h.triangle));
+            assert_eq!(fast.map(|h| h.t), slow.map(|h| h.t));
+            assert_eq!(
+                bvh.occluded(&ray, 3.0),
+                bvh.brute_force(&ray, 3.0, true).is_some()
+            );
+        }
     }
 
     #[test]
