@@ -508,7 +508,11 @@ fn facade(s: &mut Scene, views: usize) -> Layout {
         // Moving down the street, looking obliquely at the facade.
         let yaw = s.rng.range(25.0, 60.0).to_radians();
         let look = V::new(yaw.cos(), yaw.sin(), s.rng.range(0.0, 0.25));
-        let step = s.rng.range(0.2, 0.6);
+        // At least ~3 degrees between neighbours at the wall: the view
+        // ray meets it dist / sin(yaw) away, and only step * sin(yaw) of
+        // each step is across that ray.
+        let least = dist * 3f64.to_radians().tan() / yaw.sin().powi(2);
+        let step = s.rng.range(0.2, 0.6).max(least).min(3.0);
         let start = V::new(x0 as f64 * 0.8, -dist, eye_z);
         rig::path(start, V::x(), step, look.normalize(), dist, views)
     };
