@@ -1,9 +1,9 @@
 //! The executor, the only scheduler: it builds the nodes of a validated
 //! graph, streams items (reference views) through the per-item nodes on
 //! node threads (kernels parallelise on the rayon compute pool) or the GPU
-//! queue, bounds the items in flight (count and
-//! memory budget), feeds gather nodes once every item has passed, and
-//! stops at the first failure keeping everything already written.
+//! queue, bounds the items in flight (count and memory budget), feeds
+//! gather nodes once every item has passed, and stops at the first failure
+//! keeping everything already written.
 
 use std::collections::{BTreeMap, HashMap};
 use std::panic::{AssertUnwindSafe, catch_unwind};

@@ -1,6 +1,7 @@
 //! The scheduler: ready (node, item) pairs run on the node threads (their
-//! kernels on the rayon compute pool) or the GPU queue, items admitted within `--max-in-flight` and the memory budget,
-//! values retired when no consumer needs them.
+//! kernels on the rayon compute pool) or the GPU queue, items admitted
+//! within `--max-in-flight` and the memory budget, values retired when no
+//! consumer needs them.
 
 use super::*;
 

@@ -303,22 +303,33 @@ impl SyntheticScene {
                     }
                 }
             });
-        let depth = DepthMap {
-            width: camera.width,
-            height: camera.height,
-            data: depth,
-        };
-        let depth_range = depth.valid_range().map(|(lo, hi)| (lo as f64, hi as f64));
         // Buffer length is exactly w*h*3 by construction.
         let image = RgbImage::from_raw(camera.width, camera.height, pixels)?;
-        Some(View {
-            index,
-            name: view_name(index),
-            image: Arc::new(image),
-            camera,
-            depth_range,
-            gt_depth: Some(Arc::new(depth)),
-        })
+        Some(rendered_view(index, camera, image, depth))
+    }
+}
+
+/// View `index` rendered through `camera`: its image and exact planar
+/// depth (w*h, 0 = nothing), the depth range its valid pixels span.
+pub(crate) fn rendered_view(
+    index: usize,
+    camera: Camera,
+    image: RgbImage,
+    depth: Vec<f32>,
+) -> View {
+    let depth = DepthMap {
+        width: camera.width,
+        height: camera.height,
+        data: depth,
+    };
+    let depth_range = depth.valid_range().map(|(lo, hi)| (lo as f64, hi as f64));
+    View {
+        index,
+        name: view_name(index),
+        image: Arc::new(image),
+        camera,
+        depth_range,
+        gt_depth: Some(Arc::new(depth)),
     }
 }
 

@@ -152,15 +152,7 @@ impl Soup {
                 verts.push(d * radius * (1.0 + bump(d)));
             }
         }
-        let idx = |i: u32, j: u32| i * segs + j % segs;
-        let mut tris = Vec::new();
-        for i in 0..rings {
-            for j in 0..segs {
-                let (a, b, c, d) = (idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1));
-                tris.push([a, b, c]);
-                tris.push([a, c, d]);
-            }
-        }
+        let tris = quads(rings, segs, |i, j| i * segs + j % segs);
         self.add(&verts, &tris, place, material, true);
     }
 
@@ -223,15 +215,7 @@ impl Soup {
                 verts.push(V3::new(r * u.cos(), r * u.sin(), minor * v.sin()));
             }
         }
-        let idx = |i: u32, j: u32| (i % nu) * nv + j % nv;
-        let mut tris = Vec::new();
-        for i in 0..nu {
-            for j in 0..nv {
-                let (a, b, c, d) = (idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1));
-                tris.push([a, b, c]);
-                tris.push([a, c, d]);
-            }
-        }
+        let tris = quads(nu, nv, |i, j| (i % nu) * nv + j % nv);
         self.add(&verts, &tris, place, material, true);
     }
 
@@ -258,15 +242,7 @@ impl Soup {
                 verts.push(V3::new(x, y, height(x, y)));
             }
         }
-        let idx = |i: u32, j: u32| j * (nx + 1) + i;
-        let mut tris = Vec::with_capacity((2 * nx * ny) as usize);
-        for j in 0..ny {
-            for i in 0..nx {
-                let (a, b, c, d) = (idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1));
-                tris.push([a, b, c]);
-                tris.push([a, c, d]);
-            }
-        }
+        let tris = quads(nx, ny, |i, j| j * (nx + 1) + i);
         self.add(&verts, &tris, place, material, smooth);
     }
 
@@ -280,6 +256,20 @@ impl Soup {
         };
         self.height_field(1.0, 1.0, n, n, &place, material, false, |_, _| 0.0);
     }
+}
+
+/// Two triangles per cell of an `ni` x `nj` grid of vertices `idx(i, j)`
+/// (i, j up to and including ni, nj), wound (i, j) -> (i+1, j) -> (i+1, j+1).
+fn quads(ni: u32, nj: u32, idx: impl Fn(u32, u32) -> u32) -> Vec<[u32; 3]> {
+    let mut tris = Vec::with_capacity((2 * ni * nj) as usize);
+    for i in 0..ni {
+        for j in 0..nj {
+            let (a, b, c, d) = (idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1));
+            tris.push([a, b, c]);
+            tris.push([a, c, d]);
+        }
+    }
+    tris
 }
 
 #[cfg(test)]

@@ -18,16 +18,14 @@ mod sensor;
 #[cfg(test)]
 mod tests;
 
-use std::sync::Arc;
-
 use nalgebra::{Matrix4, Vector3};
 use rayon::prelude::*;
 
 use mvsflow_core::rng::{GOLDEN_GAMMA as GOLDEN, mix64, unit_f64};
 
 use crate::io::view_select::triangulation_weight;
-use crate::scene::{Camera, DepthMap, View};
-use crate::synthetic::{SyntheticScene, view_name};
+use crate::scene::{Camera, View};
+use crate::synthetic::{SyntheticScene, rendered_view};
 use bvh::{Bvh, Ray, V3};
 pub use layout::SceneKind;
 use material::Material;
@@ -302,28 +300,12 @@ impl World {
             h,
             (k[(0, 2)] as f32, k[(1, 2)] as f32, k[(0, 0)] as f32),
         );
-        let depth = DepthMap {
-            width: camera.width,
-            height: camera.height,
-            data: depth,
-        };
         let n = (w * h).max(1) as f64;
         let stats = RenderStats {
             valid: counts.0 as f64 / n,
             back_facing: counts.1 as f64 / n,
         };
-        let depth_range = depth.valid_range().map(|(lo, hi)| (lo as f64, hi as f64));
-        Some((
-            View {
-                index,
-                name: view_name(index),
-                image: Arc::new(image),
-                camera,
-                depth_range,
-                gt_depth: Some(Arc::new(depth)),
-            },
-            stats,
-        ))
+        Some((rendered_view(index, camera, image, depth), stats))
     }
 
     /// Linear gain that puts the median radiance seen by `camera` at

@@ -1,4 +1,5 @@
 use super::*;
+use crate::scene::DepthMap;
 
 const KINDS: [SceneKind; 4] = [
     SceneKind::Table,
