@@ -23,7 +23,7 @@ pub fn write_atomic(
         io::Error::new(io::ErrorKind::InvalidInput, "output path has no file name")
     })?;
     let tmp = dir.join(format!(
-        ".{}.tmp-{}",
+        ".{}{TMP_MARK}{}",
         file_name.to_string_lossy(),
         std::process::id()
     ));
@@ -39,6 +39,44 @@ pub fn write_atomic(
         let _ = fs::remove_file(&tmp);
     }
     result
+}
+
+/// The suffix of [`write_atomic`]'s temporary files: `.NAME.tmp-PID`.
+const TMP_MARK: &str = ".tmp-";
+
+/// Remove the temporary files that [`write_atomic`] of processes no longer
+/// running left anywhere under `dir` (a run killed mid-write), so a resumed
+/// run leaves exactly what an uninterrupted one does. A file whose process
+/// still runs, or where that cannot be told (no `/proc`), is kept. Returns
+/// how many were removed.
+pub fn remove_stale_temps(dir: &Path) -> io::Result<usize> {
+    let can_tell = Path::new("/proc/self").exists();
+    let own = std::process::id();
+    let mut removed = 0;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in fs::read_dir(&d)? {
+            let entry = entry?;
+            let path = entry.path();
+            if entry.file_type()?.is_dir() {
+                stack.push(path);
+                continue;
+            }
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            let pid = name
+                .strip_prefix('.')
+                .and_then(|n| n.rsplit_once(TMP_MARK))
+                .and_then(|(_, pid)| pid.parse::<u32>().ok());
+            let Some(pid) = pid else { continue };
+            let dead = can_tell && pid != own && !Path::new("/proc").join(pid.to_string()).exists();
+            if dead {
+                fs::remove_file(&path)?;
+                removed += 1;
+            }
+        }
+    }
+    Ok(removed)
 }
 
 /// Files written during a run, for the closing summary.
@@ -132,6 +170,27 @@ pub fn human_bytes(b: u64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn temporaries_of_dead_writers_are_removed_and_live_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("depth");
+        fs::create_dir_all(&sub).unwrap();
+        let dead = sub.join(format!(".00000001.pfm{TMP_MARK}{}", u32::MAX - 1));
+        let mine = sub.join(format!(".00000002.pfm{TMP_MARK}{}", std::process::id()));
+        let other = dir.path().join("notes.tmp-12");
+        for f in [&dead, &mine, &other] {
+            fs::write(f, b"x").unwrap();
+        }
+        let removed = remove_stale_temps(dir.path()).unwrap();
+        if Path::new("/proc/self").exists() {
+            assert_eq!(removed, 1);
+            assert!(!dead.exists());
+        } else {
+            assert_eq!(removed, 0, "without /proc nothing is known dead");
+        }
+        assert!(mine.exists() && other.exists());
+    }
 
     #[test]
     fn failed_write_leaves_nothing() {

@@ -282,7 +282,8 @@ pub const LOCK_FILE: &str = ".mvsflow.lock";
 /// Held while a run or training writes to its output directory: an
 /// exclusive advisory lock on a file in it (released by the OS when the
 /// process ends, however it ends), so a second run into the same `--out`
-/// refuses instead of interleaving files with the first.
+/// refuses instead of interleaving files with the first. Taking it removes
+/// the temporary files a killed run left mid-write.
 pub struct OutDirLock {
     held: Option<(std::fs::File, PathBuf)>,
 }
@@ -317,6 +318,19 @@ pub fn lock_out_dir(dir: &Path, name: &str) -> Result<OutDirLock, ExecError> {
             file.set_len(0).map_err(err)?;
             file.rewind().map_err(err)?;
             writeln!(file, "pid {}", std::process::id()).map_err(err)?;
+            // What a killed run was writing when it died goes: the directory
+            // is this run's now.
+            let removed =
+                crate::output::remove_stale_temps(dir).map_err(|source| ExecError::OutputDir {
+                    path: dir.to_path_buf(),
+                    source,
+                })?;
+            if removed > 0 {
+                tracing::info!(
+                    "removed {removed} temporary files a killed run left in `{}`",
+                    dir.display()
+                );
+            }
             Ok(OutDirLock {
                 held: Some((file, path)),
             })
