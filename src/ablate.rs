@@ -25,6 +25,8 @@ pub struct AblateArgs {
     pub eval_sets: Vec<(String, String)>,
     pub threads: usize,
     pub progress: bool,
+    /// Write report.html for every run and for the ablation.
+    pub report: bool,
 }
 
 /// One row of the results.
@@ -124,7 +126,11 @@ pub fn run(a: &AblateArgs, registry: &mvsflow_core::Registry) -> ExitCode {
                 progress: a.progress,
                 max_steps: None,
             };
-            if let Err(f) = executor::train(&g, &opts, &mut BurnTrainer::new()) {
+            let trained = executor::train(&g, &opts, &mut BurnTrainer::new());
+            if a.report && g.report {
+                crate::write_report(&dir);
+            }
+            if let Err(f) = trained {
                 return fail(format!("{}: {}", g.name, crate::error_chain(&f.error)));
             }
         }
@@ -153,7 +159,11 @@ pub fn run(a: &AblateArgs, registry: &mvsflow_core::Registry) -> ExitCode {
             ..ExecOptions::new(&eval_dir)
         };
         println!("{}: scoring with {}", g.name, a.eval.display());
-        let report = match executor::run(&eg, &opts) {
+        let ran = executor::run(&eg, &opts);
+        if a.report && eg.report {
+            crate::write_report(&eval_dir);
+        }
+        let report = match ran {
             Ok(r) => r,
             Err(f) => {
                 return fail(format!(
@@ -207,6 +217,9 @@ pub fn run(a: &AblateArgs, registry: &mvsflow_core::Registry) -> ExitCode {
             print!("{}", markdown(&a.eval, &rows));
             for f in files {
                 println!("wrote {}", f.display());
+            }
+            if a.report {
+                crate::write_report(&a.out);
             }
             ExitCode::SUCCESS
         }

@@ -58,6 +58,9 @@ pub(crate) enum Command {
         /// shard's stored inputs in OUT/shards/.
         #[arg(long)]
         gather: bool,
+        /// Do not write report.html (also `[graph] report = false`).
+        #[arg(long)]
+        no_report: bool,
     },
     /// Check a graph and print every problem with its location.
     Validate {
@@ -154,6 +157,9 @@ pub(crate) enum Command {
         /// Never draw the progress bar.
         #[arg(long)]
         no_progress: bool,
+        /// Do not write report.html (also `[graph] report = false`).
+        #[arg(long)]
+        no_report: bool,
     },
     /// Train every graph of an ablation set, score each on held-out scenes, and
     /// write results.md, results.png and results.json.
@@ -183,6 +189,15 @@ pub(crate) enum Command {
         /// Never draw progress bars.
         #[arg(long)]
         no_progress: bool,
+        /// Do not write report.html (also `[graph] report = false`).
+        #[arg(long)]
+        no_report: bool,
+    },
+    /// Build (or rebuild) report.html of a run directory from what a
+    /// finished or interrupted run left there.
+    Report {
+        /// The run's output directory.
+        dir: PathBuf,
     },
 }
 

@@ -164,6 +164,7 @@ fn main() -> ExitCode {
             eval_sets,
             threads,
             no_progress,
+            no_report,
         } => ablate::run(
             &ablate::AblateArgs {
                 graphs,
@@ -173,6 +174,7 @@ fn main() -> ExitCode {
                 eval_sets,
                 threads,
                 progress: !no_progress,
+                report: !no_report,
             },
             &reg,
         ),
@@ -184,6 +186,7 @@ fn main() -> ExitCode {
             max_steps,
             threads,
             no_progress,
+            no_report,
         } => {
             let Some(g) = load(&graph, &sets, &reg) else {
                 return ExitCode::FAILURE;
@@ -196,8 +199,25 @@ fn main() -> ExitCode {
                 progress: !no_progress,
                 max_steps,
             };
-            train(&g, &opts)
+            let code = train(&g, &opts);
+            if !no_report && g.report && own_run(&out_dir) {
+                write_report(&out_dir);
+            }
+            code
         }
+        Command::Report { dir } => match mvsflow_nodes::report::write_report(
+            &dir,
+            &mvsflow_nodes::report::ReportOptions::default(),
+        ) {
+            Ok(s) => {
+                println!("{}", report_line(&s));
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Command::Run {
             graph,
             sets,
@@ -209,6 +229,7 @@ fn main() -> ExitCode {
             no_progress,
             shard,
             gather,
+            no_report,
         } => {
             let Some(g) = load(&graph, &sets, &reg) else {
                 return ExitCode::FAILURE;
@@ -227,47 +248,94 @@ fn main() -> ExitCode {
                 (None, true) => executor::run_gather(&g, &opts, &reg),
                 (None, false) => executor::run(&g, &opts),
             };
-            match result {
-                Ok(report) => {
-                    let skipped = if report.items_skipped > 0 {
-                        format!(", {} skipped by --resume", report.items_skipped)
-                    } else {
-                        String::new()
-                    };
-                    let what = match (shard, gather) {
-                        (Some(s), _) => format!("{} shard {s}", g.name),
-                        (None, true) => format!("{} gather", g.name),
-                        (None, false) => g.name.clone(),
-                    };
-                    println!(
-                        "{what}: {} view{}{skipped}; wrote {} file{} to {}/",
-                        report.items,
-                        if report.items == 1 { "" } else { "s" },
-                        report.files.len(),
-                        if report.files.len() == 1 { "" } else { "s" },
-                        out_dir.display()
-                    );
-                    print!("{}", output::summarize(&out_dir, &report.files));
-                    let (store, capacity) = report.image_store;
-                    if store.computed > 0 {
-                        println!("{}", store.summary(capacity));
-                    }
-                    ExitCode::SUCCESS
-                }
-                Err(failure) => {
-                    eprintln!("error: {}", error_chain(&failure.error));
-                    let n = failure.report.files.len();
-                    if n > 0 {
-                        eprintln!(
-                            "kept {n} file{} already written in {}/:",
-                            if n == 1 { "" } else { "s" },
-                            out_dir.display()
-                        );
-                        eprint!("{}", output::summarize(&out_dir, &failure.report.files));
-                    }
-                    ExitCode::FAILURE
-                }
+            // Shards leave the report to the gather.
+            let report = !no_report && g.report && shard.is_none() && own_run(&out_dir);
+            let code = run_result(&g, result, shard, gather, &out_dir);
+            if report {
+                write_report(&out_dir);
             }
+            code
+        }
+    }
+}
+
+/// Whether `dir/run.json` was written by this process (a run that could
+/// not even take the directory, e.g. because another one holds it, has
+/// no report to write there).
+fn own_run(dir: &Path) -> bool {
+    mvsflow_core::executor::manifest::RunManifest::read(dir)
+        .is_ok_and(|m| m.pid == std::process::id())
+}
+
+/// Write `dir/report.html`, saying where; a failure is a warning (the
+/// run's own outputs are written).
+pub(crate) fn write_report(dir: &Path) {
+    match mvsflow_nodes::report::write_report(dir, &mvsflow_nodes::report::ReportOptions::default()) {
+        Ok(s) => println!("{}", report_line(&s)),
+        Err(e) => eprintln!("warning: no report: {e}"),
+    }
+}
+
+fn report_line(s: &mvsflow_nodes::report::ReportSummary) -> String {
+    format!(
+        "report: {} ({:.1} MB; {} view{}, {} cloud{} with {} points shown)",
+        s.path.display(),
+        s.bytes as f64 / 1e6,
+        s.views,
+        if s.views == 1 { "" } else { "s" },
+        s.clouds,
+        if s.clouds == 1 { "" } else { "s" },
+        s.points_shown
+    )
+}
+
+/// Print what a run did (or why it failed); the exit code.
+fn run_result(
+    g: &graph::Graph,
+    result: Result<executor::RunReport, Box<executor::RunFailure>>,
+    shard: Option<mvsflow_core::Shard>,
+    gather: bool,
+    out_dir: &Path,
+) -> ExitCode {
+    match result {
+        Ok(report) => {
+            let skipped = if report.items_skipped > 0 {
+                format!(", {} skipped by --resume", report.items_skipped)
+            } else {
+                String::new()
+            };
+            let what = match (shard, gather) {
+                (Some(s), _) => format!("{} shard {s}", g.name),
+                (None, true) => format!("{} gather", g.name),
+                (None, false) => g.name.clone(),
+            };
+            println!(
+                "{what}: {} view{}{skipped}; wrote {} file{} to {}/",
+                report.items,
+                if report.items == 1 { "" } else { "s" },
+                report.files.len(),
+                if report.files.len() == 1 { "" } else { "s" },
+                out_dir.display()
+            );
+            print!("{}", output::summarize(&out_dir, &report.files));
+            let (store, capacity) = report.image_store;
+            if store.computed > 0 {
+                println!("{}", store.summary(capacity));
+            }
+            ExitCode::SUCCESS
+        }
+        Err(failure) => {
+            eprintln!("error: {}", error_chain(&failure.error));
+            let n = failure.report.files.len();
+            if n > 0 {
+                eprintln!(
+                    "kept {n} file{} already written in {}/:",
+                    if n == 1 { "" } else { "s" },
+                    out_dir.display()
+                );
+                eprint!("{}", output::summarize(&out_dir, &failure.report.files));
+            }
+            ExitCode::FAILURE
         }
     }
 }

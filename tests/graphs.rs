@@ -72,7 +72,7 @@ fn demo_runs_end_to_end() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
-    assert!(text.contains("3 views; wrote 17 files"), "{text}");
+    assert!(text.contains("3 views; wrote 20 files"), "{text}");
     assert!(
         text.contains("depth evaluation (3 views)") && text.contains("completeness"),
         "the run prints the evaluation summary: {text}"
@@ -96,7 +96,11 @@ fn demo_runs_end_to_end() {
     }
     for i in 0..3 {
         assert!(out.path().join(format!("error_png/{i:08}.png")).is_file());
+        assert!(out.path().join(format!("photo/{i:08}.png")).is_file());
     }
+    // The run's record and its report (tests/report.rs opens one in a browser).
+    assert!(out.path().join("run.json").is_file());
+    assert!(text.contains("report: ") && out.path().join("report.html").is_file(), "{text}");
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.path().join("eval/depth.json")).unwrap())
             .unwrap();

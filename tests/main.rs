@@ -11,6 +11,7 @@ mod graphs;
 mod network;
 mod plugins;
 mod readme;
+mod report;
 mod scenes;
 mod shard;
 mod train;

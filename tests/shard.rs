@@ -79,13 +79,16 @@ fn ok(o: &std::process::Output) {
     );
 }
 
-/// Every file under `root` except the shard store, relative, sorted.
+/// Every output file under `root` (not the shard store, the run record or
+/// the report), relative, sorted.
 pub fn files(root: &Path) -> Vec<String> {
     fn walk(root: &Path, dir: &Path, out: &mut Vec<String>) {
         for e in std::fs::read_dir(dir).unwrap() {
             let p = e.unwrap().path();
             let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
-            if rel == "shards" {
+            // The run's record and report say when and how it ran, which
+            // differs between runs that wrote the same outputs.
+            if rel == "shards" || rel == "run.json" || rel == "report.html" {
                 continue;
             }
             if p.is_dir() {

@@ -12,6 +12,7 @@ pub mod formats;
 pub mod fusion;
 pub mod io;
 pub mod net;
+pub mod report;
 pub mod scene;
 pub mod synthetic;
 pub mod tensor;
@@ -32,6 +33,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(io::colmap_scene::Factory));
     registry.register(Arc::new(io::pfm_writer::Factory));
     registry.register(Arc::new(io::depth_png::Factory));
+    registry.register(Arc::new(io::photo_png::Factory));
     registry.register(Arc::new(io::ply_writer::Factory));
     registry.register(Arc::new(io::colmap_workspace::Factory));
     registry.register(Arc::new(io::error_png::Factory));

@@ -27,11 +27,13 @@ use crate::shard::{self, Shard, ShardWriter};
 use crate::train::{CheckpointMeta, LOSS, LossRow, TrainProgress, Trainer};
 use crate::value::Value;
 
+pub mod manifest;
 mod progress;
 mod scale_out;
 mod scheduler;
 mod train;
 
+use manifest::{MANIFEST, RunManifest};
 use progress::progress_bars;
 use scale_out::{ScaleOut, build_nodes_in_run};
 pub use scale_out::{run_gather, run_shard};
@@ -157,7 +159,7 @@ fn run_with(
     scale: ScaleOut,
 ) -> Result<RunReport, Box<RunFailure>> {
     let log = Arc::new(OutputLog::default());
-    let mut report = RunReport {
+    let report = RunReport {
         out_dir: opts.out_dir.clone(),
         ..Default::default()
     };
@@ -182,6 +184,54 @@ fn run_with(
     let _lock = match lock_out_dir(&opts.out_dir, &lock_name) {
         Ok(l) => l,
         Err(e) => return Err(fail(e, report, &log)),
+    };
+    // Shards write side by side and leave the record to the gather.
+    let kind = match &scale {
+        ScaleOut::Shard(..) => None,
+        ScaleOut::Gather(..) => Some("gather"),
+        ScaleOut::Whole => Some("run"),
+    };
+    let mut manifest = kind.map(|k| RunManifest::start(k, graph, opts.threads));
+    if let Some(m) = &manifest {
+        write_manifest(m, &opts.out_dir);
+    }
+    let result = run_locked(graph, opts, scale, report, log);
+    if let Some(m) = &mut manifest {
+        let (r, error) = match &result {
+            Ok(r) => (r, None),
+            Err(f) => (&f.report, Some(f.error.to_string())),
+        };
+        m.items = r.items;
+        m.items_skipped = r.items_skipped;
+        m.finish(&opts.out_dir, error, &r.node_stats, &r.files);
+        write_manifest(m, &opts.out_dir);
+    }
+    result
+}
+
+/// A run's record is for people and the report; failing to write it does
+/// not fail the run (its outputs are written the same way and would fail).
+fn write_manifest(m: &RunManifest, out_dir: &Path) {
+    if let Err(e) = m.write(out_dir) {
+        tracing::warn!("cannot write {}/{MANIFEST}: {e}", out_dir.display());
+    }
+}
+
+fn run_locked(
+    graph: &Graph,
+    opts: &ExecOptions,
+    scale: ScaleOut,
+    mut report: RunReport,
+    log: Arc<OutputLog>,
+) -> Result<RunReport, Box<RunFailure>> {
+    let fail = |error: ExecError, report: RunReport, log: &OutputLog| {
+        Box::new(RunFailure {
+            error,
+            report: RunReport {
+                files: log.files(),
+                ..report
+            },
+        })
     };
     let placements = place(graph);
     let in_run = scale.nodes_in_run(graph);

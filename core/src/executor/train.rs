@@ -3,6 +3,7 @@
 //! loss log written as it goes.
 
 use super::*;
+use crate::param::Params;
 use crate::train::TrainLoop;
 
 /// Options of a training run.
@@ -103,6 +104,28 @@ fn train_inner(
     }
     check_out_dir(&opts.out_dir)?;
     let _lock = super::lock_out_dir(&opts.out_dir, super::LOCK_FILE)?;
+    let mut manifest = RunManifest::start("train", graph, opts.threads);
+    super::write_manifest(&manifest, &opts.out_dir);
+    let result = train_locked(graph, opts, trainer, report, train_params, settings);
+    manifest.items = report.steps_done;
+    manifest.finish(
+        &opts.out_dir,
+        result.as_ref().err().map(|e| e.to_string()),
+        &[],
+        &[],
+    );
+    super::write_manifest(&manifest, &opts.out_dir);
+    result
+}
+
+fn train_locked(
+    graph: &Graph,
+    opts: &TrainOptions,
+    trainer: &mut dyn Trainer,
+    report: &mut TrainReport,
+    train_params: Params,
+    settings: TrainLoop,
+) -> Result<(), ExecError> {
     let resources = Arc::new(Resources::new());
     trainer
         .begin(&train_params, resources.clone())

@@ -31,6 +31,9 @@ pub enum Rate {
 pub struct Graph {
     pub name: String,
     pub description: String,
+    /// Whether a run writes `report.html` (`[graph] report = false` turns
+    /// it off).
+    pub report: bool,
     pub nodes: Vec<GraphNode>,
     pub edges: Vec<Edge>,
     /// Node indices in topological order.

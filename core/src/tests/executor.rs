@@ -272,3 +272,57 @@ fn a_busy_output_directory_is_refused() {
     drop(held);
     assert!(executor::run(loaded.graph.as_ref().unwrap(), &o).is_ok());
 }
+
+#[test]
+fn a_run_records_its_graph_status_and_timings_in_run_json() {
+    use crate::executor::manifest::RunManifest;
+    let (dir, r) = run_graph(&chain("manifest", 3, ""), |_| {});
+    assert!(r.is_ok());
+    let out = dir.path().join("out");
+    let m = RunManifest::read(&out).unwrap();
+    assert_eq!((m.kind.as_str(), m.status.as_str(), m.items), ("run", "finished", 3));
+    assert_eq!(m.pid, std::process::id());
+    assert!(m.finished.unwrap() >= m.started);
+    // Every node with its parameters (typed) and every edge.
+    let b = m.graph.node("b").unwrap();
+    assert_eq!(b.type_name, "test.map");
+    assert_eq!(b.num_param("add"), Some(10.0));
+    assert_eq!(m.graph.source_of("b", "x"), Some(("a", "y")));
+    let a = m.node_stats.iter().find(|s| s.id == "a").unwrap();
+    assert_eq!(a.runs, 3);
+    // The files written, relative to the output directory.
+    assert!(m.files.iter().all(|f| f.is_relative()), "{:?}", m.files);
+    assert!(!m.files.is_empty());
+
+    // A failing run is recorded as failed, with its error.
+    let (dir, r) = run_graph(
+        &chain("manifest-fail", 3, "fail_on = 1"),
+        |_| {},
+    );
+    assert!(r.is_err());
+    let m = RunManifest::read(&dir.path().join("out")).unwrap();
+    assert_eq!(m.status, "failed");
+    assert!(m.error.unwrap().contains("`a`"));
+}
+
+#[test]
+fn graph_report_false_is_read_and_a_wrong_type_refused() {
+    let plain = chain("noreport", 1, "");
+    let dir = write_files(&[("main.toml", plain.as_str())]);
+    let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
+    assert!(loaded.graph.unwrap().report, "report defaults to true");
+    let text = format!("[graph]\nname = \"g\"\nreport = false\n{plain}");
+    let dir = write_files(&[("main.toml", text.as_str())]);
+    let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
+    assert!(!loaded.graph.unwrap().report);
+    let bad = text.replace("report = false", "report = \"no\"");
+    let dir = write_files(&[("main.toml", bad.as_str())]);
+    let loaded = graph::load(&dir.path().join("main.toml"), &[], &registry());
+    assert!(loaded.graph.is_none());
+    assert!(
+        loaded
+            .diagnostics
+            .render(&loaded.sources, false)
+            .contains("graph.report")
+    );
+}

@@ -5,6 +5,7 @@
 pub mod colmap_scene;
 pub mod colmap_workspace;
 pub mod depth_png;
+pub mod photo_png;
 pub mod error_png;
 pub mod metrics_png;
 pub mod mvsnet_scene;

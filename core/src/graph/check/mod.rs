@@ -189,6 +189,7 @@ pub fn check(flat: Flattened, registry: &Registry, diags: &mut Diagnostics) -> O
         gpu: registry.gpu_provider(),
         name: flat.name,
         description: flat.description,
+        report: flat.report,
         nodes,
         edges,
         order,

@@ -16,7 +16,14 @@ mod parse;
 /// Keys of a node table that are not parameters.
 pub const RESERVED_NODE_KEYS: [&str; 4] = ["type", "inputs", "device", "weights"];
 const TOP_LEVEL_KEYS: [&str; 6] = ["graph", "params", "weights", "plugins", "nodes", "train"];
-const GRAPH_KEYS: [&str; 5] = ["name", "description", "inputs", "outputs", "extends"];
+const GRAPH_KEYS: [&str; 6] = [
+    "name",
+    "description",
+    "inputs",
+    "outputs",
+    "extends",
+    "report",
+];
 
 /// A declared input of a graph used as a subgraph.
 #[derive(Clone, Debug)]
@@ -43,6 +50,8 @@ pub struct RawGraph {
     /// `[graph] extends = "base.toml"`: this file is the base with its
     /// `[params]`, `[weights]` and `[train]` entries overriding the base's.
     pub extends: Option<(String, Loc)>,
+    /// `[graph] report = false`: the run writes no `report.html`.
+    pub report: Option<bool>,
 }
 
 /// A plugin library a graph file asks for, resolved relative to that file.
@@ -115,6 +124,8 @@ pub struct Alias {
 pub struct Flattened {
     pub name: String,
     pub description: String,
+    /// Whether a run writes `report.html` (`[graph] report`, default true).
+    pub report: bool,
     pub nodes: Vec<FlatNode>,
     pub aliases: HashMap<(String, String), Alias>,
     /// Flat ids of subgraph instances, with their output names (for messages).
@@ -144,6 +155,7 @@ impl<'a> Loader<'a> {
             out: Flattened {
                 name: String::new(),
                 description: String::new(),
+                report: true,
                 nodes: vec![],
                 aliases: HashMap::new(),
                 subgraphs: HashMap::new(),
@@ -161,6 +173,7 @@ impl<'a> Loader<'a> {
             .push(path.canonicalize().unwrap_or_else(|_| path.to_path_buf()));
         self.out.name = raw.name.clone();
         self.out.description = raw.description.clone();
+        self.out.report = raw.report.unwrap_or(true);
         let mut overrides = Vec::new();
         if let Some((base, loc)) = raw.extends.take() {
             let (merged, child_params) = self.extend(raw, &base, &loc)?;
@@ -262,6 +275,7 @@ impl<'a> Loader<'a> {
         }
         self.out.name = merged.name.clone();
         self.out.description = merged.description.clone();
+        self.out.report = child.report.or(merged.report).unwrap_or(true);
         Some((merged, child.params))
     }
 }

@@ -48,6 +48,7 @@ impl Loader<'_> {
             nodes: vec![],
             train: vec![],
             extends: None,
+            report: None,
         };
         let root = tv::from_item(doc.as_item(), file);
         let Some(TvKind::Table(top)) = root.map(|t| t.kind) else {
@@ -130,6 +131,7 @@ impl Loader<'_> {
                 }
                 ("outputs", TvKind::Table(outputs)) => raw.outputs = outputs.clone(),
                 ("extends", TvKind::Str(s)) => raw.extends = Some((s.clone(), e.value.loc.clone())),
+                ("report", TvKind::Bool(b)) => raw.report = Some(*b),
                 (k, _) if GRAPH_KEYS.contains(&k) => self.diags.push(
                     Diagnostic::error(format!(
                         "`graph.{k}` has the wrong type: found {}",

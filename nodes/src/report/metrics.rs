@@ -1,0 +1,157 @@
+//! The metrics JSON the evaluators wrote (`eval.depth_summary`:
+//! pooled and per-view depth metrics; `eval.pointcloud`: accuracy,
+//! completeness, precision, recall, F-score), as tables and a figure.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use serde_json::Value;
+
+use super::plots;
+use super::{Section, esc};
+
+fn num(v: &Value, k: &str) -> f64 {
+    v.get(k).and_then(Value::as_f64).unwrap_or(f64::NAN)
+}
+
+fn floats(v: &Value, k: &str) -> Vec<f64> {
+    v.get(k)
+        .and_then(Value::as_array)
+        .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect())
+        .unwrap_or_default()
+}
+
+fn pct(x: f64) -> String {
+    if x.is_finite() {
+        format!("{:.2}%", x * 100.0)
+    } else {
+        "–".into()
+    }
+}
+
+fn val(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x:.5}")
+    } else {
+        "–".into()
+    }
+}
+
+pub(super) fn section(dir: &Path, files: &[PathBuf]) -> Option<Section> {
+    let mut html = String::new();
+    let mut found = 0;
+    for rel in files {
+        if rel.extension().is_none_or(|e| e != "json") || rel == Path::new("run.json") {
+            continue;
+        }
+        let Ok(text) = std::fs::read_to_string(dir.join(rel)) else {
+            continue;
+        };
+        let Ok(v) = serde_json::from_str::<Value>(&text) else {
+            continue;
+        };
+        let name = esc(&rel.display().to_string());
+        if v.get("summary").is_some() && v.get("per_view").is_some() {
+            found += 1;
+            let _ = write!(html, "<h3>Depth: <code>{name}</code></h3>");
+            html.push_str(&depth_tables(&v));
+        } else if v.get("fscore").is_some() {
+            found += 1;
+            let _ = write!(html, "<h3>Point cloud: <code>{name}</code></h3>");
+            html.push_str(&cloud_table(&v));
+        }
+    }
+    (found > 0).then(|| Section {
+        id: "metrics",
+        title: "Metrics".into(),
+        html,
+    })
+}
+
+fn depth_tables(v: &Value) -> String {
+    let summary = &v["summary"];
+    let thresholds = floats(summary, "thresholds");
+    let mut html = String::new();
+    if let Some(p) = v.get("protocol").and_then(Value::as_str) {
+        let _ = write!(html, "<p class=\"protocol\">{}</p>", esc(p));
+    }
+    html.push_str("<table class=\"grid\"><tr><th>view</th><th>abs rel</th><th>rmse</th>");
+    for t in &thresholds {
+        let _ = write!(html, "<th>within {}%</th>", t * 100.0);
+    }
+    html.push_str("<th>completeness</th><th>pixels scored</th></tr>");
+    let row = |html: &mut String, r: &Value, class: &str| {
+        let _ = write!(
+            html,
+            "<tr class=\"{class}\"><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td>",
+            esc(r.get("view").and_then(Value::as_str).unwrap_or("?")),
+            val(num(r, "abs_rel")),
+            val(num(r, "rmse"))
+        );
+        for w in floats(r, "within") {
+            let _ = write!(html, "<td class=\"num\">{}</td>", pct(w));
+        }
+        let _ = write!(
+            html,
+            "<td class=\"num\">{}</td><td class=\"num\">{}</td></tr>",
+            pct(num(r, "completeness")),
+            num(r, "evaluated_pixels")
+        );
+    };
+    row(&mut html, summary, "pooled");
+    let per_view = v["per_view"].as_array().cloned().unwrap_or_default();
+    for r in &per_view {
+        row(&mut html, r, "");
+    }
+    html.push_str("</table>");
+    if let Some(t) = thresholds.first()
+        && per_view.len() > 1
+    {
+        let labels: Vec<String> = per_view
+            .iter()
+            .map(|r| r.get("view").and_then(Value::as_str).unwrap_or("?").to_string())
+            .collect();
+        let values: Vec<f64> = per_view
+            .iter()
+            .map(|r| floats(r, "within").first().copied().unwrap_or(f64::NAN) * 100.0)
+            .collect();
+        if let Some(svg) = plots::bar_chart(
+            &format!("depth within {}% of the truth, per view", t * 100.0),
+            "% of pixels",
+            &labels,
+            &values,
+            Some(100.0),
+        ) {
+            let _ = write!(html, "<div class=\"figures\"><figure>{svg}</figure></div>");
+        }
+    }
+    html
+}
+
+fn cloud_table(v: &Value) -> String {
+    let mut html = String::from("<table class=\"kv\">");
+    let rows = [
+        ("accuracy (mean distance to GT)", val(num(v, "accuracy"))),
+        ("completeness (mean distance from GT)", val(num(v, "completeness"))),
+        ("overall", val(num(v, "overall"))),
+        ("precision (within τ)", pct(num(v, "precision"))),
+        ("recall (within τ)", pct(num(v, "recall"))),
+        ("F-score", pct(num(v, "fscore"))),
+        ("τ", val(num(v, "tau"))),
+        (
+            "points scored",
+            format!(
+                "{} of {} predicted, {} of {} GT",
+                num(v, "pred_points_scored"),
+                num(v, "pred_points_input"),
+                num(v, "gt_points_scored"),
+                num(v, "gt_points_input")
+            ),
+        ),
+    ];
+    for (k, x) in rows {
+        let _ = write!(html, "<tr><th>{}</th><td class=\"num\">{}</td></tr>", esc(k), esc(&x));
+    }
+    html.push_str("</table>");
+    html
+}
