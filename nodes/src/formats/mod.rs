@@ -9,10 +9,10 @@
 pub mod colmap;
 pub mod colmap_dense;
 pub mod colormap;
-pub mod figure;
 pub mod matlab;
 pub mod mvsnet;
 pub mod pfm;
+pub mod plot;
 pub mod ply;
 pub mod tnt;
 

@@ -7,6 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
+use plotters::style::IntoFont;
 use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
@@ -15,7 +16,12 @@ use mvsflow_core::{
 
 use crate::eval::depth::ErrorMap;
 use crate::formats::colormap::{turbo, write_png};
-use crate::formats::figure::{BLACK, GLYPH, WHITE, draw_text, fill_rect};
+use crate::formats::plot::SANS;
+
+const BLACK: [u8; 3] = [0, 0, 0];
+const WHITE: [u8; 3] = [255, 255, 255];
+/// Height of one line of the key.
+const LINE: u32 = 14;
 
 const ERROR: Port<ErrorMap> = Port::new("error", "Relative error map from eval.depth");
 
@@ -34,13 +40,22 @@ fn error_color(e: f32, max_error: f32) -> [u8; 3] {
     }
 }
 
+fn fill_rect(img: &mut RgbImage, x: u32, y: u32, w: u32, h: u32, color: [u8; 3]) {
+    let (iw, ih) = img.dimensions();
+    for yy in y..(y + h).min(ih) {
+        for xx in x..(x + w).min(iw) {
+            img.put_pixel(xx, yy, Rgb(color));
+        }
+    }
+}
+
 /// The figure: the enlarged error map above a colour key.
 pub fn render_error_map(error: &ErrorMap, max_error: f32) -> RgbImage {
     let (w, h) = (error.width.max(1), error.height.max(1));
     let k = MIN_WIDTH.div_ceil(w).clamp(1, 64);
     let width = (w * k).max(KEY_WIDTH);
     let key_top = h * k + 4;
-    let height = key_top + 3 * (GLYPH + 4);
+    let height = key_top + 3 * LINE + 4;
     let mut img = RgbImage::from_pixel(width, height, Rgb([40, 40, 40]));
     for row in 0..error.height {
         for col in 0..error.width {
@@ -48,25 +63,34 @@ pub fn render_error_map(error: &ErrorMap, max_error: f32) -> RgbImage {
             fill_rect(&mut img, col * k, row * k, k, k, error_color(e, max_error));
         }
     }
-    // Key, line 1: the colour bar from 0 to max_error.
     let pct = |x: f32| {
         let s = format!("{:.2}", 100.0 * x);
         format!("{}%", s.trim_end_matches('0').trim_end_matches('.'))
     };
-    let x0 = draw_text(&mut img, 4, key_top, "0", 1, WHITE) + 4;
-    let right = pct(max_error) + "+";
-    let x1 = width.saturating_sub(4 + crate::formats::figure::text_width(&right, 1) + 4);
+    // Key, line 1: the colour bar from 0 to max_error; its labels leave
+    // ~14 px at the left and ~48 px at the right.
+    let (x0, x1) = (16, width.saturating_sub(52));
     for x in x0..x1.max(x0 + 1) {
         let t = (x - x0) as f32 / (x1.saturating_sub(x0).max(1)) as f32;
-        fill_rect(&mut img, x, key_top, 1, GLYPH, turbo(0.04 + 0.92 * t));
+        fill_rect(&mut img, x, key_top + 2, 1, LINE - 4, turbo(0.04 + 0.92 * t));
     }
-    draw_text(&mut img, x1 + 4, key_top, &right, 1, WHITE);
-    draw_text(&mut img, 4, key_top + GLYPH + 4, "|pred-gt|/gt", 1, WHITE);
-    let y = key_top + 2 * (GLYPH + 4);
-    fill_rect(&mut img, 4, y, GLYPH, GLYPH, BLACK);
-    let x = draw_text(&mut img, 4 + GLYPH + 4, y, "no GT", 1, WHITE);
-    fill_rect(&mut img, x + 12, y, GLYPH, GLYPH, WHITE);
-    draw_text(&mut img, x + 12 + GLYPH + 4, y, "no prediction", 1, WHITE);
+    let y2 = key_top + 2 * LINE;
+    fill_rect(&mut img, 4, y2 + 2, LINE - 4, LINE - 4, BLACK);
+    fill_rect(&mut img, 88, y2 + 2, LINE - 4, LINE - 4, WHITE);
+    let texts = [
+        ("0".to_string(), 4, key_top),
+        (pct(max_error) + "+", x1 + 4, key_top),
+        ("|pred - gt| / gt".to_string(), 4, key_top + LINE),
+        ("no GT".to_string(), 4 + LINE, y2),
+        ("no prediction".to_string(), 88 + LINE, y2),
+    ];
+    crate::formats::plot::draw_on(&mut img, |root| {
+        let style = (SANS, 12).into_font().color(&plotters::style::WHITE);
+        for (text, x, y) in &texts {
+            root.draw(&plotters::element::Text::new(text.as_str(), (*x as i32, *y as i32), style.clone()))?;
+        }
+        Ok(())
+    });
     img
 }
 
@@ -134,6 +158,8 @@ impl MapNode for ErrorPng {
 
 #[cfg(test)]
 mod tests {
+    use image::GenericImageView;
+
     use super::*;
 
     #[test]
@@ -153,7 +179,10 @@ mod tests {
         assert_eq!(at(3, 0), turbo(0.96), "saturates above max_error");
         assert_eq!(at(0, 1), BLACK);
         assert_eq!(at(1, 1), WHITE);
-        assert!(img.height() > 128 + 3 * GLYPH, "room for the key");
+        assert!(img.height() > 128 + 3 * LINE, "room for the key");
+        // The key's labels are set in white.
+        let key = img.view(0, 128 + 4 + LINE, 120, LINE).to_image();
+        assert!(key.pixels().filter(|p| p.0[0] > 200).count() > 20, "key text drawn");
         // A wide map is not enlarged, and the key still fits.
         let wide = ErrorMap {
             width: 400,

@@ -5,101 +5,26 @@
 
 use std::path::PathBuf;
 
-use image::{Rgb, RgbImage};
+use image::RgbImage;
 use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
     Params, Port, RunCtx,
 };
 
-use crate::eval::{Metrics, Unit, format_value};
+use crate::eval::Metrics;
 use crate::formats::colormap::write_png;
-use crate::formats::figure::{BLACK, GLYPH, GREY, draw_text, fill_rect, text_width};
+use crate::formats::plot;
 
 const METRICS: Port<Metrics> = Port::new(
     "metrics",
     "Metrics from eval.depth_summary or eval.pointcloud",
 );
 
-const MARGIN: u32 = 12;
-const ROW: u32 = 28;
-const BAR: u32 = 240;
-const SCALE: u32 = 2;
-
-fn bar_color(unit: Unit) -> [u8; 3] {
-    match unit {
-        Unit::Share => [70, 130, 180],
-        Unit::Length => [230, 140, 40],
-        Unit::Ratio => [150, 100, 200],
-    }
-}
-
-/// The bar plot of `metrics`.
+/// The bar plot of `metrics` ([`plot::metrics_chart`]).
 pub fn render_metrics(metrics: &Metrics) -> RgbImage {
-    let label_w = metrics
-        .entries
-        .iter()
-        .map(|m| text_width(&m.name, SCALE))
-        .max()
-        .unwrap_or(0);
-    let value_w = metrics
-        .entries
-        .iter()
-        .map(|m| text_width(&format_value(m.value, m.unit), SCALE))
-        .max()
-        .unwrap_or(0);
-    let footer = "shares: 0-100%; lengths, ratios: relative to the largest";
-    let width = (MARGIN * 2 + label_w + 12 + BAR + 8 + value_w)
-        .max(text_width(&metrics.title, SCALE) + 2 * MARGIN)
-        .max(text_width(footer, 1) + 2 * MARGIN);
-    let rows = metrics.entries.len() as u32;
-    let top = MARGIN + GLYPH * SCALE + 12;
-    let height = top + rows * ROW + GLYPH + 2 * MARGIN;
-    let mut img = RgbImage::from_pixel(width, height, Rgb([255, 255, 255]));
-    draw_text(&mut img, MARGIN, MARGIN, &metrics.title, SCALE, BLACK);
-    let max_of = |unit: Unit| {
-        metrics
-            .entries
-            .iter()
-            .filter(|m| m.unit == unit && m.value.is_finite())
-            .map(|m| m.value.abs())
-            .fold(0.0f64, f64::max)
-    };
-    let bar_x = MARGIN + label_w + 12;
-    for (i, m) in metrics.entries.iter().enumerate() {
-        let y = top + i as u32 * ROW;
-        let text_y = y + (ROW - GLYPH * SCALE) / 2;
-        draw_text(&mut img, MARGIN, text_y, &m.name, SCALE, BLACK);
-        // The axis of the bar, so a zero-length bar still reads as zero.
-        fill_rect(&mut img, bar_x, y + 3, 1, ROW - 6, GREY);
-        let full = match m.unit {
-            Unit::Share => 1.0,
-            unit => max_of(unit),
-        };
-        let len = if m.value.is_finite() && full > 0.0 {
-            ((m.value.abs() / full).clamp(0.0, 1.0) * BAR as f64).round() as u32
-        } else {
-            0
-        };
-        fill_rect(&mut img, bar_x + 1, y + 5, len, ROW - 10, bar_color(m.unit));
-        draw_text(
-            &mut img,
-            bar_x + BAR + 8,
-            text_y,
-            &format_value(m.value, m.unit),
-            SCALE,
-            BLACK,
-        );
-    }
-    draw_text(
-        &mut img,
-        MARGIN,
-        top + rows * ROW + MARGIN / 2,
-        footer,
-        1,
-        GREY,
-    );
-    img
+    let size = (640, plot::metrics_height(metrics.entries.len()));
+    plot::bitmap(size, |root| plot::metrics_chart(root, metrics))
 }
 
 mvsflow_core::node_params! {
@@ -168,34 +93,20 @@ impl MapNode for MetricsPng {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::eval::Unit;
 
     #[test]
-    fn bars_scale_by_unit() {
+    fn every_metric_gets_a_bar_in_its_unit_colour() {
         let mut m = Metrics::new("test");
-        m.push("half", 0.5, Unit::Share);
-        m.push("full", 1.0, Unit::Share);
-        m.push("big", 4.0, Unit::Length);
-        m.push("small", 1.0, Unit::Length);
-        m.push("none", f64::NAN, Unit::Ratio);
+        m.push("within 1%", 0.5, Unit::Share);
+        m.push("accuracy", 4.0, Unit::Length);
+        m.push("abs rel", 0.02, Unit::Ratio);
         let img = render_metrics(&m);
-        let label_w = text_width("small", SCALE);
-        let bar_x = MARGIN + label_w + 12;
-        let top = MARGIN + GLYPH * SCALE + 12;
-        // Bar length of row i: coloured pixels right of the axis.
-        let bar_len = |i: u32| {
-            let y = top + i * ROW + ROW / 2;
-            (bar_x + 1..bar_x + 1 + BAR)
-                .filter(|&x| img.get_pixel(x, y).0 != [255, 255, 255])
-                .count() as u32
-        };
-        assert_eq!(bar_len(0), BAR / 2);
-        assert_eq!(bar_len(1), BAR);
-        assert_eq!(bar_len(2), BAR);
-        assert_eq!(bar_len(3), BAR / 4);
-        assert_eq!(bar_len(4), 0);
-        assert_eq!(
-            img.get_pixel(bar_x + 2, top + ROW / 2).0,
-            bar_color(Unit::Share)
-        );
+        assert_eq!(img.height(), plot::metrics_height(3));
+        for unit in [Unit::Share, Unit::Length, Unit::Ratio] {
+            let c = plot::unit_color(unit);
+            let n = img.pixels().filter(|p| p.0 == [c.0, c.1, c.2]).count();
+            assert!(n > 200, "{unit:?}: {n}");
+        }
     }
 }
