@@ -7,6 +7,7 @@ mod colmap;
 mod common;
 mod crash;
 mod eval;
+mod fuzz;
 mod graphs;
 mod network;
 mod plugins;

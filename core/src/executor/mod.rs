@@ -163,15 +163,6 @@ fn run_with(
         out_dir: opts.out_dir.clone(),
         ..Default::default()
     };
-    let fail = |error: ExecError, report: RunReport, log: &OutputLog| {
-        Box::new(RunFailure {
-            error,
-            report: RunReport {
-                files: log.files(),
-                ..report
-            },
-        })
-    };
     if let Err(e) = check_out_dir(&opts.out_dir) {
         return Err(fail(e, report, &log));
     }
@@ -209,6 +200,18 @@ fn run_with(
     result
 }
 
+/// The failure of a run that stopped before its scheduler: `report` with
+/// the files written so far.
+fn fail(error: ExecError, report: RunReport, log: &OutputLog) -> Box<RunFailure> {
+    Box::new(RunFailure {
+        error,
+        report: RunReport {
+            files: log.files(),
+            ..report
+        },
+    })
+}
+
 /// A run's record is for people and the report; failing to write it does
 /// not fail the run (its outputs are written the same way and would fail).
 fn write_manifest(m: &RunManifest, out_dir: &Path) {
@@ -224,15 +227,6 @@ fn run_locked(
     mut report: RunReport,
     log: Arc<OutputLog>,
 ) -> Result<RunReport, Box<RunFailure>> {
-    let fail = |error: ExecError, report: RunReport, log: &OutputLog| {
-        Box::new(RunFailure {
-            error,
-            report: RunReport {
-                files: log.files(),
-                ..report
-            },
-        })
-    };
     let placements = place(graph);
     let in_run = scale.nodes_in_run(graph);
     // The run's resources: created here, shared by its nodes, dropped with it.
