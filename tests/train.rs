@@ -105,10 +105,18 @@ fn training_learns_and_resumes_exactly() {
         "checkpoint.safetensors",
         "loss.csv",
         "loss.png",
+        "run.json",
+        "report.html",
     ] {
         assert!(a.join(f).is_file(), "{f} missing");
     }
     assert_eq!(losses(&a).len(), 6);
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("run.json")).unwrap()).unwrap();
+    assert_eq!((record["kind"].as_str(), record["status"].as_str()), (Some("train"), Some("finished")));
+    assert_eq!(record["items"], 6, "steps done");
+    let html = std::fs::read_to_string(a.join("report.html")).unwrap();
+    assert!(html.contains("<section id=\"training\">") && html.contains("6 steps logged"));
     // Stopped after 3 steps (checkpoint at 3, the end of that run), resumed.
     let b = tmp.path().join("b");
     ok(&train(&g, &b, &["--set", "steps=6", "--max-steps", "3"]));
@@ -341,6 +349,15 @@ fn ablation_runner_runs_every_ablation_graph() {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
     assert_eq!(json.as_array().unwrap().len(), 8);
+    // The ablation's report, linking each graph's training and evaluation reports.
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<section id=\"ablation\">"), "no ablation section");
+    for g in &graphs {
+        let name = g.file_stem().unwrap().to_string_lossy();
+        assert!(html.contains(&format!("href=\"{name}/eval/report.html\"")), "{name}");
+        assert!(out.join(&*name).join("report.html").is_file());
+        assert!(out.join(&*name).join("eval/report.html").is_file());
+    }
     let out_arg = out.display().to_string();
     let mut again = vec!["ablate", argv[1], "--out", &out_arg, "--no-progress"];
     again.extend(TINY_ABLATION);
