@@ -1,5 +1,5 @@
-//! Crashes lose nothing: a run killed (SIGKILL) at any moment and then
-//! resumed writes exactly what an uninterrupted run writes.
+//! Crashes lose nothing: a run or a training killed (SIGKILL) at any
+//! moment and then resumed writes exactly what an uninterrupted one writes.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -72,4 +72,74 @@ fn a_run_killed_at_any_moment_resumes_to_the_same_files() {
         interrupted >= 2,
         "the kills should land mid-run ({interrupted} of 3 did)"
     );
+}
+
+/// A safetensors file as its header (JSON: tensor names, shapes, offsets
+/// and the metadata map, whose key order the writer does not fix) and its
+/// tensor bytes.
+fn safetensors_parts(path: &Path) -> (serde_json::Value, Vec<u8>) {
+    let bytes = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    (header, bytes[8 + n..].to_vec())
+}
+
+fn train(graph: &Path, out: &Path, resume: bool) -> std::process::Child {
+    let mut cmd = Command::new(mvsflow_bin());
+    cmd.args(["train"])
+        .arg(graph)
+        .arg("--out")
+        .arg(out)
+        .args(["--no-progress", "--no-report", "--set", "steps=8"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .env_remove("RUST_LOG");
+    if resume {
+        cmd.arg("--resume");
+    }
+    cmd.spawn().expect("mvsflow starts")
+}
+
+/// A training run killed at any moment and resumed from its last
+/// checkpoint (or started again when it had none) ends with the model and
+/// the loss log of an uninterrupted run.
+#[test]
+fn a_training_killed_at_any_moment_resumes_to_the_same_model() {
+    let dir = tempfile::tempdir().unwrap();
+    // Checkpoints every 2 of 8 steps (the tiny graph's checkpoint_every).
+    let graph = crate::train::tiny_graph(dir.path(), "tiny-kill");
+    let whole = dir.path().join("whole");
+    let began = std::time::Instant::now();
+    let o = train(&graph, &whole, false).wait_with_output().unwrap();
+    let took = began.elapsed();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let model = safetensors_parts(&whole.join("model.safetensors"));
+    let losses = crate::train::losses(&whole);
+    assert_eq!(losses.len(), 8);
+    let mut mid_run = 0;
+    // Kills spread over the run: before the first checkpoint, between
+    // checkpoints, near the end.
+    for (i, share) in [0.2, 0.5, 0.8].into_iter().enumerate() {
+        let out = dir.path().join(format!("killed{i}"));
+        let at = took.mul_f64(share);
+        let ms = at.as_millis();
+        let mut child = train(&graph, &out, false);
+        std::thread::sleep(at);
+        mid_run += child.try_wait().unwrap().is_none() as usize;
+        let _ = child.kill();
+        let _ = child.wait();
+        let resume = out.join("checkpoint.safetensors").is_file();
+        let o = train(&graph, &out, resume).wait_with_output().unwrap();
+        assert!(o.status.success(), "rerun after {ms} ms (resume {resume}): {}", stderr(&o));
+        assert_eq!(
+            crate::train::losses(&out),
+            losses,
+            "after a kill at {ms} ms: the loss log of an uninterrupted run"
+        );
+        assert!(
+            safetensors_parts(&out.join("model.safetensors")) == model,
+            "after a kill at {ms} ms: model.safetensors differs from the uninterrupted run's"
+        );
+    }
+    assert!(mid_run >= 2, "the kills should land mid-run ({mid_run} of 3 did)");
 }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use crate::common::{expect_clean_failure, mvsflow, project_root, stderr, stdout};
 
 /// A tiny training graph in `dir`, using the repository's network subgraph.
-fn tiny_graph(dir: &Path, name: &str) -> PathBuf {
+pub(crate) fn tiny_graph(dir: &Path, name: &str) -> PathBuf {
     let net = project_root().join("graphs/cer-mvs-net.toml");
     let text = format!(
         r#"[graph]
@@ -75,7 +75,7 @@ fn train(graph: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
     mvsflow(&args)
 }
 
-fn losses(dir: &Path) -> Vec<f64> {
+pub(crate) fn losses(dir: &Path) -> Vec<f64> {
     std::fs::read_to_string(dir.join("loss.csv"))
         .unwrap()
         .lines()
