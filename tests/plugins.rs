@@ -385,6 +385,16 @@ fn a_panicking_node_is_an_error_on_that_node() {
 }
 
 #[test]
+fn a_view_claiming_more_than_its_buffer_is_refused_unread() {
+    let err = broken_run("broken.short");
+    assert!(
+        err.contains("plugin node `broken.short`")
+            && err.contains("output `depth` returned a tensor of shape 24×32 that describes elements at offsets 0..=767 but holds 736 (its len)"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_tensor_of_the_wrong_shape_is_refused() {
     let err = broken_run("broken.wrong_shape");
     insta::assert_snapshot!(err.trim(), @"error: node `node` failed on item 00000000: plugin node `broken.wrong_shape` (<plugin>): output `depth` returned a tensor of shape 24×33, but the port declares the shape of input `depth`, 24×32");
@@ -416,7 +426,7 @@ fn load_error(lib: &Path, variant: &str) -> String {
 #[test]
 fn a_plugin_for_another_abi_version_is_refused_with_both_versions() {
     let err = load_error(&broken_plugin(), "abi");
-    insta::assert_snapshot!(err, @"error: plugin `<plugin>` was built for plugin ABI version 999, but this mvsflow speaks version 1: rebuild the plugin against a mvsflow-plugin-api with ABI_VERSION = 1");
+    insta::assert_snapshot!(err, @"error: plugin `<plugin>` was built for plugin ABI version 999, but this mvsflow speaks version 2: rebuild the plugin against a mvsflow-plugin-api with ABI_VERSION = 2");
 }
 
 #[test]

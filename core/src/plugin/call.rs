@@ -103,6 +103,12 @@ pub(super) fn input_view(t: &HostTensor) -> TensorView {
         stride *= t.shape[d] as i64;
     }
     v.data = data;
+    v.len = match t.data {
+        HostData::F32(d) => d.len(),
+        HostData::F64(d) => d.len(),
+        HostData::I32(d) => d.len(),
+        HostData::U8(d) => d.len(),
+    } as u64;
     v
 }
 
@@ -196,6 +202,9 @@ pub(super) fn read_output(
             shape_text(&shape)
         ));
     }
+    // Never read past what the plugin says it holds.
+    v.check_extent()
+        .map_err(|e| format!("returned a tensor of shape {} that {e}", shape_text(&shape)))?;
     // SAFETY: the plugin declared this dtype, shape and strides for `data`.
     let data = unsafe {
         match dtype {

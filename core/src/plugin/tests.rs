@@ -203,7 +203,7 @@ fn the_version_is_checked_before_anything_else() {
         .unwrap()
         .to_string();
     assert!(
-        e.contains("built for plugin ABI version 7, but this mvsflow speaks version 1"),
+        e.contains("built for plugin ABI version 7, but this mvsflow speaks version 2"),
         "{e}"
     );
     let e = adopt(path, path.into(), std::ptr::null())

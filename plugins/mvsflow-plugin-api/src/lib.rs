@@ -48,7 +48,7 @@ pub use export::{
 /// layout or meaning of a type in this module; adding a port type name or a
 /// dtype code the host may not know is not a change (the host rejects what
 /// it does not know, by name, at load time).
-pub const ABI_VERSION: u32 = 1;
+pub const ABI_VERSION: u32 = 2;
 
 /// The name of the entry symbol every plugin exports (type [`EntryFn`]).
 pub const ENTRY_SYMBOL: &str = "mvsflow_plugin_entry";
@@ -181,6 +181,11 @@ pub struct TensorView {
     pub shape: [u64; MAX_DIMS],
     pub strides: [i64; MAX_DIMS],
     pub data: *const c_void,
+    /// Elements readable from `data` on (ABI 2): every offset the shape and
+    /// strides reach must lie in `0..len`, which both sides check before
+    /// reading, so a view that claims more than its buffer is an error, not
+    /// an out-of-bounds read.
+    pub len: u64,
     pub owner: *mut c_void,
     pub release: Option<ReleaseFn>,
 }
@@ -193,9 +198,42 @@ impl TensorView {
         shape: [0; MAX_DIMS],
         strides: [0; MAX_DIMS],
         data: std::ptr::null(),
+        len: 0,
         owner: std::ptr::null_mut(),
         release: None,
     };
+
+    /// Check that every element the shape and strides describe lies inside
+    /// the `len` elements at `data` (and that `data` is not null when there
+    /// is any). `ndim` must be at most [`MAX_DIMS`].
+    pub fn check_extent(&self) -> Result<(), String> {
+        let ndim = (self.ndim as usize).min(MAX_DIMS);
+        let shape = &self.shape[..ndim];
+        if shape.contains(&0) {
+            return Ok(());
+        }
+        if self.data.is_null() {
+            return Err("has a null data pointer".into());
+        }
+        // Lowest and highest element offset reached, in i128 so no shape
+        // or stride can overflow the sum.
+        let (mut lo, mut hi) = (0i128, 0i128);
+        for (&n, &s) in shape.iter().zip(&self.strides[..ndim]) {
+            let last = (n as i128 - 1) * s as i128;
+            if last < 0 {
+                lo += last;
+            } else {
+                hi += last;
+            }
+        }
+        if lo < 0 || hi >= self.len as i128 {
+            return Err(format!(
+                "describes elements at offsets {lo}..={hi} but holds {} (its len)",
+                self.len
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Kind of a node parameter.
@@ -311,4 +349,38 @@ pub struct PluginInfo {
     pub doc: StrRef,
     pub nodes: *const NodeDesc,
     pub node_count: usize,
+}
+
+#[cfg(test)]
+mod extent_tests {
+    use super::*;
+
+    fn view(shape: &[u64], strides: &[i64], len: u64, data: *const c_void) -> TensorView {
+        let mut v = TensorView::EMPTY;
+        v.ndim = shape.len() as u32;
+        v.shape[..shape.len()].copy_from_slice(shape);
+        v.strides[..strides.len()].copy_from_slice(strides);
+        v.len = len;
+        v.data = data;
+        v
+    }
+
+    #[test]
+    fn the_extent_of_a_view_is_checked_against_its_length() {
+        let buf = [0f32; 12];
+        let p = buf.as_ptr().cast::<c_void>();
+        assert!(view(&[3, 4], &[4, 1], 12, p).check_extent().is_ok());
+        let e = view(&[3, 4], &[4, 1], 11, p).check_extent().unwrap_err();
+        assert!(e.contains("offsets 0..=11 but holds 11"), "{e}");
+        // Column-major and padded rows are fine while they stay inside.
+        assert!(view(&[3, 4], &[1, 3], 12, p).check_extent().is_ok());
+        assert!(view(&[2, 4], &[6, 1], 10, p).check_extent().is_ok());
+        // A negative stride from the start reads before the buffer.
+        assert!(view(&[3], &[-1], 12, p).check_extent().is_err());
+        // Huge shapes and strides do not overflow the check.
+        assert!(view(&[u64::MAX, 2], &[i64::MAX, 1], u64::MAX, p).check_extent().is_err());
+        // Null data is refused unless the view is empty.
+        assert!(view(&[3, 4], &[4, 1], 12, std::ptr::null()).check_extent().is_err());
+        assert!(view(&[0, 4], &[4, 1], 0, std::ptr::null()).check_extent().is_ok());
+    }
 }

@@ -29,6 +29,13 @@ fn wrong_shape(inputs: &Inputs, _: &Params) -> Result<Outputs, String> {
     Ok(Outputs::new().with("depth", t))
 }
 
+fn short(inputs: &Inputs, _: &Params) -> Result<Outputs, String> {
+    let (h, w) = depth_shape(inputs)?;
+    // The right shape, but a view that says it holds one row less.
+    let t = Tensor::f32(&[h, w], vec![1.0; h * w])?.__claim_len(((h - 1) * w) as u64);
+    Ok(Outputs::new().with("depth", t))
+}
+
 fn wrong_rank(inputs: &Inputs, _: &Params) -> Result<Outputs, String> {
     let (h, w) = depth_shape(inputs)?;
     Ok(Outputs::new().with("depth", Tensor::f32(&[h * w], vec![1.0; h * w])?))
@@ -53,6 +60,7 @@ fn plugin() -> Plugin {
     Plugin::new("broken", "0.0.1", "Misbehaving nodes")
         .node(node("panics", "Panics", panics))
         .node(node("wrong_shape", "Returns H×(W+1)", wrong_shape))
+        .node(node("short", "Returns a view claiming fewer elements than its shape", short))
         .node(node("wrong_rank", "Returns a flat H·W vector", wrong_rank))
         .node(node("wrong_dtype", "Returns i32", wrong_dtype))
         .node(

@@ -30,9 +30,7 @@ impl<'a> TensorRef<'a> {
             return Err(format!("input tensor has {}", v.dtype.name()));
         }
         let shape: Vec<usize> = v.shape[..ndim].iter().map(|&d| d as usize).collect();
-        if v.data.is_null() && shape.iter().product::<usize>() > 0 {
-            return Err("input tensor has no data".into());
-        }
+        v.check_extent().map_err(|e| format!("input tensor {e}"))?;
         Ok(TensorRef {
             dtype: v.dtype,
             shape,
@@ -232,6 +230,9 @@ impl TensorData {
 pub struct Tensor {
     shape: Vec<usize>,
     data: TensorData,
+    /// A `len` to hand the host instead of the true one: only for the
+    /// host's tests of broken plugins ([`Tensor::__claim_len`]).
+    claimed_len: Option<u64>,
 }
 
 impl Tensor {
@@ -253,7 +254,17 @@ impl Tensor {
         Ok(Tensor {
             shape: shape.to_vec(),
             data,
+            claimed_len: None,
         })
+    }
+
+    /// Hand the host a view whose `len` is `len` whatever the data holds:
+    /// how a broken plugin's test makes a view that claims more elements
+    /// than its buffer. Never use it in a real plugin.
+    #[doc(hidden)]
+    pub fn __claim_len(mut self, len: u64) -> Self {
+        self.claimed_len = Some(len);
+        self
     }
 
     pub fn f32(shape: &[usize], data: Vec<f32>) -> Result<Self, String> {
@@ -281,6 +292,7 @@ impl Tensor {
             stride *= self.shape[d] as i64;
         }
         view.data = data;
+        view.len = self.claimed_len.unwrap_or(self.data.len() as u64);
         // The Vec's buffer does not move when the Tensor is boxed.
         view.owner = Box::into_raw(Box::new(self)).cast();
         view.release = Some(release_tensor);
