@@ -44,6 +44,7 @@ fn call_with(
     input.shape[..2].copy_from_slice(&[2, 3]);
     input.strides[..2].copy_from_slice(&strides);
     input.data = data.as_ptr().cast();
+    input.len = data.len() as u64;
     let pv = |kind| ParamValue {
         kind,
         float: k,
