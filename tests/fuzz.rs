@@ -29,7 +29,8 @@ fn every_reader_survives_the_short_fuzz_run() {
     let names: Vec<&str> = lines.iter().map(|l| l["target"].as_str().unwrap()).collect();
     for t in [
         "pfm", "ply", "mvsnet-cam", "mvsnet-pair", "mat", "colmap-text", "colmap-bin",
-        "tnt-alignment", "tnt-crop", "image", "graph-toml",
+        "tnt-alignment", "tnt-crop", "image", "graph-toml", "safetensors", "pth",
+        "shard-store",
     ] {
         assert!(names.contains(&t), "target {t} missing: {names:?}");
     }

@@ -197,6 +197,18 @@ fn alloc_bound(len: usize) -> usize {
     64 * len + (64 << 20)
 }
 
+/// Loading a checkpoint allocates the module it loads into and the
+/// tensors' bytes (the fixed part of the input) besides the header.
+fn alloc_bound_with_model(len: usize) -> usize {
+    alloc_bound(len) + (64 << 20)
+}
+
+/// A `.pth` also holds its pickle (up to the reader's 100 MiB limit on
+/// `data.pkl`) and each storage it reads while loading.
+fn pth_bound(len: usize) -> usize {
+    alloc_bound_with_model(len) + (128 << 20)
+}
+
 /// Image decoders allocate what the header claims, up to the `image`
 /// crate's default limit (512 MiB), which the scene loaders keep: a
 /// photo's size is not bounded by its compressed bytes.
@@ -344,6 +356,178 @@ fn image_seed(format: image::ImageFormat) -> Vec<u8> {
     out.into_inner()
 }
 
+/// The feature encoder's tensors of the bundled demo model: the `module.`
+/// keys, shapes and little-endian f32 bytes, sorted by key.
+fn fnet_tensors() -> Vec<(String, Vec<usize>, Vec<u8>)> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/demo-synthetic.safetensors");
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let body = &bytes[8 + n..];
+    let mut out: Vec<(String, Vec<usize>, Vec<u8>)> = header
+        .iter()
+        .filter(|(k, _)| k.starts_with("module.fnet."))
+        .map(|(k, t)| {
+            assert_eq!(t["dtype"], "F32", "{k}");
+            let off = &t["data_offsets"];
+            let (a, b) = (off[0].as_u64().unwrap() as usize, off[1].as_u64().unwrap() as usize);
+            let shape = t["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+            (k.clone(), shape, body[a..b].to_vec())
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// A safetensors checkpoint as the header part a mutation may touch (the
+/// 8-byte length and the JSON) and the tensor bytes it leaves alone.
+fn safetensors_seed(tensors: &[(String, Vec<usize>, Vec<u8>)]) -> (Vec<u8>, Vec<u8>) {
+    let (mut header, mut data) = (serde_json::Map::new(), Vec::new());
+    for (k, shape, bytes) in tensors {
+        header.insert(
+            k.clone(),
+            serde_json::json!({"dtype": "F32", "shape": shape, "data_offsets": [data.len(), data.len() + bytes.len()]}),
+        );
+        data.extend_from_slice(bytes);
+    }
+    let json = serde_json::to_vec(&header).unwrap();
+    let mut head = (json.len() as u64).to_le_bytes().to_vec();
+    head.extend(json);
+    (head, data)
+}
+
+/// The pickle `torch.save(state_dict)` writes (protocol 2): an
+/// `OrderedDict` of `torch._utils._rebuild_tensor_v2` calls whose storages
+/// are persistent ids `('storage', FloatStorage, key, 'cpu', numel)`.
+fn state_dict_pickle(tensors: &[(String, Vec<usize>, Vec<u8>)]) -> Vec<u8> {
+    fn int(p: &mut Vec<u8>, v: usize) {
+        match v {
+            0..=0xff => p.extend([b'K', v as u8]),
+            0x100..=0xffff => {
+                p.push(b'M');
+                p.extend((v as u16).to_le_bytes());
+            }
+            _ => {
+                p.push(b'J');
+                p.extend((v as i32).to_le_bytes());
+            }
+        }
+    }
+    fn text(p: &mut Vec<u8>, s: &str) {
+        p.push(b'X');
+        p.extend((s.len() as u32).to_le_bytes());
+        p.extend(s.as_bytes());
+    }
+    fn tuple(p: &mut Vec<u8>, items: &[usize]) {
+        p.push(b'(');
+        for &v in items {
+            int(p, v);
+        }
+        p.push(b't');
+    }
+    let mut p = vec![0x80, 2];
+    p.extend(b"ccollections\nOrderedDict\n)R(");
+    for (i, (key, shape, bytes)) in tensors.iter().enumerate() {
+        let numel = bytes.len() / 4;
+        let mut strides = vec![1usize; shape.len()];
+        for d in (0..shape.len().saturating_sub(1)).rev() {
+            strides[d] = strides[d + 1] * shape[d + 1];
+        }
+        text(&mut p, key);
+        p.extend(b"ctorch._utils\n_rebuild_tensor_v2\n((");
+        text(&mut p, "storage");
+        p.extend(b"ctorch\nFloatStorage\n");
+        text(&mut p, &i.to_string());
+        text(&mut p, "cpu");
+        int(&mut p, numel);
+        p.extend(b"tQ");
+        int(&mut p, 0);
+        tuple(&mut p, shape);
+        tuple(&mut p, &strides);
+        p.push(0x89); // requires_grad = False
+        p.extend(b"ccollections\nOrderedDict\n)RtR");
+    }
+    p.extend(b"u.");
+    p
+}
+
+/// A `.pth` (ZIP, PyTorch 1.6 and later): `archive/data.pkl`, one
+/// `archive/data/<key>` entry per storage, `version` and `byteorder`.
+fn pth_zip(pickle: &[u8], tensors: &[(String, Vec<usize>, Vec<u8>)]) -> Vec<u8> {
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Stored);
+    let mut entry = |name: &str, bytes: &[u8]| {
+        w.start_file(name, opts).unwrap();
+        w.write_all(bytes).unwrap();
+    };
+    entry("archive/data.pkl", pickle);
+    entry("archive/byteorder", b"little");
+    for (i, (_, _, bytes)) in tensors.iter().enumerate() {
+        entry(&format!("archive/data/{i}"), bytes);
+    }
+    entry("archive/version", b"3\n");
+    w.finish().unwrap().into_inner()
+}
+
+const SHARD_GRAPH: &str = r#"[graph]
+name = "fuzz-shards"
+[nodes.scene]
+type = "io.synthetic_scene"
+views = 3
+width = 32
+height = 24
+[nodes.cloud]
+type = "fusion.backproject"
+inputs = { depth = "scene.depth", views = "scene.views" }
+stride = 4
+[nodes.ply]
+type = "io.ply_writer"
+inputs = { points = "cloud.points" }
+file = "points.ply"
+"#;
+
+/// A shard store as a `--shard 0/1` run of [`SHARD_GRAPH`] writes it: the
+/// graph, the run's options, and every file of the store (path relative
+/// to the output directory, bytes), the manifest first.
+struct ShardStore {
+    graph: mvsflow_core::Graph,
+    opts: mvsflow_core::ExecOptions,
+    files: Vec<(PathBuf, Vec<u8>)>,
+}
+
+fn shard_store(work: &Path, registry: &mvsflow_core::Registry) -> ShardStore {
+    let dir = work.join("shard");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = file(&dir, "graph.toml", SHARD_GRAPH.as_bytes());
+    let graph = mvsflow_core::graph::load(&path, &[], registry)
+        .graph
+        .expect("the shard graph is valid");
+    let mut opts = mvsflow_core::ExecOptions::new(dir.join("out"));
+    opts.threads = 1;
+    opts.progress = false;
+    let shard: mvsflow_core::Shard = "0/1".parse().unwrap();
+    mvsflow_core::executor::run_shard(&graph, &opts, shard, registry)
+        .unwrap_or_else(|e| panic!("the seed shard run failed: {e:?}"));
+    fn walk(root: &Path, d: &Path, out: &mut Vec<(PathBuf, Vec<u8>)>) {
+        let mut entries: Vec<_> = std::fs::read_dir(d).unwrap().flatten().map(|e| e.path()).collect();
+        entries.sort();
+        for p in entries {
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                out.push((p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    let mut files = Vec::new();
+    walk(&opts.out_dir, &mvsflow_core::shard::store_dir(&opts.out_dir), &mut files);
+    files.sort_by_key(|(p, _)| !p.ends_with("manifest.json"));
+    assert!(files.len() >= 2 && files[0].0.ends_with("manifest.json"), "{:?}", files.iter().map(|f| &f.0).collect::<Vec<_>>());
+    ShardStore { graph, opts, files }
+}
+
 /// Write `bytes` to `dir/name` and return the path.
 fn file(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
     let p = dir.join(name);
@@ -385,7 +569,87 @@ fn targets(work: &Path) -> Vec<Target> {
     ];
     let bin_parts = [cb, ib, pb];
     let reg = registry.clone();
+    let fnet = std::rc::Rc::new(fnet_tensors());
+    let (st_head, st_data) = safetensors_seed(&fnet);
+    let pickle = state_dict_pickle(&fnet);
+    let device = burn::tensor::Device::flex();
+    // The checkpoint loader as the network nodes call it, on the feature
+    // encoder's sub-tree.
+    let load = move |f: &Path| {
+        let mut m = mvsflow_nodes::net::encoder::BasicEncoder::new(
+            &device,
+            mvsflow_nodes::net::encoder::FEATURE_DIM,
+        );
+        mvsflow_nodes::net::weights::load_checkpoint_prefix(f, "module.fnet", &mut m).is_ok()
+    };
+    let load = std::rc::Rc::new(load);
+    let (load_st, load_pth) = (load.clone(), load);
+    let pth_tensors = fnet.clone();
+    // Each seed's first byte says which part of the file it is; the
+    // rest of the file is written as it is. Safetensors: 0, the header
+    // (length and JSON); 1, the tensor bytes. `.pth`: 0, the whole file
+    // (the ZIP container); 1, the pickle, zipped at each case (valid CRCs,
+    // so the mutations reach the unpickler); 2, the first storage's bytes.
+    let tag = |t: u8, bytes: &[u8]| {
+        let mut v = vec![t];
+        v.extend_from_slice(bytes);
+        v
+    };
+    let st_seeds = vec![tag(0, &st_head), tag(1, &st_data)];
+    let pth_seeds = vec![tag(0, &pth_zip(&pickle, &fnet)), tag(1, &pickle), tag(2, &fnet[0].2)];
+    let safetensors_file = move |input: &[u8]| match input.split_first() {
+        Some((t, rest)) if t % 2 == 1 => [&st_head[..], rest].concat(),
+        Some((_, rest)) => [rest, &st_data[..]].concat(),
+        None => Vec::new(),
+    };
+    let pth_file = move |input: &[u8]| match input.split_first() {
+        Some((t, rest)) if t % 3 == 1 => pth_zip(rest, &pth_tensors),
+        Some((t, rest)) if t % 3 == 2 => {
+            let mut tensors = (*pth_tensors).clone();
+            tensors[0].2 = rest.to_vec();
+            pth_zip(&pickle, &tensors)
+        }
+        Some((_, rest)) => rest.to_vec(),
+        None => Vec::new(),
+    };
+    // A shard store: each case mutates one of its files (the seed's first
+    // byte says which: the manifest, an item, a shared record) and gathers.
+    let store = shard_store(work, &registry);
+    let shard_seeds = (0..store.files.len()).map(|k| tag(k as u8, &store.files[k].1)).collect();
+    let shard_reg = registry.clone();
     vec![
+        Target {
+            name: "shard-store",
+            seeds: shard_seeds,
+            run: Box::new(move |input, _| {
+                let which = input.first().map_or(0, |b| *b as usize % store.files.len());
+                let out = &store.opts.out_dir;
+                let _ = std::fs::remove_dir_all(out);
+                for (k, (rel, bytes)) in store.files.iter().enumerate() {
+                    let p = out.join(rel);
+                    std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+                    std::fs::write(&p, if k == which { input.get(1..).unwrap_or(&[]) } else { bytes }).unwrap();
+                }
+                mvsflow_core::executor::run_gather(&store.graph, &store.opts, &shard_reg).is_ok()
+            }),
+            bound: alloc_bound,
+        },
+        Target {
+            name: "safetensors",
+            seeds: st_seeds,
+            run: Box::new(move |input, p| {
+                load_st(&file(p.parent().unwrap(), "fnet.safetensors", &safetensors_file(input)))
+            }),
+            bound: alloc_bound_with_model,
+        },
+        Target {
+            name: "pth",
+            seeds: pth_seeds,
+            run: Box::new(move |input, p| {
+                load_pth(&file(p.parent().unwrap(), "fnet.pth", &pth_file(input)))
+            }),
+            bound: pth_bound,
+        },
         Target {
             name: "pfm",
             seeds: vec![pfm_seed(4, 3), pfm_seed(1, 1)],
