@@ -9,7 +9,7 @@ use crate::common::{expect_clean_failure, mvsflow_in, stderr, stdout, write_grap
 /// Exact depth from the synthetic scene into every gather node type that
 /// takes per-view values: the stitch, the back-projection, the depth
 /// summary and the COLMAP workspace.
-const GRAPH: &str = r#"[graph]
+pub(crate) const GRAPH: &str = r#"[graph]
 name = "tiny-shards"
 description = "synthetic scene -> exact depth -> stitch, back-projection, depth summary, COLMAP workspace"
 

@@ -21,6 +21,7 @@ aggregation = ["mean"]
 device = "auto"
 loss = "dynamic"
 weights = ""
+validate_every = 0
 
 [weights.cer]
 path = "${{weights}}"
@@ -32,6 +33,8 @@ lr = "${{lr}}"
 schedule = "constant"
 seed = 3
 checkpoint_every = 2
+validate_every = "${{validate_every}}"
+validate_samples = 2
 
 [nodes.samples]
 type = "io.synthetic_stream"
@@ -99,11 +102,14 @@ fn training_learns_and_resumes_exactly() {
     let g = tiny_graph(tmp.path(), "tiny-train");
     // Straight through.
     let a = tmp.path().join("a");
-    ok(&train(&g, &a, &["--set", "steps=6"]));
+    // A validation pass on 2 held-out samples every 2 steps.
+    let val = ["--set", "validate_every=2"];
+    ok(&train(&g, &a, &[&val[..], &["--set", "steps=6"]].concat()));
     for f in [
         "model.safetensors",
         "checkpoint.safetensors",
         "loss.csv",
+        "validation.csv",
         "loss.png",
         "run.json",
         "report.html",
@@ -117,11 +123,26 @@ fn training_learns_and_resumes_exactly() {
     assert_eq!(record["items"], 6, "steps done");
     let html = std::fs::read_to_string(a.join("report.html")).unwrap();
     assert!(html.contains("<section id=\"training\">") && html.contains("6 steps logged"));
+    assert!(html.contains("Validation on held-out samples: 3 passes"), "validation in the report");
+    let validation = |d: &Path| -> Vec<(usize, f64, usize)> {
+        std::fs::read_to_string(d.join("validation.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                (f[0].parse().unwrap(), f[1].parse().unwrap(), f[2].parse().unwrap())
+            })
+            .collect()
+    };
+    let v = validation(&a);
+    assert_eq!(v.iter().map(|r| (r.0, r.2)).collect::<Vec<_>>(), [(2, 2), (4, 2), (6, 2)]);
+    assert!(v.iter().all(|r| r.1.is_finite() && r.1 > 0.0), "{v:?}");
     // Stopped after 3 steps (checkpoint at 3, the end of that run), resumed.
     let b = tmp.path().join("b");
-    ok(&train(&g, &b, &["--set", "steps=6", "--max-steps", "3"]));
+    ok(&train(&g, &b, &[&val[..], &["--set", "steps=6", "--max-steps", "3"]].concat()));
     assert_eq!(losses(&b).len(), 3);
-    let o = train(&g, &b, &["--set", "steps=6", "--resume"]);
+    let o = train(&g, &b, &[&val[..], &["--set", "steps=6", "--resume"]].concat());
     ok(&o);
     assert!(
         stdout(&o).contains("trained steps 3..6 of 6"),
@@ -133,6 +154,7 @@ fn training_learns_and_resumes_exactly() {
         losses(&b),
         "the resumed run saw the same losses"
     );
+    assert_eq!(validation(&a), validation(&b), "and the same validation losses");
     let tensors = |d: &Path| {
         let bytes = std::fs::read(d.join("model.safetensors")).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();

@@ -28,6 +28,10 @@ crate::node_params! {
         pub seed: i64 = 0;
         /// Steps between checkpoints (and one after the last)
         pub checkpoint_every: usize = 500, in [1, 1e12];
+        /// Steps between validation passes, the loss on held-out samples (0 = none)
+        pub validate_every: usize = 0, in [0, 1e12];
+        /// Samples of a validation pass: the sources' last items, held out of training
+        pub validate_samples: usize = 8, in [1, 1e6];
     }
 }
 
@@ -94,6 +98,43 @@ impl LossRow {
     }
 }
 
+/// One row of the validation log (`validation.csv`): the mean loss on the
+/// held-out samples after `step` steps.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ValidationRow {
+    /// Steps completed when the pass ran.
+    pub step: usize,
+    /// Mean loss over the held-out samples (the training loss, no backward).
+    pub loss: f64,
+    pub samples: usize,
+    /// Seconds since training started, as in [`LossRow`].
+    pub seconds: f64,
+}
+
+impl ValidationRow {
+    pub const HEADER: &'static str = "step,loss,samples,seconds";
+
+    pub fn csv(&self) -> String {
+        format!(
+            "{},{:.8e},{},{:.3}",
+            self.step, self.loss, self.samples, self.seconds
+        )
+    }
+
+    pub fn parse(line: &str) -> Option<ValidationRow> {
+        let f: Vec<&str> = line.trim().split(',').collect();
+        if f.len() != 4 {
+            return None;
+        }
+        Some(ValidationRow {
+            step: f[0].parse().ok()?,
+            loss: f[1].parse().ok()?,
+            samples: f[2].parse().ok()?,
+            seconds: f[3].parse().ok()?,
+        })
+    }
+}
+
 /// What a checkpoint records besides the tensors.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CheckpointMeta {
@@ -125,14 +166,23 @@ pub trait Trainer {
     /// Back-propagate one sample's loss (a `Loss` value) and add the
     /// gradients to the accumulated ones; returns the loss value.
     fn accumulate(&mut self, loss: &Value) -> Result<f64, NodeError>;
+    /// The value of one held-out sample's loss, without back-propagating
+    /// it (a validation pass: nothing is accumulated).
+    fn evaluate(&mut self, loss: &Value) -> Result<f64, NodeError>;
     /// Apply the mean of the accumulated gradients of `samples` samples as
     /// step `step` (0-based) of `total`.
     fn step(&mut self, step: usize, total: usize, samples: usize) -> Result<StepStats, NodeError>;
     /// Write the resumable state (parameters, optimiser state, `meta`) to
     /// `dir`, atomically: an interrupted save leaves the previous one intact.
-    /// `log` is the loss log so far (for a curve).
-    fn save(&mut self, dir: &Path, meta: &CheckpointMeta, log: &[LossRow])
-    -> Result<(), NodeError>;
+    /// `log` is the loss log so far and `validation` the validation log
+    /// (for a curve).
+    fn save(
+        &mut self,
+        dir: &Path,
+        meta: &CheckpointMeta,
+        log: &[LossRow],
+        validation: &[ValidationRow],
+    ) -> Result<(), NodeError>;
     /// Restore the state written by `save` in `dir`.
     fn load(&mut self, dir: &Path) -> Result<CheckpointMeta, NodeError>;
     /// Whether `dir` holds a state `load` can read.
@@ -154,5 +204,13 @@ mod tests {
         };
         assert_eq!(LossRow::parse(&r.csv()), Some(r));
         assert_eq!(LossRow::parse("step,loss"), None);
+        let v = ValidationRow {
+            step: 100,
+            loss: 0.0625,
+            samples: 8,
+            seconds: 12.5,
+        };
+        assert_eq!(ValidationRow::parse(&v.csv()), Some(v));
+        assert_eq!(ValidationRow::parse(ValidationRow::HEADER), None);
     }
 }

@@ -100,14 +100,30 @@ impl Rng {
         z ^ (z >> 31)
     }
     fn below(&mut self, n: usize) -> usize {
-        if n == 0 { 0 } else { (self.next() % n as u64) as usize }
+        if n == 0 {
+            0
+        } else {
+            (self.next() % n as u64) as usize
+        }
     }
 }
 
 /// Values that break parsers that trust numbers.
 const EXTREMES: [&str; 14] = [
-    "0", "-1", "1", "-0", "2147483647", "4294967296", "18446744073709551615", "100000",
-    "1e308", "-1e308", "nan", "inf", "99999999999999999999", "0.000000000001",
+    "0",
+    "-1",
+    "1",
+    "-0",
+    "2147483647",
+    "4294967296",
+    "18446744073709551615",
+    "100000",
+    "1e308",
+    "-1e308",
+    "nan",
+    "inf",
+    "99999999999999999999",
+    "0.000000000001",
 ];
 
 fn mutate(rng: &mut Rng, seeds: &[Vec<u8>], input: &mut Vec<u8>) {
@@ -259,7 +275,10 @@ fn mat_seed(compressed: bool) -> Vec<u8> {
     }
     let mut body = Vec::new();
     body.extend(element(6, &[6, 0, 0, 0, 0, 0, 0, 0])); // array flags: double
-    body.extend(element(5, &[2i32.to_le_bytes(), 3i32.to_le_bytes()].concat()));
+    body.extend(element(
+        5,
+        &[2i32.to_le_bytes(), 3i32.to_le_bytes()].concat(),
+    ));
     body.extend(element(1, b"BB"));
     let data: Vec<u8> = (0..6).flat_map(|i| (i as f64).to_le_bytes()).collect();
     body.extend(element(9, &data));
@@ -282,8 +301,10 @@ fn mat_seed(compressed: bool) -> Vec<u8> {
     out
 }
 
-const CAMERAS_TXT: &str = "# Camera list\n1 PINHOLE 64 48 50 50 32 24\n2 SIMPLE_RADIAL 64 48 50 32 24 0.01\n";
-const IMAGES_TXT: &str = "# Image list\n1 1 0 0 0 0 0 0 1 a.png\n10 20 1\n2 1 0 0 0 1 0 0 1 b.png\n12 22 1\n";
+const CAMERAS_TXT: &str =
+    "# Camera list\n1 PINHOLE 64 48 50 50 32 24\n2 SIMPLE_RADIAL 64 48 50 32 24 0.01\n";
+const IMAGES_TXT: &str =
+    "# Image list\n1 1 0 0 0 0 0 0 1 a.png\n10 20 1\n2 1 0 0 0 1 0 0 1 b.png\n12 22 1\n";
 const POINTS_TXT: &str = "# 3D points\n1 0.5 0.5 5 200 100 50 0.3 1 0 2 0\n";
 
 fn colmap_bin() -> [Vec<u8>; 3] {
@@ -350,7 +371,9 @@ file = "points.ply"
 "#;
 
 fn image_seed(format: image::ImageFormat) -> Vec<u8> {
-    let img = image::RgbImage::from_fn(16, 12, |x, y| image::Rgb([(x * 16) as u8, (y * 20) as u8, 77]));
+    let img = image::RgbImage::from_fn(16, 12, |x, y| {
+        image::Rgb([(x * 16) as u8, (y * 20) as u8, 77])
+    });
     let mut out = std::io::Cursor::new(Vec::new());
     img.write_to(&mut out, format).unwrap();
     out.into_inner()
@@ -371,8 +394,16 @@ fn fnet_tensors() -> Vec<(String, Vec<usize>, Vec<u8>)> {
         .map(|(k, t)| {
             assert_eq!(t["dtype"], "F32", "{k}");
             let off = &t["data_offsets"];
-            let (a, b) = (off[0].as_u64().unwrap() as usize, off[1].as_u64().unwrap() as usize);
-            let shape = t["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+            let (a, b) = (
+                off[0].as_u64().unwrap() as usize,
+                off[1].as_u64().unwrap() as usize,
+            );
+            let shape = t["shape"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d.as_u64().unwrap() as usize)
+                .collect();
             (k.clone(), shape, body[a..b].to_vec())
         })
         .collect();
@@ -456,8 +487,8 @@ fn state_dict_pickle(tensors: &[(String, Vec<usize>, Vec<u8>)]) -> Vec<u8> {
 /// `archive/data/<key>` entry per storage, `version` and `byteorder`.
 fn pth_zip(pickle: &[u8], tensors: &[(String, Vec<usize>, Vec<u8>)]) -> Vec<u8> {
     let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    let opts = zip::write::SimpleFileOptions::default()
-        .compression_method(zip::CompressionMethod::Stored);
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     let mut entry = |name: &str, bytes: &[u8]| {
         w.start_file(name, opts).unwrap();
         w.write_all(bytes).unwrap();
@@ -511,20 +542,35 @@ fn shard_store(work: &Path, registry: &mvsflow_core::Registry) -> ShardStore {
     mvsflow_core::executor::run_shard(&graph, &opts, shard, registry)
         .unwrap_or_else(|e| panic!("the seed shard run failed: {e:?}"));
     fn walk(root: &Path, d: &Path, out: &mut Vec<(PathBuf, Vec<u8>)>) {
-        let mut entries: Vec<_> = std::fs::read_dir(d).unwrap().flatten().map(|e| e.path()).collect();
+        let mut entries: Vec<_> = std::fs::read_dir(d)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .collect();
         entries.sort();
         for p in entries {
             if p.is_dir() {
                 walk(root, &p, out);
             } else {
-                out.push((p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+                out.push((
+                    p.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                ));
             }
         }
     }
     let mut files = Vec::new();
-    walk(&opts.out_dir, &mvsflow_core::shard::store_dir(&opts.out_dir), &mut files);
+    walk(
+        &opts.out_dir,
+        &mvsflow_core::shard::store_dir(&opts.out_dir),
+        &mut files,
+    );
     files.sort_by_key(|(p, _)| !p.ends_with("manifest.json"));
-    assert!(files.len() >= 2 && files[0].0.ends_with("manifest.json"), "{:?}", files.iter().map(|f| &f.0).collect::<Vec<_>>());
+    assert!(
+        files.len() >= 2 && files[0].0.ends_with("manifest.json"),
+        "{:?}",
+        files.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
     ShardStore { graph, opts, files }
 }
 
@@ -556,7 +602,11 @@ fn targets(work: &Path) -> Vec<Target> {
             let which = input.first().map_or(0, |b| (*b % 3) as usize);
             std::fs::create_dir_all(&dir).unwrap();
             for k in 0..3 {
-                let bytes = if k == which { input.get(1..).unwrap_or(&[]) } else { &parts[k][..] };
+                let bytes = if k == which {
+                    input.get(1..).unwrap_or(&[])
+                } else {
+                    &parts[k][..]
+                };
                 std::fs::write(dir.join(names[k]), bytes).unwrap();
             }
             mvsflow_nodes::formats::colmap::ColmapModel::read(&dir).is_ok()
@@ -596,7 +646,11 @@ fn targets(work: &Path) -> Vec<Target> {
         v
     };
     let st_seeds = vec![tag(0, &st_head), tag(1, &st_data)];
-    let pth_seeds = vec![tag(0, &pth_zip(&pickle, &fnet)), tag(1, &pickle), tag(2, &fnet[0].2)];
+    let pth_seeds = vec![
+        tag(0, &pth_zip(&pickle, &fnet)),
+        tag(1, &pickle),
+        tag(2, &fnet[0].2),
+    ];
     let safetensors_file = move |input: &[u8]| match input.split_first() {
         Some((t, rest)) if t % 2 == 1 => [&st_head[..], rest].concat(),
         Some((_, rest)) => [rest, &st_data[..]].concat(),
@@ -615,7 +669,9 @@ fn targets(work: &Path) -> Vec<Target> {
     // A shard store: each case mutates one of its files (the seed's first
     // byte says which: the manifest, an item, a shared record) and gathers.
     let store = shard_store(work, &registry);
-    let shard_seeds = (0..store.files.len()).map(|k| tag(k as u8, &store.files[k].1)).collect();
+    let shard_seeds = (0..store.files.len())
+        .map(|k| tag(k as u8, &store.files[k].1))
+        .collect();
     let shard_reg = registry.clone();
     vec![
         Target {
@@ -628,7 +684,15 @@ fn targets(work: &Path) -> Vec<Target> {
                 for (k, (rel, bytes)) in store.files.iter().enumerate() {
                     let p = out.join(rel);
                     std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-                    std::fs::write(&p, if k == which { input.get(1..).unwrap_or(&[]) } else { bytes }).unwrap();
+                    std::fs::write(
+                        &p,
+                        if k == which {
+                            input.get(1..).unwrap_or(&[])
+                        } else {
+                            bytes
+                        },
+                    )
+                    .unwrap();
                 }
                 mvsflow_core::executor::run_gather(&store.graph, &store.opts, &shard_reg).is_ok()
             }),
@@ -638,7 +702,11 @@ fn targets(work: &Path) -> Vec<Target> {
             name: "safetensors",
             seeds: st_seeds,
             run: Box::new(move |input, p| {
-                load_st(&file(p.parent().unwrap(), "fnet.safetensors", &safetensors_file(input)))
+                load_st(&file(
+                    p.parent().unwrap(),
+                    "fnet.safetensors",
+                    &safetensors_file(input),
+                ))
             }),
             bound: alloc_bound_with_model,
         },
@@ -683,13 +751,21 @@ fn targets(work: &Path) -> Vec<Target> {
         Target {
             name: "colmap-text",
             seeds: tagged(text_parts.clone()),
-            run: Box::new(colmap(colmap_text_dir, ["cameras.txt", "images.txt", "points3D.txt"], text_parts)),
+            run: Box::new(colmap(
+                colmap_text_dir,
+                ["cameras.txt", "images.txt", "points3D.txt"],
+                text_parts,
+            )),
             bound: alloc_bound,
         },
         Target {
             name: "colmap-bin",
             seeds: tagged(bin_parts.clone()),
-            run: Box::new(colmap(colmap_bin_dir, ["cameras.bin", "images.bin", "points3D.bin"], bin_parts)),
+            run: Box::new(colmap(
+                colmap_bin_dir,
+                ["cameras.bin", "images.bin", "points3D.bin"],
+                bin_parts,
+            )),
             bound: alloc_bound,
         },
         Target {
@@ -712,7 +788,10 @@ fn targets(work: &Path) -> Vec<Target> {
         },
         Target {
             name: "image",
-            seeds: vec![image_seed(image::ImageFormat::Png), image_seed(image::ImageFormat::Jpeg)],
+            seeds: vec![
+                image_seed(image::ImageFormat::Png),
+                image_seed(image::ImageFormat::Jpeg),
+            ],
             // As the scene loaders decode: format sniffed, default limits.
             run: Box::new(|b, _| {
                 image::ImageReader::new(std::io::Cursor::new(b))
@@ -758,8 +837,11 @@ fn main() -> std::process::ExitCode {
         return std::process::ExitCode::SUCCESS;
     }
     if !args.targets.is_empty() {
-        let unknown: Vec<&String> =
-            args.targets.iter().filter(|n| !all.iter().any(|t| t.name == n.as_str())).collect();
+        let unknown: Vec<&String> = args
+            .targets
+            .iter()
+            .filter(|n| !all.iter().any(|t| t.name == n.as_str()))
+            .collect();
         if !unknown.is_empty() {
             eprintln!("error: unknown target(s) {unknown:?}; --list shows them");
             return std::process::ExitCode::from(2);
@@ -774,9 +856,15 @@ fn main() -> std::process::ExitCode {
         let (s, problems) = fuzz(t, &mut rng, &path, per_target, args.max_case_seconds);
         for (case, problem, input) in &problems {
             let _ = std::fs::create_dir_all(&args.crash_dir);
-            let saved = args.crash_dir.join(format!("{}-seed{}-case{case}", t.name, args.seed));
+            let saved = args
+                .crash_dir
+                .join(format!("{}-seed{}-case{case}", t.name, args.seed));
             let _ = std::fs::write(&saved, input);
-            eprintln!("FAIL target {} case {case}: {problem}; input saved to {}", t.name, saved.display());
+            eprintln!(
+                "FAIL target {} case {case}: {problem}; input saved to {}",
+                t.name,
+                saved.display()
+            );
             failed = true;
         }
         println!("{}", serde_json::to_string(&s).unwrap());
@@ -812,7 +900,11 @@ fn fuzz(
     // refused would only fuzz the first line of each reader.
     for (i, seed) in t.seeds.iter().enumerate() {
         if !(t.run)(seed, path) {
-            problems.push((0, format!("seed {i} is refused by its reader"), seed.clone()));
+            problems.push((
+                0,
+                format!("seed {i} is refused by its reader"),
+                seed.clone(),
+            ));
         }
     }
     let began = Instant::now();
@@ -909,19 +1001,28 @@ mod tests {
             true
         }));
         let (s, problems) = fuzz(&panics, &mut Rng(1), p, d, 5.0);
-        assert!(s.cases > 10 && problems.iter().any(|(_, m, _)| m.contains("a nine")), "{problems:?}");
+        assert!(
+            s.cases > 10 && problems.iter().any(|(_, m, _)| m.contains("a nine")),
+            "{problems:?}"
+        );
         let greedy = target(Box::new(|b, _| {
             let v: Vec<u8> = Vec::with_capacity(if b.len() > 12 { 200 << 20 } else { 16 });
             v.capacity() > 0
         }));
         let (_, problems) = fuzz(&greedy, &mut Rng(1), p, d, 5.0);
-        assert!(problems.iter().any(|(_, m, _)| m.contains("allocated")), "{problems:?}");
+        assert!(
+            problems.iter().any(|(_, m, _)| m.contains("allocated")),
+            "{problems:?}"
+        );
         let slow = target(Box::new(|_, _| {
             std::thread::sleep(Duration::from_millis(30));
             true
         }));
         let (_, problems) = fuzz(&slow, &mut Rng(1), p, d, 0.01);
-        assert!(problems.iter().any(|(_, m, _)| m.contains("hang")), "{problems:?}");
+        assert!(
+            problems.iter().any(|(_, m, _)| m.contains("hang")),
+            "{problems:?}"
+        );
         let refused_seed = target(Box::new(|_, _| false));
         let (_, problems) = fuzz(&refused_seed, &mut Rng(1), p, Duration::ZERO, 5.0);
         assert!(problems[0].1.contains("seed 0 is refused"));

@@ -4,7 +4,7 @@
 
 use super::*;
 use crate::param::Params;
-use crate::train::TrainLoop;
+use crate::train::{TrainLoop, ValidationRow};
 
 /// Options of a training run.
 #[derive(Clone, Debug)]
@@ -31,6 +31,7 @@ pub struct TrainReport {
     /// Steps completed in total.
     pub steps_done: usize,
     pub log: Vec<LossRow>,
+    pub validation: Vec<ValidationRow>,
 }
 
 /// A training run that stopped on an error; `report` holds what was done
@@ -43,6 +44,8 @@ pub struct TrainFailure {
 
 /// The loss log file of a run directory.
 pub const LOSS_CSV: &str = "loss.csv";
+/// The validation log file of a run directory (`[train] validate_every`).
+pub const VALIDATION_CSV: &str = "validation.csv";
 
 /// Train the graph: the executor's training mode. Samples (the items of
 /// the graph's sources, in a seeded order per epoch) stream through the
@@ -141,9 +144,24 @@ fn train_locked(
             "the graph's sources emit no samples to train on".into(),
         ));
     }
+    // Validation holds the sources' last items out of training.
+    let held_out = if settings.validate_every > 0 {
+        settings.validate_samples
+    } else {
+        0
+    };
+    if held_out > 0 && items.len() < 2 * held_out {
+        return Err(ExecError::Plan(format!(
+            "[train] validate_samples = {held_out} would hold out {held_out} of the sources' {} \
+             samples; at least as many must be left to train on",
+            items.len()
+        )));
+    }
+    let (items, held_out) = items.split_at(items.len() - held_out);
 
     let mut start = 0;
     let csv = opts.out_dir.join(LOSS_CSV);
+    let val_csv = opts.out_dir.join(VALIDATION_CSV);
     if opts.resume {
         if !trainer.has_checkpoint(&opts.out_dir) {
             return Err(ExecError::Plan(format!(
@@ -172,6 +190,14 @@ fn train_locked(
                 .lines()
                 .filter_map(LossRow::parse)
                 .filter(|r| r.step < start)
+                .collect();
+        }
+        // A pass after step `start` ran before the checkpoint was written.
+        if let Ok(text) = std::fs::read_to_string(&val_csv) {
+            report.validation = text
+                .lines()
+                .filter_map(ValidationRow::parse)
+                .filter(|r| r.step <= start)
                 .collect();
         }
         tracing::info!("resuming at step {start} of {}", settings.steps);
@@ -214,19 +240,19 @@ fn train_locked(
     let log = Arc::new(OutputLog::default());
     let began = Instant::now();
     let offset = report.log.last().map_or(0.0, |r| r.seconds);
-    let write_log = |rows: &[LossRow]| {
-        let text: String = std::iter::once(LossRow::HEADER.to_string())
-            .chain(rows.iter().map(LossRow::csv))
+    let write_csv = |path: &Path, header: &str, rows: Vec<String>| {
+        let text: String = std::iter::once(header.to_string())
+            .chain(rows)
             .map(|l| l + "\n")
             .collect();
-        crate::output::write_atomic(&csv, |w| w.write_all(text.as_bytes())).map_err(|e| {
+        crate::output::write_atomic(path, |w| w.write_all(text.as_bytes())).map_err(|e| {
             ExecError::OutputDir {
-                path: csv.clone(),
+                path: path.to_path_buf(),
                 source: e,
             }
         })
     };
-    let save = |trainer: &mut dyn Trainer, step: usize, rows: &[LossRow]| {
+    let save = |trainer: &mut dyn Trainer, step: usize, report: &TrainReport| {
         trainer
             .save(
                 &opts.out_dir,
@@ -234,7 +260,8 @@ fn train_locked(
                     step,
                     graph: graph.name.clone(),
                 },
-                rows,
+                &report.log,
+                &report.validation,
             )
             .map_err(|source| ExecError::Node {
                 node: "[train] checkpoint".into(),
@@ -246,46 +273,19 @@ fn train_locked(
         let batch: Vec<ItemKey> = (0..settings.batch)
             .map(|b| items[order.at(step * settings.batch + b)].clone())
             .collect();
-        let mut losses: Vec<f64> = Vec::with_capacity(batch.len());
-        {
-            let mut sched = Scheduler::new(
-                graph,
-                &inner_opts,
-                built.clone(),
-                placements.clone(),
-                batch,
-                log.clone(),
-                resources.clone(),
-            );
-            sched.train = Some(TrainProgress {
+        let mut run = SampleRun {
+            graph,
+            opts: &inner_opts,
+            built: &built,
+            placements: &placements,
+            log: &log,
+            resources: &resources,
+            progress: TrainProgress {
                 step,
                 total: settings.steps,
-            });
-            let trainer_ref = &mut *trainer;
-            let losses_ref = &mut losses;
-            sched.loss_tap = Some(Box::new(move |node, item, value| {
-                // The backward pass runs tensor kernels; a panic in one is
-                // reported like a node's, not allowed to end the process.
-                let outcome = catch_unwind(AssertUnwindSafe(|| trainer_ref.accumulate(value)));
-                let l = match outcome {
-                    Ok(r) => r.map_err(|source| ExecError::Node {
-                        node: graph.nodes[node].id.clone(),
-                        item: Some(item.name.clone()),
-                        source,
-                    })?,
-                    Err(panic) => {
-                        return Err(ExecError::Panic {
-                            node: format!("{} (backward)", graph.nodes[node].id),
-                            item: Some(item.name.clone()),
-                            message: panic_message(&panic),
-                        });
-                    }
-                };
-                losses_ref.push(l);
-                Ok(())
-            }));
-            sched.run()?;
-        }
+            },
+        };
+        let losses = run.losses(batch, trainer, true)?;
         if losses.is_empty() {
             return Err(ExecError::Plan(format!(
                 "step {step}: no loss was computed (is the loss node connected to the samples?)"
@@ -317,7 +317,34 @@ fn train_locked(
         // The log is rewritten every step (it is small), so it can be
         // watched during a run; rows past the last checkpoint are dropped
         // again by --resume.
-        write_log(&report.log)?;
+        write_csv(
+            &csv,
+            LossRow::HEADER,
+            report.log.iter().map(LossRow::csv).collect(),
+        )?;
+        if settings.validate_every > 0 && (step + 1) % settings.validate_every == 0 {
+            run.progress.step = step + 1;
+            let v = run.losses(held_out.to_vec(), trainer, false)?;
+            let loss = v.iter().sum::<f64>() / v.len().max(1) as f64;
+            report.validation.push(ValidationRow {
+                step: step + 1,
+                loss,
+                samples: v.len(),
+                seconds: offset + began.elapsed().as_secs_f64(),
+            });
+            write_csv(
+                &val_csv,
+                ValidationRow::HEADER,
+                report.validation.iter().map(ValidationRow::csv).collect(),
+            )?;
+            if opts.progress && bar.is_hidden() {
+                eprintln!(
+                    "validation after step {}: loss {loss:.5} ({} held-out samples)",
+                    step + 1,
+                    v.len()
+                );
+            }
+        }
         let done_here = (step + 1 - start) as f64;
         bar.set_message(format!(
             "loss {loss:.4} lr {:.2e} {:.2} steps/s",
@@ -339,11 +366,83 @@ fn train_locked(
             );
         }
         if (step + 1) % settings.checkpoint_every == 0 || step + 1 == end {
-            save(trainer, step + 1, &report.log)?;
+            save(trainer, step + 1, report)?;
         }
     }
     bar.finish_and_clear();
     Ok(())
+}
+
+/// What running samples through the nodes needs: one scheduler per batch
+/// (or validation pass) over the nodes built once for the run.
+struct SampleRun<'a> {
+    graph: &'a Graph,
+    opts: &'a ExecOptions,
+    built: &'a Vec<Arc<NodeImpl>>,
+    placements: &'a Vec<Placement>,
+    log: &'a Arc<OutputLog>,
+    resources: &'a Arc<Resources>,
+    progress: TrainProgress,
+}
+
+impl SampleRun<'_> {
+    /// Run `items` and return every sample's loss: back-propagated into
+    /// the trainer's gradients when `train`, only evaluated otherwise.
+    fn losses(
+        &self,
+        items: Vec<ItemKey>,
+        trainer: &mut dyn Trainer,
+        train: bool,
+    ) -> Result<Vec<f64>, ExecError> {
+        let graph = self.graph;
+        let mut losses: Vec<f64> = Vec::with_capacity(items.len());
+        {
+            let mut sched = Scheduler::new(
+                graph,
+                self.opts,
+                self.built.clone(),
+                self.placements.clone(),
+                items,
+                self.log.clone(),
+                self.resources.clone(),
+            );
+            sched.train = Some(self.progress);
+            let losses_ref = &mut losses;
+            sched.loss_tap = Some(Box::new(move |node, item, value| {
+                // The backward pass runs tensor kernels; a panic in one is
+                // reported like a node's, not allowed to end the process.
+                let outcome = catch_unwind(AssertUnwindSafe(|| {
+                    if train {
+                        trainer.accumulate(value)
+                    } else {
+                        trainer.evaluate(value)
+                    }
+                }));
+                let l = match outcome {
+                    Ok(r) => r.map_err(|source| ExecError::Node {
+                        node: graph.nodes[node].id.clone(),
+                        item: Some(item.name.clone()),
+                        source,
+                    })?,
+                    Err(panic) => {
+                        return Err(ExecError::Panic {
+                            node: format!(
+                                "{} ({})",
+                                graph.nodes[node].id,
+                                if train { "backward" } else { "validation" }
+                            ),
+                            item: Some(item.name.clone()),
+                            message: panic_message(&panic),
+                        });
+                    }
+                };
+                losses_ref.push(l);
+                Ok(())
+            }));
+            sched.run()?;
+        }
+        Ok(losses)
+    }
 }
 
 /// The sample order: a seeded permutation of the items, a new one per epoch.

@@ -74,8 +74,24 @@ fn zip(x: &[f64], y: &[f64]) -> Vec<(f64, f64)> {
     x.iter().copied().zip(y.iter().copied()).collect()
 }
 
+/// `validation.csv` (`step,loss,samples,seconds`) as (step, loss) points.
+fn read_validation_csv(path: &Path) -> Vec<(f64, f64)> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    text.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f.len() == 4).then_some(())?;
+            Some((f[0].trim().parse().ok()?, f[1].trim().parse().ok()?))
+        })
+        .collect()
+}
+
 pub(super) fn loss_section(dir: &Path) -> Option<Section> {
     let log = read_loss_csv(&dir.join("loss.csv"))?;
+    let validation = read_validation_csv(&dir.join("validation.csv"));
     let mean = running_mean(&log.loss);
     let mut html = String::new();
     let last = log.step.len() - 1;
@@ -89,26 +105,36 @@ pub(super) fn loss_section(dir: &Path) -> Option<Section> {
         mean[last],
         format_seconds(log.seconds[last])
     );
-    let loss = plots::line_chart(
-        "training loss",
-        "step",
-        "loss",
-        &[
-            Series {
-                name: "loss per step".into(),
-                points: zip(&log.step, &log.loss),
-                faint: true,
-                color: PALETTE[0],
-            },
-            Series {
-                name: "running mean".into(),
-                points: zip(&log.step, &mean),
-                faint: false,
-                color: PALETTE[0],
-            },
-        ],
-        true,
-    );
+    if let Some(&(step, loss)) = validation.last() {
+        let _ = write!(
+            html,
+            "<p>Validation on held-out samples: {} passes, the last after step {step} (loss {loss:.5}).</p>",
+            validation.len()
+        );
+    }
+    let mut series = vec![
+        Series {
+            name: "loss per step".into(),
+            points: zip(&log.step, &log.loss),
+            faint: true,
+            color: PALETTE[0],
+        },
+        Series {
+            name: "running mean".into(),
+            points: zip(&log.step, &mean),
+            faint: false,
+            color: PALETTE[0],
+        },
+    ];
+    if !validation.is_empty() {
+        series.push(Series {
+            name: "validation (held-out)".into(),
+            points: validation,
+            faint: false,
+            color: PALETTE[3],
+        });
+    }
+    let loss = plots::line_chart("training loss", "step", "loss", &series, true);
     let lr = plots::line_chart(
         "learning rate",
         "step",
@@ -151,13 +177,16 @@ pub(super) fn ablation_section(dir: &Path) -> Option<Section> {
     if rows.is_empty() || rows[0].get("graph").is_none() {
         return None;
     }
-    let get = |r: &serde_json::Value, k: &str| r.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    let get =
+        |r: &serde_json::Value, k: &str| r.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
     let thresholds: Vec<f64> = rows[0]
         .get("thresholds")
         .and_then(|t| t.as_array())
         .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
         .unwrap_or_default();
-    let mut html = String::from("<table class=\"grid\"><tr><th>graph</th><th>steps</th><th>training</th><th>final loss</th><th>abs rel</th><th>rmse</th>");
+    let mut html = String::from(
+        "<table class=\"grid\"><tr><th>graph</th><th>steps</th><th>training</th><th>final loss</th><th>abs rel</th><th>rmse</th>",
+    );
     for t in &thresholds {
         let _ = write!(html, "<th>within {}%</th>", t * 100.0);
     }
@@ -221,7 +250,13 @@ pub(super) fn ablation_section(dir: &Path) -> Option<Section> {
             })
         })
         .collect();
-    if let Some(svg) = plots::line_chart("training loss (running mean)", "step", "loss", &series, true) {
+    if let Some(svg) = plots::line_chart(
+        "training loss (running mean)",
+        "step",
+        "loss",
+        &series,
+        true,
+    ) {
         let _ = write!(html, "<figure>{svg}</figure>");
     }
     html.push_str("</div>");

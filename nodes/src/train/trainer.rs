@@ -14,7 +14,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor};
-use mvsflow_core::train::{CheckpointMeta, LossRow, StepStats, TrainLoop, TrainerSpec};
+use mvsflow_core::train::{
+    CheckpointMeta, LossRow, StepStats, TrainLoop, TrainerSpec, ValidationRow,
+};
 use mvsflow_core::{NodeError, Params, PortType, Problem, Resources, Trainer, TypedValue, Value};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
@@ -175,6 +177,26 @@ impl BurnTrainer {
     }
 }
 
+/// A `Loss` value and its finite value on the host.
+fn loss_value(loss: &Value) -> Result<(&LossValue, f64), NodeError> {
+    let loss = loss.downcast_ref::<LossValue>().ok_or_else(|| {
+        NodeError::msg(format!(
+            "a `Loss` port carried a {} value (a loss node of another tensor layer?)",
+            loss.port_type()
+        ))
+    })?;
+    let value = crate::tensor::device::host_values(loss.tensor.clone())?
+        .first()
+        .copied()
+        .ok_or_else(|| NodeError::msg("the loss tensor is empty"))? as f64;
+    if !value.is_finite() {
+        return Err(NodeError::msg(format!(
+            "the loss is {value}: check the ground truth and lower [train] lr"
+        )));
+    }
+    Ok((loss, value))
+}
+
 impl Trainer for BurnTrainer {
     fn begin(&mut self, params: &Params, resources: Arc<Resources>) -> Result<(), NodeError> {
         let seed = TrainLoop::from_params(params)?.seed as u64;
@@ -188,21 +210,7 @@ impl Trainer for BurnTrainer {
     }
 
     fn accumulate(&mut self, loss: &Value) -> Result<f64, NodeError> {
-        let loss = loss.downcast_ref::<LossValue>().ok_or_else(|| {
-            NodeError::msg(format!(
-                "a `Loss` port carried a {} value (a loss node of another tensor layer?)",
-                loss.port_type()
-            ))
-        })?;
-        let value = crate::tensor::device::host_values(loss.tensor.clone())?
-            .first()
-            .copied()
-            .ok_or_else(|| NodeError::msg("the loss tensor is empty"))? as f64;
-        if !value.is_finite() {
-            return Err(NodeError::msg(format!(
-                "the loss is {value}: check the ground truth and lower [train] lr"
-            )));
-        }
+        let (loss, value) = loss_value(loss)?;
         let grads = loss.tensor.backward();
         let params = self.params()?.to_vec();
         for p in &params {
@@ -218,6 +226,11 @@ impl Trainer for BurnTrainer {
             }
         }
         Ok(value)
+    }
+
+    fn evaluate(&mut self, loss: &Value) -> Result<f64, NodeError> {
+        // The autodiff graph of the forward pass is dropped unused.
+        Ok(loss_value(loss)?.1)
     }
 
     fn step(&mut self, step: usize, total: usize, samples: usize) -> Result<StepStats, NodeError> {
@@ -303,6 +316,7 @@ impl Trainer for BurnTrainer {
         dir: &Path,
         meta: &CheckpointMeta,
         log: &[LossRow],
+        validation: &[ValidationRow],
     ) -> Result<(), NodeError> {
         let values = self.all_values()?;
         let mut metadata = HashMap::new();
@@ -335,7 +349,7 @@ impl Trainer for BurnTrainer {
         write(&dir.join(CHECKPOINT), &full_bytes)?;
         write(&dir.join(MODEL), &model_bytes)?;
         let png = dir.join(CURVE);
-        let curve = crate::train::curve::render(log, &meta.graph);
+        let curve = crate::train::curve::render(log, validation, &meta.graph);
         let mut bytes = Vec::new();
         curve
             .write_to(

@@ -56,6 +56,7 @@ use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
 mod conv_bench;
 mod peak;
+mod soak_bench;
 mod stitch_bench;
 mod world_bench;
 
@@ -131,6 +132,25 @@ struct Args {
     /// neighbours and coloured depth, one row per sample.
     #[arg(long)]
     world_sheet: Option<std::path::PathBuf>,
+    /// Resident memory over a long sharded run of the demo graph instead
+    /// (`soak_bench.rs`): RSS per quarter of the run and its growth.
+    #[arg(long)]
+    soak: bool,
+    /// Views of the `--soak` scene.
+    #[arg(long, default_value_t = 300)]
+    soak_views: usize,
+    /// Image size HxW for `--soak`.
+    #[arg(long, default_value = "96x128")]
+    soak_size: String,
+    /// Neighbours per view for `--soak`.
+    #[arg(long, default_value_t = 2)]
+    soak_neighbours: usize,
+    /// GRU iterations per stage for `--soak`.
+    #[arg(long, default_value_t = 4)]
+    soak_iterations: usize,
+    /// `--memory-budget` of the `--soak` run (e.g. `1G`); none by default.
+    #[arg(long)]
+    soak_budget: Option<String>,
     /// Internal: run one configuration in this process.
     #[arg(long, hide = true)]
     single: Option<String>,
@@ -452,6 +472,16 @@ fn main() -> ExitCode {
     }
     if let Some(spec) = &args.single {
         return report(run_single(spec, args.repeats));
+    }
+    if args.soak {
+        return report(soak_bench::run(&soak_bench::Soak {
+            views: args.soak_views,
+            size: &args.soak_size,
+            neighbours: args.soak_neighbours,
+            iterations: args.soak_iterations,
+            threads: args.threads,
+            budget: args.soak_budget.as_deref(),
+        }));
     }
     if args.world {
         return exit(world(&args));

@@ -1,0 +1,151 @@
+//! `--soak`: resident memory over a long run. The demo graph (network,
+//! stitch, writers) on a generated scene of many views, as one shard
+//! (`--shard 0/1`: every view streams through the network and the
+//! writers, the gather's inputs go to the shard store), in a child
+//! `mvsflow`, its RSS (`VmRSS`) sampled every 50 ms. A leak shows as RSS
+//! that keeps rising with the views done; a flat run has its last
+//! quarter's highest RSS no higher than its second quarter's.
+//!
+//! ```text
+//! cargo run --release --bin mvsflow-bench -- --soak [--soak-views 300]
+//!     [--soak-size 96x128] [--threads 2]
+//! ```
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::{cpu_model, parse_size, simd};
+
+pub struct Soak<'a> {
+    pub views: usize,
+    pub size: &'a str,
+    pub neighbours: usize,
+    pub iterations: usize,
+    pub threads: usize,
+    /// `--memory-budget` of the run, if any.
+    pub budget: Option<&'a str>,
+}
+
+/// The resident set of process `pid` in bytes (Linux `/proc`).
+fn rss(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let kb: u64 = s
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()?;
+    Some(kb * 1024)
+}
+
+pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
+    let (height, width) = parse_size(s.size)?;
+    let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
+    let mvsflow = exe.with_file_name("mvsflow");
+    if !mvsflow.is_file() {
+        return Err(format!(
+            "{} not found: build it first (`cargo build --release --bin mvsflow`)",
+            mvsflow.display()
+        ));
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::env::temp_dir().join(format!("mvsflow-soak-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let mut cmd = Command::new(&mvsflow);
+    cmd.current_dir(root)
+        .args([
+            "run",
+            "graphs/demo.toml",
+            "--no-progress",
+            "--no-report",
+            "--shard",
+            "0/1",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .env("RAYON_NUM_THREADS", s.threads.to_string())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    for (k, v) in [
+        ("views", s.views.to_string()),
+        ("width", width.to_string()),
+        ("height", height.to_string()),
+        ("neighbours", s.neighbours.to_string()),
+        ("iterations", s.iterations.to_string()),
+    ] {
+        cmd.args(["--set", &format!("{k}={v}")]);
+    }
+    if let Some(b) = s.budget {
+        cmd.args(["--memory-budget", b]);
+    }
+    let began = Instant::now();
+    let child = cmd
+        .spawn()
+        .map_err(|e| format!("cannot start {}: {e}", mvsflow.display()))?;
+    let pid = child.id();
+    let sampler = std::thread::spawn(move || {
+        let mut samples = Vec::new();
+        while let Some(r) = rss(pid) {
+            samples.push((began.elapsed().as_secs_f64(), r));
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        samples
+    });
+    let o = child.wait_with_output().map_err(|e| e.to_string())?;
+    let seconds = began.elapsed().as_secs_f64();
+    // A reaped child has no /proc entry: the sampler ends.
+    let samples = sampler.join().map_err(|_| "the RSS sampler panicked")?;
+    let _ = std::fs::remove_dir_all(&out);
+    if !o.status.success() {
+        return Err(format!(
+            "the soak run failed:\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        ));
+    }
+    if samples.len() < 8 {
+        return Err(format!(
+            "only {} RSS samples: use more views",
+            samples.len()
+        ));
+    }
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    // Highest RSS per quarter of the run's time.
+    let end = samples.last().unwrap().0;
+    let quarter_max = |q: usize| {
+        samples
+            .iter()
+            .filter(|(t, _)| ((t / end * 4.0) as usize).min(3) == q)
+            .map(|&(_, r)| r)
+            .max()
+            .unwrap_or(0)
+    };
+    let quarters: Vec<f64> = (0..4).map(|q| mib(quarter_max(q))).collect();
+    // A tenth of the samples, for a plot.
+    let step = (samples.len() / 40).max(1);
+    let trace: Vec<[f64; 2]> = samples
+        .iter()
+        .step_by(step)
+        .map(|&(t, r)| [(t * 10.0).round() / 10.0, (mib(r) * 10.0).round() / 10.0])
+        .collect();
+    Ok(serde_json::json!({
+        "bench": "soak",
+        "cpu": cpu_model(),
+        "simd": simd(),
+        "threads": s.threads,
+        "views": s.views,
+        "size": s.size,
+        "neighbours": s.neighbours,
+        "iterations": s.iterations,
+        "memory_budget": s.budget,
+        "seconds": (seconds * 10.0).round() / 10.0,
+        "seconds_per_view": seconds / s.views as f64,
+        "peak_rss_mib": quarters.iter().cloned().fold(0.0, f64::max),
+        "quarter_max_rss_mib": quarters,
+        // Growth from the second quarter (warmed up) to the last: a leak
+        // of x MiB per view shows as about x * views / 2.
+        "growth_mib": quarters[3] - quarters[1],
+        "rss_trace_s_mib": trace,
+    }))
+}
