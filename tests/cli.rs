@@ -239,3 +239,24 @@ fn validate_lists_the_files_a_graph_reads_and_writes() {
         "{text}"
     );
 }
+
+/// A long sharded run keeps its memory flat: `mvsflow-bench --soak` runs
+/// the demo graph on 128 views (48x64, network and writers, `--shard 0/1`)
+/// under a 2 MB budget, so the per-image feature store is full after a few
+/// views and any growth after that is a leak. Measured flat (0.3 MiB from
+/// the second quarter of the run to the last); a leak of 32 KB per view
+/// (one 48x64 RGB image) would add 2 MiB.
+#[test]
+fn a_long_sharded_run_keeps_its_memory_flat() {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_mvsflow-bench"))
+        .args(["--soak", "--soak-views", "128", "--soak-size", "48x64", "--threads", "1"])
+        .args(["--soak-budget", "2M"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let line = stdout(&o);
+    let r: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
+    let growth = r["growth_mib"].as_f64().unwrap();
+    assert!(r["peak_rss_mib"].as_f64().unwrap() > 10.0, "the RSS was sampled: {r}");
+    assert!(growth < 2.0, "RSS grew {growth:.1} MiB over the second half of the run: {r}");
+}

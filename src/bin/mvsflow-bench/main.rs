@@ -136,8 +136,8 @@ struct Args {
     /// (`soak_bench.rs`): RSS per quarter of the run and its growth.
     #[arg(long)]
     soak: bool,
-    /// Views of the `--soak` scene.
-    #[arg(long, default_value_t = 300)]
+    /// Views of the `--soak` scene (the synthetic scene has at most 256).
+    #[arg(long, default_value_t = 256)]
     soak_views: usize,
     /// Image size HxW for `--soak`.
     #[arg(long, default_value = "96x128")]

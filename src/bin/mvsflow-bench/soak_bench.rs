@@ -7,7 +7,7 @@
 //! quarter's highest RSS no higher than its second quarter's.
 //!
 //! ```text
-//! cargo run --release --bin mvsflow-bench -- --soak [--soak-views 300]
+//! cargo run --release --bin mvsflow-bench -- --soak [--soak-views 256]
 //!     [--soak-size 96x128] [--threads 2]
 //! ```
 
