@@ -41,6 +41,10 @@ pub(crate) enum Command {
         /// flight, half for the per-image store (features computed once per image).
         #[arg(long, value_name = "SIZE", value_parser = parse_bytes)]
         memory_budget: Option<u64>,
+        /// Capacity of the per-image feature store, e.g. 256M (default: half
+        /// the memory budget, 1 GB without one); counts in the budget.
+        #[arg(long, value_name = "SIZE", value_parser = parse_bytes)]
+        feature_store: Option<u64>,
         /// Most views in flight at once.
         #[arg(long, default_value_t = 4, value_name = "N")]
         max_in_flight: usize,

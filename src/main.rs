@@ -224,6 +224,7 @@ fn main() -> ExitCode {
             out,
             resume,
             memory_budget,
+            feature_store,
             max_in_flight,
             threads,
             no_progress,
@@ -240,6 +241,7 @@ fn main() -> ExitCode {
                 threads,
                 max_in_flight,
                 memory_budget,
+                feature_store,
                 resume,
                 progress: !no_progress,
             };

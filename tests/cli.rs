@@ -158,9 +158,17 @@ fn memory_budget_and_resume_flags() {
         let refs: Vec<&str> = a.iter().map(String::as_str).collect();
         mvsflow(&refs)
     };
+    // A budget below what the network needs for one view is refused
+    // before the network runs, with the budget it would need.
+    let err = expect_clean_failure(&run(&["--memory-budget", "1K"]));
+    assert!(
+        err.contains("needs about") && err.contains("pass --memory-budget 4M or more"),
+        "{err}"
+    );
+    // One that holds a view (32x24: about 2 MB) runs, a view at a time.
     let o = run(&[
         "--memory-budget",
-        "1K",
+        "8M",
         "--max-in-flight",
         "2",
         "--threads",
@@ -241,16 +249,15 @@ fn validate_lists_the_files_a_graph_reads_and_writes() {
 }
 
 /// A long sharded run keeps its memory flat: `mvsflow-bench --soak` runs
-/// the demo graph on 128 views (48x64, network and writers, `--shard 0/1`)
-/// under a 2 MB budget, so the per-image feature store is full after a few
-/// views and any growth after that is a leak. Measured flat (0.3 MiB from
-/// the second quarter of the run to the last); a leak of 32 KB per view
-/// (one 48x64 RGB image) would add 2 MiB.
+/// the demo graph on 256 views (48x64, network and writers, `--shard 0/1`)
+/// with a 2 MB per-image feature store, full after a few dozen views, so
+/// growth over the last quarter is a leak. A leak of 32 KB per view (one
+/// 48x64 RGB image) would add 2 MiB.
 #[test]
 fn a_long_sharded_run_keeps_its_memory_flat() {
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_mvsflow-bench"))
-        .args(["--soak", "--soak-views", "128", "--soak-size", "48x64", "--threads", "1"])
-        .args(["--soak-budget", "2M"])
+        .args(["--soak", "--soak-views", "256", "--soak-size", "48x64", "--threads", "1"])
+        .args(["--soak-store", "2M"])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
@@ -258,5 +265,40 @@ fn a_long_sharded_run_keeps_its_memory_flat() {
     let r: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
     let growth = r["growth_mib"].as_f64().unwrap();
     assert!(r["peak_rss_mib"].as_f64().unwrap() > 10.0, "the RSS was sampled: {r}");
-    assert!(growth < 2.0, "RSS grew {growth:.1} MiB over the second half of the run: {r}");
+    assert!(growth < 1.5, "RSS grew {growth:.1} MiB over the last quarter of the run: {r}");
+}
+
+/// The memory-budget case of a large scene: 1920x1080 views with 10
+/// neighbours under `--memory-budget 2G` stop at the first view, before
+/// the network runs, saying what budget they need (the network needs
+/// about 6.8 GB for such a view; the run's peak RSS before it stops is
+/// about 0.55 GB, measured with /usr/bin/time).
+#[test]
+fn a_scene_too_large_for_the_memory_budget_stops_before_the_network_runs() {
+    let out = tempfile::tempdir().unwrap();
+    let o = mvsflow(&[
+        "run",
+        "graphs/demo.toml",
+        "--no-progress",
+        "--out",
+        out.path().to_str().unwrap(),
+        "--set",
+        "views=11",
+        "--set",
+        "width=1920",
+        "--set",
+        "height=1080",
+        "--set",
+        "neighbours=10",
+        "--memory-budget",
+        "2G",
+    ]);
+    let err = expect_clean_failure(&o);
+    assert!(
+        err.contains("net/fnet")
+            && err.contains("needs about 6.8 GB of working memory")
+            && err.contains("pass --memory-budget 14G or more"),
+        "{err}"
+    );
+    assert!(!out.path().join("depth").exists(), "the network wrote depth");
 }

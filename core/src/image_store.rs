@@ -141,9 +141,15 @@ impl ImageStore {
     }
 
     /// The store for a run with `memory_budget` (its [`BUDGET_SHARE`]), or
-    /// [`DEFAULT_CAPACITY`] without one.
-    pub fn for_budget(memory_budget: Option<u64>) -> Self {
-        Self::new(memory_budget.map_or(DEFAULT_CAPACITY, |b| (b as f64 * BUDGET_SHARE) as u64))
+    /// [`DEFAULT_CAPACITY`] without one; `capacity` overrides either (kept
+    /// within the budget).
+    pub fn for_budget(memory_budget: Option<u64>, capacity: Option<u64>) -> Self {
+        let share = memory_budget.map_or(DEFAULT_CAPACITY, |b| (b as f64 * BUDGET_SHARE) as u64);
+        Self::new(match (capacity, memory_budget) {
+            (Some(c), Some(b)) => c.min(b),
+            (Some(c), None) => c,
+            (None, _) => share,
+        })
     }
 
     pub fn capacity(&self) -> u64 {
@@ -568,7 +574,19 @@ mod tests {
 
     #[test]
     fn a_budget_gives_the_store_its_share() {
-        assert_eq!(ImageStore::for_budget(None).capacity(), DEFAULT_CAPACITY);
-        assert_eq!(ImageStore::for_budget(Some(1000)).capacity(), 500);
+        assert_eq!(
+            ImageStore::for_budget(None, None).capacity(),
+            DEFAULT_CAPACITY
+        );
+        assert_eq!(ImageStore::for_budget(Some(1000), None).capacity(), 500);
+        assert_eq!(
+            ImageStore::for_budget(Some(1000), Some(100)).capacity(),
+            100
+        );
+        assert_eq!(
+            ImageStore::for_budget(Some(1000), Some(5000)).capacity(),
+            1000
+        );
+        assert_eq!(ImageStore::for_budget(None, Some(7)).capacity(), 7);
     }
 }

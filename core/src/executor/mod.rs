@@ -50,6 +50,9 @@ pub struct ExecOptions {
     /// Bound on the bytes the run holds: half for the items in flight (one
     /// item is always admitted), half for the per-image store.
     pub memory_budget: Option<u64>,
+    /// Capacity of the per-image store; `None`: half the budget (the
+    /// default capacity without one). Part of the budget either way.
+    pub feature_store: Option<u64>,
     /// Skip the work of items whose outputs already exist.
     pub resume: bool,
     /// Show progress bars (they are hidden anyway when stderr is not a terminal).
@@ -63,6 +66,7 @@ impl ExecOptions {
             threads: 0,
             max_in_flight: 4,
             memory_budget: None,
+            feature_store: None,
             resume: false,
             progress: true,
         }
@@ -231,7 +235,7 @@ fn run_locked(
     let in_run = scale.nodes_in_run(graph);
     // The run's resources: created here, shared by its nodes, dropped with it.
     let resources = Arc::new(Resources::new());
-    let store = resources.get_or_init(|| ImageStore::for_budget(opts.memory_budget));
+    let store = resources.get_or_init(|| ImageStore::for_budget(opts.memory_budget, opts.feature_store));
     let built = match build_nodes_in_run(graph, &placements, &in_run, &resources) {
         Ok(b) => b,
         Err(e) => return Err(fail(e, report, &log)),

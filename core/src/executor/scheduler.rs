@@ -409,6 +409,7 @@ impl<'g> Scheduler<'g> {
         let resources = self.resources.clone();
         let tx = self.tx.clone();
         let train = self.train;
+        let budget = self.opts.memory_budget.zip(self.items_budget());
         let job = move || {
             let start = Instant::now();
             let ctx = RunCtx {
@@ -427,7 +428,14 @@ impl<'g> Scheduler<'g> {
                         "a source node was scheduled without an item (internal error)",
                     )),
                 },
-                (NodeImpl::Map(m), TaskInput::Item(inputs)) => m.run(&ctx, inputs),
+                (NodeImpl::Map(m), TaskInput::Item(inputs)) => {
+                    match (budget, m.working_memory(inputs)) {
+                        (Some((total, room)), Some(need)) if need > room => {
+                            Err(over_budget(need, room, total))
+                        }
+                        _ => m.run(&ctx, inputs),
+                    }
+                }
                 (NodeImpl::Gather(g), TaskInput::Gather(inputs)) => g.run(&ctx, inputs),
                 _ => Err(NodeError::msg(
                     "node scheduled with the wrong kind of input (internal error)",
@@ -633,4 +641,29 @@ impl Drop for NodePool {
             let _ = t.join();
         }
     }
+}
+
+/// The error of an item that needs more working memory than the budget
+/// leaves for the items in flight: what it needs and the budget that
+/// would hold it (the per-image store keeps its share of any budget).
+fn over_budget(need: u64, room: u64, total: u64) -> NodeError {
+    use crate::output::human_bytes;
+    let store = total.saturating_sub(room);
+    // The items get what the store leaves: scale the budget by need/room.
+    let share = room as f64 / total.max(1) as f64;
+    let wanted = need as f64 / share.max(1e-9);
+    let wanted = if wanted < 1e9 {
+        format!("{}M", (wanted / 1e6).ceil().max(1.0))
+    } else {
+        format!("{}G", (wanted / 1e9).ceil())
+    };
+    NodeError::msg(format!(
+        "needs about {} of working memory for this item, more than the {} that \
+         --memory-budget {} leaves for the items in flight (the per-image store takes {}); \
+         pass --memory-budget {wanted} or more, or lower the resolution or the neighbour count",
+        human_bytes(need),
+        human_bytes(room),
+        human_bytes(total),
+        human_bytes(store)
+    ))
 }

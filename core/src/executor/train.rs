@@ -234,6 +234,7 @@ fn train_locked(
         threads: opts.threads,
         max_in_flight: 1,
         memory_budget: None,
+        feature_store: None,
         resume: false,
         progress: false,
     };

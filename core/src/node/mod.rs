@@ -227,6 +227,14 @@ pub trait MapNode: Send + Sync {
     fn outputs_exist(&self, _ctx: &RunCtx) -> bool {
         false
     }
+    /// The working memory `run` will need for these inputs, in bytes, when
+    /// the node can tell beforehand (the network: from the image size and
+    /// the neighbour count). With `--memory-budget`, an item whose need is
+    /// more than the budget leaves for the items in flight is refused
+    /// before this node runs, with the budget it would need.
+    fn working_memory(&self, _inputs: &Inputs) -> Option<u64> {
+        None
+    }
 }
 
 pub trait GatherNode: Send + Sync {

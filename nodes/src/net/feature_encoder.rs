@@ -168,4 +168,22 @@ impl MapNode for FeatureEncoder {
         let features = Features::new(maps.reshape([1, v, c, h, w]), &cameras, &self.0.device);
         Ok(Outputs::new().with(FEATURES_OUT, features))
     }
+
+    /// The whole network's working memory (its first node sees the views;
+    /// inference only: training holds the autodiff graph, not estimated).
+    fn working_memory(&self, inputs: &Inputs) -> Option<u64> {
+        if self.0.device.is_autodiff() {
+            return None;
+        }
+        let views = inputs.get(VIEWS).ok()?;
+        let r = self.0.rescale;
+        let (w, h) = (
+            views.reference.image.width() as f64,
+            views.reference.image.height() as f64,
+        );
+        Some(crate::net::forward::working_memory(
+            (w * r * h * r) as u64,
+            views.neighbours.len(),
+        ))
+    }
 }

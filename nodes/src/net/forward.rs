@@ -263,3 +263,19 @@ mod tests {
         check_trajectory(&vec, &out);
     }
 }
+
+/// Bytes per reference pixel of one inference (both stages, the published
+/// configuration), and per pixel and neighbour: the peak RSS of
+/// `mvsflow-bench` at 96x128 and 192x256 with 4 and 10 neighbours, less
+/// the process (AMD EPYC, flex backend; 47.5 / 125.5 MB with 4, 54.0 /
+/// 150.8 MB with 10 neighbours).
+const BYTES_PER_PIXEL: f64 = 1776.0;
+const BYTES_PER_PIXEL_NEIGHBOUR: f64 = 85.0;
+
+/// Working memory of one CER-MVS inference on a reference of `pixels`
+/// (at the network's input resolution) with `neighbours` neighbours:
+/// the measured rate, a quarter added for allocator slack.
+pub fn working_memory(pixels: u64, neighbours: usize) -> u64 {
+    (pixels as f64 * (BYTES_PER_PIXEL + BYTES_PER_PIXEL_NEIGHBOUR * neighbours as f64) * 1.25)
+        as u64
+}

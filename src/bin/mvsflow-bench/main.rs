@@ -151,6 +151,9 @@ struct Args {
     /// `--memory-budget` of the `--soak` run (e.g. `1G`); none by default.
     #[arg(long)]
     soak_budget: Option<String>,
+    /// `--feature-store` of the `--soak` run (e.g. `4M`); none by default.
+    #[arg(long)]
+    soak_store: Option<String>,
     /// Internal: run one configuration in this process.
     #[arg(long, hide = true)]
     single: Option<String>,
@@ -481,6 +484,7 @@ fn main() -> ExitCode {
             iterations: args.soak_iterations,
             threads: args.threads,
             budget: args.soak_budget.as_deref(),
+            store: args.soak_store.as_deref(),
         }));
     }
     if args.world {

@@ -4,7 +4,9 @@
 //! writers, the gather's inputs go to the shard store), in a child
 //! `mvsflow`, its RSS (`VmRSS`) sampled every 50 ms. A leak shows as RSS
 //! that keeps rising with the views done; a flat run has its last
-//! quarter's highest RSS no higher than its second quarter's.
+//! quarter's highest RSS no higher than its third quarter's. (The
+//! per-image feature store grows until it is full: `--soak-store` small
+//! enough that it is full by half-way.)
 //!
 //! ```text
 //! cargo run --release --bin mvsflow-bench -- --soak [--soak-views 256]
@@ -25,6 +27,8 @@ pub struct Soak<'a> {
     pub threads: usize,
     /// `--memory-budget` of the run, if any.
     pub budget: Option<&'a str>,
+    /// `--feature-store` of the run, if any.
+    pub store: Option<&'a str>,
 }
 
 /// The resident set of process `pid` in bytes (Linux `/proc`).
@@ -79,6 +83,9 @@ pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
     }
     if let Some(b) = s.budget {
         cmd.args(["--memory-budget", b]);
+    }
+    if let Some(b) = s.store {
+        cmd.args(["--feature-store", b]);
     }
     let began = Instant::now();
     let child = cmd
@@ -139,13 +146,14 @@ pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
         "neighbours": s.neighbours,
         "iterations": s.iterations,
         "memory_budget": s.budget,
+        "feature_store": s.store,
         "seconds": (seconds * 10.0).round() / 10.0,
         "seconds_per_view": seconds / s.views as f64,
         "peak_rss_mib": quarters.iter().cloned().fold(0.0, f64::max),
         "quarter_max_rss_mib": quarters,
-        // Growth from the second quarter (warmed up) to the last: a leak
-        // of x MiB per view shows as about x * views / 2.
-        "growth_mib": quarters[3] - quarters[1],
+        // Growth from the third quarter to the last: a leak of x MiB per
+        // view shows as about x * views / 4.
+        "growth_mib": quarters[3] - quarters[2],
         "rss_trace_s_mib": trace,
     }))
 }
