@@ -272,7 +272,8 @@ fn own_run(dir: &Path) -> bool {
 /// Write `dir/report.html`, saying where; a failure is a warning (the
 /// run's own outputs are written).
 pub(crate) fn write_report(dir: &Path) {
-    match mvsflow_nodes::report::write_report(dir, &mvsflow_nodes::report::ReportOptions::default()) {
+    match mvsflow_nodes::report::write_report(dir, &mvsflow_nodes::report::ReportOptions::default())
+    {
         Ok(s) => println!("{}", report_line(&s)),
         Err(e) => eprintln!("warning: no report: {e}"),
     }

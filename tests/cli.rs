@@ -256,7 +256,15 @@ fn validate_lists_the_files_a_graph_reads_and_writes() {
 #[test]
 fn a_long_sharded_run_keeps_its_memory_flat() {
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_mvsflow-bench"))
-        .args(["--soak", "--soak-views", "256", "--soak-size", "48x64", "--threads", "1"])
+        .args([
+            "--soak",
+            "--soak-views",
+            "256",
+            "--soak-size",
+            "48x64",
+            "--threads",
+            "1",
+        ])
         .args(["--soak-store", "2M"])
         .output()
         .unwrap();
@@ -264,8 +272,14 @@ fn a_long_sharded_run_keeps_its_memory_flat() {
     let line = stdout(&o);
     let r: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
     let growth = r["growth_mib"].as_f64().unwrap();
-    assert!(r["peak_rss_mib"].as_f64().unwrap() > 10.0, "the RSS was sampled: {r}");
-    assert!(growth < 1.5, "RSS grew {growth:.1} MiB over the last quarter of the run: {r}");
+    assert!(
+        r["peak_rss_mib"].as_f64().unwrap() > 10.0,
+        "the RSS was sampled: {r}"
+    );
+    assert!(
+        growth < 1.5,
+        "RSS grew {growth:.1} MiB over the last quarter of the run: {r}"
+    );
 }
 
 /// The memory-budget case of a large scene: 1920x1080 views with 10
@@ -300,5 +314,8 @@ fn a_scene_too_large_for_the_memory_budget_stops_before_the_network_runs() {
             && err.contains("pass --memory-budget 14G or more"),
         "{err}"
     );
-    assert!(!out.path().join("depth").exists(), "the network wrote depth");
+    assert!(
+        !out.path().join("depth").exists(),
+        "the network wrote depth"
+    );
 }

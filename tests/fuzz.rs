@@ -26,10 +26,24 @@ fn every_reader_survives_the_short_fuzz_run() {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    let names: Vec<&str> = lines.iter().map(|l| l["target"].as_str().unwrap()).collect();
+    let names: Vec<&str> = lines
+        .iter()
+        .map(|l| l["target"].as_str().unwrap())
+        .collect();
     for t in [
-        "pfm", "ply", "mvsnet-cam", "mvsnet-pair", "mat", "colmap-text", "colmap-bin",
-        "tnt-alignment", "tnt-crop", "image", "graph-toml", "safetensors", "pth",
+        "pfm",
+        "ply",
+        "mvsnet-cam",
+        "mvsnet-pair",
+        "mat",
+        "colmap-text",
+        "colmap-bin",
+        "tnt-alignment",
+        "tnt-crop",
+        "image",
+        "graph-toml",
+        "safetensors",
+        "pth",
         "shard-store",
     ] {
         assert!(names.contains(&t), "target {t} missing: {names:?}");
@@ -38,6 +52,9 @@ fn every_reader_survives_the_short_fuzz_run() {
         // Every target ran many cases, and its mutations reached both
         // outcomes (a harness that only produces garbage tests one branch).
         assert!(l["cases"].as_u64().unwrap() >= 50, "{l}");
-        assert!(l["accepted"].as_u64().unwrap() > 0 && l["refused"].as_u64().unwrap() > 0, "{l}");
+        assert!(
+            l["accepted"].as_u64().unwrap() > 0 && l["refused"].as_u64().unwrap() > 0,
+            "{l}"
+        );
     }
 }

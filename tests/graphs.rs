@@ -100,7 +100,10 @@ fn demo_runs_end_to_end() {
     }
     // The run's record and its report (tests/report.rs opens one in a browser).
     assert!(out.path().join("run.json").is_file());
-    assert!(text.contains("report: ") && out.path().join("report.html").is_file(), "{text}");
+    assert!(
+        text.contains("report: ") && out.path().join("report.html").is_file(),
+        "{text}"
+    );
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.path().join("eval/depth.json")).unwrap())
             .unwrap();

@@ -16,10 +16,15 @@ fn chromium() -> Option<PathBuf> {
         return Some(PathBuf::from(p));
     }
     let path = std::env::var_os("PATH")?;
-    ["chromium", "chromium-browser", "google-chrome", "google-chrome-stable"]
-        .iter()
-        .flat_map(|name| std::env::split_paths(&path).map(move |d| d.join(name)))
-        .find(|p| p.is_file())
+    [
+        "chromium",
+        "chromium-browser",
+        "google-chrome",
+        "google-chrome-stable",
+    ]
+    .iter()
+    .flat_map(|name| std::env::split_paths(&path).map(move |d| d.join(name)))
+    .find(|p| p.is_file())
 }
 
 /// Page width and height of the headless window: tall enough that the
@@ -102,7 +107,14 @@ fn the_demo_report_draws_in_headless_chromium() {
         .current_dir(project_root())
         .args(["run", "graphs/demo.toml", "--no-progress", "--out"])
         .arg(&out)
-        .args(["--set", "views=4", "--set", "width=160", "--set", "height=120"])
+        .args([
+            "--set",
+            "views=4",
+            "--set",
+            "width=160",
+            "--set",
+            "height=120",
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
@@ -115,7 +127,9 @@ fn the_demo_report_draws_in_headless_chromium() {
             std::env::var_os("CI").is_none(),
             "CI installs chromium (.ci/run); it is not on PATH"
         );
-        eprintln!("skipped: no chromium on PATH (apt-get install chromium) — the report was not opened in a browser");
+        eprintln!(
+            "skipped: no chromium on PATH (apt-get install chromium) — the report was not opened in a browser"
+        );
         return;
     };
 
@@ -133,11 +147,17 @@ fn the_demo_report_draws_in_headless_chromium() {
     assert_eq!(thumbs["drawn"], 16, "{t}");
     let viewers = t["viewers"].as_array().unwrap();
     assert_eq!(viewers.len(), 1, "{t}");
-    assert_eq!(viewers[0]["webgl"], true, "no WebGL in headless Chromium: {t}");
+    assert_eq!(
+        viewers[0]["webgl"], true,
+        "no WebGL in headless Chromium: {t}"
+    );
     assert_eq!(viewers[0]["drawn"], true, "{t}");
     assert!(viewers[0]["nonBackground"].as_u64().unwrap() > 2000, "{t}");
     let height = t["height"].as_u64().unwrap() as u32;
-    assert!(height <= WINDOW.1, "the page ({height} px) is taller than the screenshot window");
+    assert!(
+        height <= WINDOW.1,
+        "the page ({height} px) is taller than the screenshot window"
+    );
 
     // The screenshot: what a person sees.
     let shot = dir.path().join("report.png");
@@ -147,7 +167,10 @@ fn the_demo_report_draws_in_headless_chromium() {
         &[&format!("--screenshot={}", shot.display())],
     );
     let log = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(o.status.success() && shot.is_file(), "chromium --screenshot failed: {log}");
+    assert!(
+        o.status.success() && shot.is_file(),
+        "chromium --screenshot failed: {log}"
+    );
     assert_eq!(console_lines(&log), Vec::<&str>::new(), "console output");
     let img = image::open(&shot).unwrap().to_rgb8();
     let canvas = rect(&t["rects"]["canvases"][0]);
@@ -156,7 +179,12 @@ fn the_demo_report_draws_in_headless_chromium() {
         drawn > 2000,
         "the point-cloud canvas {canvas:?} shows {drawn} non-background pixels"
     );
-    for (i, r) in t["rects"]["thumbnails"].as_array().unwrap().iter().enumerate() {
+    for (i, r) in t["rects"]["thumbnails"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .enumerate()
+    {
         let r = rect(r);
         let area = (r[2] * r[3]) as usize;
         let drawn = differing(&img, r, [255, 255, 255], 12);
@@ -177,9 +205,22 @@ fn no_report_skips_it_and_report_rebuilds_it_from_the_run_directory() {
     let out = dir.path().join("demo");
     let o = Command::new(mvsflow_bin())
         .current_dir(project_root())
-        .args(["run", "graphs/demo.toml", "--no-progress", "--no-report", "--out"])
+        .args([
+            "run",
+            "graphs/demo.toml",
+            "--no-progress",
+            "--no-report",
+            "--out",
+        ])
         .arg(&out)
-        .args(["--set", "views=3", "--set", "width=160", "--set", "height=120"])
+        .args([
+            "--set",
+            "views=3",
+            "--set",
+            "width=160",
+            "--set",
+            "height=120",
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
@@ -189,9 +230,19 @@ fn no_report_skips_it_and_report_rebuilds_it_from_the_run_directory() {
         serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     assert_eq!(record["status"], "finished");
     assert_eq!(record["items"], 3);
-    assert!(record["node_stats"].as_array().unwrap().iter().any(|s| s["id"] == "net/gru0" && s["runs"] == 3));
+    assert!(
+        record["node_stats"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s["id"] == "net/gru0" && s["runs"] == 3)
+    );
 
-    let o = Command::new(mvsflow_bin()).arg("report").arg(&out).output().unwrap();
+    let o = Command::new(mvsflow_bin())
+        .arg("report")
+        .arg(&out)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("3 views, 2 clouds"), "{}", stdout(&o));
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();

@@ -119,11 +119,17 @@ fn training_learns_and_resumes_exactly() {
     assert_eq!(losses(&a).len(), 6);
     let record: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(a.join("run.json")).unwrap()).unwrap();
-    assert_eq!((record["kind"].as_str(), record["status"].as_str()), (Some("train"), Some("finished")));
+    assert_eq!(
+        (record["kind"].as_str(), record["status"].as_str()),
+        (Some("train"), Some("finished"))
+    );
     assert_eq!(record["items"], 6, "steps done");
     let html = std::fs::read_to_string(a.join("report.html")).unwrap();
     assert!(html.contains("<section id=\"training\">") && html.contains("6 steps logged"));
-    assert!(html.contains("Validation on held-out samples: 3 passes"), "validation in the report");
+    assert!(
+        html.contains("Validation on held-out samples: 3 passes"),
+        "validation in the report"
+    );
     let validation = |d: &Path| -> Vec<(usize, f64, usize)> {
         std::fs::read_to_string(d.join("validation.csv"))
             .unwrap()
@@ -131,18 +137,33 @@ fn training_learns_and_resumes_exactly() {
             .skip(1)
             .map(|l| {
                 let f: Vec<&str> = l.split(',').collect();
-                (f[0].parse().unwrap(), f[1].parse().unwrap(), f[2].parse().unwrap())
+                (
+                    f[0].parse().unwrap(),
+                    f[1].parse().unwrap(),
+                    f[2].parse().unwrap(),
+                )
             })
             .collect()
     };
     let v = validation(&a);
-    assert_eq!(v.iter().map(|r| (r.0, r.2)).collect::<Vec<_>>(), [(2, 2), (4, 2), (6, 2)]);
+    assert_eq!(
+        v.iter().map(|r| (r.0, r.2)).collect::<Vec<_>>(),
+        [(2, 2), (4, 2), (6, 2)]
+    );
     assert!(v.iter().all(|r| r.1.is_finite() && r.1 > 0.0), "{v:?}");
     // Stopped after 3 steps (checkpoint at 3, the end of that run), resumed.
     let b = tmp.path().join("b");
-    ok(&train(&g, &b, &[&val[..], &["--set", "steps=6", "--max-steps", "3"]].concat()));
+    ok(&train(
+        &g,
+        &b,
+        &[&val[..], &["--set", "steps=6", "--max-steps", "3"]].concat(),
+    ));
     assert_eq!(losses(&b).len(), 3);
-    let o = train(&g, &b, &[&val[..], &["--set", "steps=6", "--resume"]].concat());
+    let o = train(
+        &g,
+        &b,
+        &[&val[..], &["--set", "steps=6", "--resume"]].concat(),
+    );
     ok(&o);
     assert!(
         stdout(&o).contains("trained steps 3..6 of 6"),
@@ -154,7 +175,11 @@ fn training_learns_and_resumes_exactly() {
         losses(&b),
         "the resumed run saw the same losses"
     );
-    assert_eq!(validation(&a), validation(&b), "and the same validation losses");
+    assert_eq!(
+        validation(&a),
+        validation(&b),
+        "and the same validation losses"
+    );
     let tensors = |d: &Path| {
         let bytes = std::fs::read(d.join("model.safetensors")).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -373,10 +398,16 @@ fn ablation_runner_runs_every_ablation_graph() {
     assert_eq!(json.as_array().unwrap().len(), 8);
     // The ablation's report, linking each graph's training and evaluation reports.
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
-    assert!(html.contains("<section id=\"ablation\">"), "no ablation section");
+    assert!(
+        html.contains("<section id=\"ablation\">"),
+        "no ablation section"
+    );
     for g in &graphs {
         let name = g.file_stem().unwrap().to_string_lossy();
-        assert!(html.contains(&format!("href=\"{name}/eval/report.html\"")), "{name}");
+        assert!(
+            html.contains(&format!("href=\"{name}/eval/report.html\"")),
+            "{name}"
+        );
         assert!(out.join(&*name).join("report.html").is_file());
         assert!(out.join(&*name).join("eval/report.html").is_file());
     }

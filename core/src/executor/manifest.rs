@@ -12,8 +12,8 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use serde::{Deserialize, Serialize};
 
 use crate::graph::Graph;
-use crate::param::ParamValue;
 use crate::output::write_atomic;
+use crate::param::ParamValue;
 
 /// The manifest's file name inside the output directory.
 pub const MANIFEST: &str = "run.json";
@@ -95,7 +95,11 @@ impl GraphRecord {
                 .map(|n| NodeRecord {
                     id: n.id.clone(),
                     type_name: n.type_name.clone(),
-                    params: n.params.iter().map(|(k, v)| (k.clone(), json_value(v))).collect(),
+                    params: n
+                        .params
+                        .iter()
+                        .map(|(k, v)| (k.clone(), json_value(v)))
+                        .collect(),
                     device: format!("{:?}", n.device).to_lowercase(),
                 })
                 .collect(),
@@ -183,7 +187,12 @@ impl RunManifest {
         files: &[PathBuf],
     ) {
         self.finished = Some(unix_now());
-        self.status = if error.is_some() { "failed" } else { "finished" }.into();
+        self.status = if error.is_some() {
+            "failed"
+        } else {
+            "finished"
+        }
+        .into();
         self.error = error;
         self.node_stats = node_stats
             .iter()

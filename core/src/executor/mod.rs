@@ -235,7 +235,8 @@ fn run_locked(
     let in_run = scale.nodes_in_run(graph);
     // The run's resources: created here, shared by its nodes, dropped with it.
     let resources = Arc::new(Resources::new());
-    let store = resources.get_or_init(|| ImageStore::for_budget(opts.memory_budget, opts.feature_store));
+    let store =
+        resources.get_or_init(|| ImageStore::for_budget(opts.memory_budget, opts.feature_store));
     let built = match build_nodes_in_run(graph, &placements, &in_run, &resources) {
         Ok(b) => b,
         Err(e) => return Err(fail(e, report, &log)),

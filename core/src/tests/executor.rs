@@ -280,7 +280,10 @@ fn a_run_records_its_graph_status_and_timings_in_run_json() {
     assert!(r.is_ok());
     let out = dir.path().join("out");
     let m = RunManifest::read(&out).unwrap();
-    assert_eq!((m.kind.as_str(), m.status.as_str(), m.items), ("run", "finished", 3));
+    assert_eq!(
+        (m.kind.as_str(), m.status.as_str(), m.items),
+        ("run", "finished", 3)
+    );
     assert_eq!(m.pid, std::process::id());
     assert!(m.finished.unwrap() >= m.started);
     // Every node with its parameters (typed) and every edge.
@@ -295,10 +298,7 @@ fn a_run_records_its_graph_status_and_timings_in_run_json() {
     assert!(!m.files.is_empty());
 
     // A failing run is recorded as failed, with its error.
-    let (dir, r) = run_graph(
-        &chain("manifest-fail", 3, "fail_on = 1"),
-        |_| {},
-    );
+    let (dir, r) = run_graph(&chain("manifest-fail", 3, "fail_on = 1"), |_| {});
     assert!(r.is_err());
     let m = RunManifest::read(&dir.path().join("out")).unwrap();
     assert_eq!(m.status, "failed");

@@ -71,7 +71,10 @@ pub fn bitmap(
 }
 
 /// Draw over an existing image (e.g. text on a picture).
-pub fn draw_on(img: &mut RgbImage, draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> DrawResult) {
+pub fn draw_on(
+    img: &mut RgbImage,
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> DrawResult,
+) {
     fonts();
     let (w, h) = img.dimensions();
     let root = BitMapBackend::with_buffer(img.as_mut(), (w, h)).into_drawing_area();
@@ -114,7 +117,11 @@ where
     root.fill(&WHITE)?;
     let keep = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && (!log_y || y > 0.0);
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in series.iter().flat_map(|s| s.points.iter()).filter(|p| keep(p)) {
+    for &(x, y) in series
+        .iter()
+        .flat_map(|s| s.points.iter())
+        .filter(|p| keep(p))
+    {
         (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
     }
     if x0 > x1 {
@@ -159,9 +166,14 @@ where
                 };
                 let color = s.color;
                 chart
-                    .draw_series(LineSeries::new(s.points.iter().copied().filter(|p| keep(p)), style))?
+                    .draw_series(LineSeries::new(
+                        s.points.iter().copied().filter(|p| keep(p)),
+                        style,
+                    ))?
                     .label(s.name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                    });
             }
             if series.len() > 1 {
                 chart
@@ -203,7 +215,12 @@ where
         return Ok(());
     }
     let top = y_max.unwrap_or_else(|| {
-        values.iter().copied().filter(|v| v.is_finite()).fold(0.0, f64::max) * 1.15
+        values
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0.0, f64::max)
+            * 1.15
     });
     let top = if top > 0.0 { top } else { 1.0 };
     let mut chart = ChartBuilder::on(root)
@@ -286,7 +303,10 @@ pub fn metrics_height(n: usize) -> u32 {
 
 /// A horizontal bar per metric, its value printed beside it (see
 /// [`metric_fractions`] for the scale).
-pub fn metrics_chart<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, metrics: &Metrics) -> DrawResult
+pub fn metrics_chart<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    metrics: &Metrics,
+) -> DrawResult
 where
     DB::ErrorType: 'static,
 {
@@ -296,7 +316,12 @@ where
         return Ok(());
     }
     let frac = metric_fractions(metrics);
-    let label_w = metrics.entries.iter().map(|m| m.name.chars().count()).max().unwrap_or(4);
+    let label_w = metrics
+        .entries
+        .iter()
+        .map(|m| m.name.chars().count())
+        .max()
+        .unwrap_or(4);
     let mut chart = ChartBuilder::on(root)
         .caption(&metrics.title, (SANS, 18))
         .margin(12)
@@ -314,7 +339,13 @@ where
             _ => String::new(),
         })
         .x_labels(5)
-        .x_label_formatter(&|v| if *v <= 1.0 { format!("{:.0}%", v * 100.0) } else { String::new() })
+        .x_label_formatter(&|v| {
+            if *v <= 1.0 {
+                format!("{:.0}%", v * 100.0)
+            } else {
+                String::new()
+            }
+        })
         .x_desc("shares: 0-100 %; lengths, ratios: relative to the largest")
         .label_style((SANS, 12))
         .light_line_style(RGBColor(235, 235, 235))
@@ -395,13 +426,27 @@ mod tests {
             faint: false,
             color: PALETTE[0],
         }];
-        let img = bitmap((640, 360), |r| line_chart(r, "t", ("step", "loss"), &series, true));
-        assert!(colored(&img, PALETTE[0]) > 300, "{}", colored(&img, PALETTE[0]));
+        let img = bitmap((640, 360), |r| {
+            line_chart(r, "t", ("step", "loss"), &series, true)
+        });
+        assert!(
+            colored(&img, PALETTE[0]) > 300,
+            "{}",
+            colored(&img, PALETTE[0])
+        );
         assert!(dark(&img) > 500, "axes and labels");
-        let svg = svg((640, 360), |r| line_chart(r, "t", ("step", "loss"), &series, true)).unwrap();
-        assert!(svg.contains("<polyline") && svg.contains("\nstep\n"), "{svg}");
+        let svg = svg((640, 360), |r| {
+            line_chart(r, "t", ("step", "loss"), &series, true)
+        })
+        .unwrap();
+        assert!(
+            svg.contains("<polyline") && svg.contains("\nstep\n"),
+            "{svg}"
+        );
         // Nothing to plot: a message, not an error.
-        let empty = bitmap((640, 360), |r| line_chart(r, "t", ("step", "loss"), &[], true));
+        let empty = bitmap((640, 360), |r| {
+            line_chart(r, "t", ("step", "loss"), &[], true)
+        });
         assert!(dark(&empty) > 0 || empty.pixels().any(|p| p.0 != [255; 3]));
     }
 

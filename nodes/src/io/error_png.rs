@@ -7,12 +7,12 @@
 use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
-use plotters::style::IntoFont;
 use mvsflow_core::param::OutputPath;
 use mvsflow_core::{
     BuildCtx, Inputs, MapNode, NodeDescriptor, NodeError, NodeFactory, NodeImpl, NodeKind, Outputs,
     Params, Port, RunCtx,
 };
+use plotters::style::IntoFont;
 
 use crate::eval::depth::ErrorMap;
 use crate::formats::colormap::{turbo, write_png};
@@ -72,7 +72,14 @@ pub fn render_error_map(error: &ErrorMap, max_error: f32) -> RgbImage {
     let (x0, x1) = (16, width.saturating_sub(52));
     for x in x0..x1.max(x0 + 1) {
         let t = (x - x0) as f32 / (x1.saturating_sub(x0).max(1)) as f32;
-        fill_rect(&mut img, x, key_top + 2, 1, LINE - 4, turbo(0.04 + 0.92 * t));
+        fill_rect(
+            &mut img,
+            x,
+            key_top + 2,
+            1,
+            LINE - 4,
+            turbo(0.04 + 0.92 * t),
+        );
     }
     let y2 = key_top + 2 * LINE;
     fill_rect(&mut img, 4, y2 + 2, LINE - 4, LINE - 4, BLACK);
@@ -87,7 +94,11 @@ pub fn render_error_map(error: &ErrorMap, max_error: f32) -> RgbImage {
     crate::formats::plot::draw_on(&mut img, |root| {
         let style = (SANS, 12).into_font().color(&plotters::style::WHITE);
         for (text, x, y) in &texts {
-            root.draw(&plotters::element::Text::new(text.as_str(), (*x as i32, *y as i32), style.clone()))?;
+            root.draw(&plotters::element::Text::new(
+                text.as_str(),
+                (*x as i32, *y as i32),
+                style.clone(),
+            ))?;
         }
         Ok(())
     });
@@ -182,7 +193,10 @@ mod tests {
         assert!(img.height() > 128 + 3 * LINE, "room for the key");
         // The key's labels are set in white.
         let key = img.view(0, 128 + 4 + LINE, 120, LINE).to_image();
-        assert!(key.pixels().filter(|p| p.0[0] > 200).count() > 20, "key text drawn");
+        assert!(
+            key.pixels().filter(|p| p.0[0] > 200).count() > 20,
+            "key text drawn"
+        );
         // A wide map is not enlarged, and the key still fits.
         let wide = ErrorMap {
             width: 400,

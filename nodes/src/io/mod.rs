@@ -5,11 +5,11 @@
 pub mod colmap_scene;
 pub mod colmap_workspace;
 pub mod depth_png;
-pub mod photo_png;
 pub mod error_png;
 pub mod metrics_png;
 pub mod mvsnet_scene;
 pub mod pfm_writer;
+pub mod photo_png;
 pub mod ply_writer;
 pub mod synthetic_scene;
 pub mod synthetic_stream;

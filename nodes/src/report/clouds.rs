@@ -46,7 +46,8 @@ fn cloud_files(dir: &Path, manifest: Option<&RunManifest>, files: &[PathBuf]) ->
     };
     let g = &m.graph;
     let source = |id: &str, port: &str| -> Option<Source> {
-        g.source_of(id, port).map(|(a, b)| (a.to_string(), b.to_string()))
+        g.source_of(id, port)
+            .map(|(a, b)| (a.to_string(), b.to_string()))
     };
     // Which file holds the cloud from a given source: a writer's file, or
     // a .ply file the source node itself reads.
@@ -54,7 +55,12 @@ fn cloud_files(dir: &Path, manifest: Option<&RunManifest>, files: &[PathBuf]) ->
         .nodes
         .iter()
         .filter(|n| n.type_name == "io.ply_writer")
-        .filter_map(|n| Some((source(&n.id, "points")?, PathBuf::from(n.str_param("file")?))))
+        .filter_map(|n| {
+            Some((
+                source(&n.id, "points")?,
+                PathBuf::from(n.str_param("file")?),
+            ))
+        })
         .filter(|(_, f)| dir.join(f).is_file())
         .collect();
     // A cloud is named by the node output it comes from, or (an
@@ -78,7 +84,9 @@ fn cloud_files(dir: &Path, manifest: Option<&RunManifest>, files: &[PathBuf]) ->
             let tau = n.num_param("tau").unwrap_or(f64::NAN);
             let gt = match source(&n.id, "gt") {
                 Some(s) => Cloud::Port(s),
-                None => Cloud::File(PathBuf::from(n.str_param("gt_file").filter(|f| !f.is_empty())?)),
+                None => Cloud::File(PathBuf::from(
+                    n.str_param("gt_file").filter(|f| !f.is_empty())?,
+                )),
             };
             Some((source(&n.id, "points")?, gt, tau))
         })
@@ -207,7 +215,9 @@ pub(super) fn section(
     }
     let shown: usize = clouds.iter().map(|c| c.shown).sum();
     let n = clouds.len();
-    let json = serde_json::json!({ "clouds": clouds }).to_string().replace("</", "<\\/");
+    let json = serde_json::json!({ "clouds": clouds })
+        .to_string()
+        .replace("</", "<\\/");
     let mut html = String::from(
         "<p>Drag to orbit, right-drag or shift-drag to pan, wheel to zoom, double-click to reset. \
          Colour by error shows each point's distance to the cloud it was scored against \
@@ -260,7 +270,11 @@ fn cloud_json(dir: &Path, cf: &CloudFile, budget: usize) -> Result<CloudJson, St
     for p in &pts {
         for a in 0..3 {
             let span = hi[a] - lo[a];
-            let t = if span > 0.0 { (p[a] - lo[a]) / span } else { 0.5 };
+            let t = if span > 0.0 {
+                (p[a] - lo[a]) / span
+            } else {
+                0.5
+            };
             q.extend_from_slice(&((t * 65535.0).round().clamp(0.0, 65535.0) as u16).to_le_bytes());
         }
     }

@@ -81,7 +81,8 @@ pub fn render(g: &GraphRecord) -> String {
         rows[l] += 1;
     }
     let width = PAD * 2.0 + columns as f64 * (BOX_W + GAP_X) - GAP_X;
-    let height = PAD * 2.0 + rows.iter().max().copied().unwrap_or(0) as f64 * (BOX_H + GAP_Y) - GAP_Y;
+    let height =
+        PAD * 2.0 + rows.iter().max().copied().unwrap_or(0) as f64 * (BOX_H + GAP_Y) - GAP_Y;
     let mut svg = format!(
         "<div class=\"scroll\"><svg class=\"graph\" xmlns=\"http://www.w3.org/2000/svg\" width=\"{width:.0}\" height=\"{height:.0}\" viewBox=\"0 0 {width:.0} {height:.0}\" role=\"img\" aria-label=\"the run's node graph\">\
          <defs><marker id=\"arrow\" viewBox=\"0 0 10 10\" refX=\"10\" refY=\"5\" markerWidth=\"7\" markerHeight=\"7\" orient=\"auto\"><path d=\"M0,0 L10,5 L0,10 z\" fill=\"#777\"/></marker></defs>"

@@ -109,7 +109,12 @@ fn depth_tables(v: &Value) -> String {
     {
         let labels: Vec<String> = per_view
             .iter()
-            .map(|r| r.get("view").and_then(Value::as_str).unwrap_or("?").to_string())
+            .map(|r| {
+                r.get("view")
+                    .and_then(Value::as_str)
+                    .unwrap_or("?")
+                    .to_string()
+            })
             .collect();
         let values: Vec<f64> = per_view
             .iter()
@@ -132,7 +137,10 @@ fn cloud_table(v: &Value) -> String {
     let mut html = String::from("<table class=\"kv\">");
     let rows = [
         ("accuracy (mean distance to GT)", val(num(v, "accuracy"))),
-        ("completeness (mean distance from GT)", val(num(v, "completeness"))),
+        (
+            "completeness (mean distance from GT)",
+            val(num(v, "completeness")),
+        ),
         ("overall", val(num(v, "overall"))),
         ("precision (within τ)", pct(num(v, "precision"))),
         ("recall (within τ)", pct(num(v, "recall"))),
@@ -150,7 +158,12 @@ fn cloud_table(v: &Value) -> String {
         ),
     ];
     for (k, x) in rows {
-        let _ = write!(html, "<tr><th>{}</th><td class=\"num\">{}</td></tr>", esc(k), esc(&x));
+        let _ = write!(
+            html,
+            "<tr><th>{}</th><td class=\"num\">{}</td></tr>",
+            esc(k),
+            esc(&x)
+        );
     }
     html.push_str("</table>");
     html

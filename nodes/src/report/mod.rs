@@ -216,7 +216,11 @@ fn run_section(m: &RunManifest) -> Section {
         "machine",
         format!(
             "{}; worker threads: {}",
-            if m.cpu.is_empty() { "CPU unknown" } else { &m.cpu },
+            if m.cpu.is_empty() {
+                "CPU unknown"
+            } else {
+                &m.cpu
+            },
             if m.threads == 0 {
                 "one per core".to_string()
             } else {
@@ -411,7 +415,11 @@ pub(crate) fn format_seconds(s: f64) -> String {
     } else if s < 7200.0 {
         format!("{} min {:02} s", (s / 60.0) as u64, (s % 60.0) as u64)
     } else {
-        format!("{} h {:02} min", (s / 3600.0) as u64, (s / 60.0 % 60.0) as u64)
+        format!(
+            "{} h {:02} min",
+            (s / 3600.0) as u64,
+            (s / 60.0 % 60.0) as u64
+        )
     }
 }
 

@@ -14,13 +14,16 @@ pub fn line_chart(
     series: &[Series],
     log_y: bool,
 ) -> Option<String> {
-    let drawable = series.iter().flat_map(|s| s.points.iter()).any(|&(x, y)| {
-        x.is_finite() && y.is_finite() && (!log_y || y > 0.0)
-    });
+    let drawable = series
+        .iter()
+        .flat_map(|s| s.points.iter())
+        .any(|&(x, y)| x.is_finite() && y.is_finite() && (!log_y || y > 0.0));
     if !drawable {
         return None;
     }
-    plot::svg(SIZE, |r| plot::line_chart(r, title, (x_desc, y_desc), series, log_y))
+    plot::svg(SIZE, |r| {
+        plot::line_chart(r, title, (x_desc, y_desc), series, log_y)
+    })
 }
 
 /// A vertical bar chart as SVG; `None` without bars.
@@ -34,5 +37,7 @@ pub fn bar_chart(
     if labels.is_empty() || labels.len() != values.len() {
         return None;
     }
-    plot::svg(SIZE, |r| plot::bar_chart(r, title, y_desc, labels, values, y_max))
+    plot::svg(SIZE, |r| {
+        plot::bar_chart(r, title, y_desc, labels, values, y_max)
+    })
 }

@@ -17,7 +17,9 @@ fn node(id: &str, ty: &str, params: &[(&str, &str)]) -> NodeRecord {
         params: params
             .iter()
             .map(|(k, v)| {
-                let v = v.parse::<f64>().map_or_else(|_| serde_json::json!(v), |x| serde_json::json!(x));
+                let v = v
+                    .parse::<f64>()
+                    .map_or_else(|_| serde_json::json!(v), |x| serde_json::json!(x));
                 (k.to_string(), v)
             })
             .collect::<BTreeMap<_, _>>(),
@@ -137,8 +139,13 @@ fn a_run_directory_becomes_one_page_with_every_part() {
     assert_eq!((s.views, s.clouds, s.points_shown), (3, 2, 3200));
     let html = std::fs::read_to_string(tmp.path().join(REPORT)).unwrap();
     assert_eq!(html.len() as u64, s.bytes);
-    for id in ["run", "graph", "timings", "metrics", "training", "views", "clouds", "files"] {
-        assert!(html.contains(&format!("<section id=\"{id}\">")), "no section {id}");
+    for id in [
+        "run", "graph", "timings", "metrics", "training", "views", "clouds", "files",
+    ] {
+        assert!(
+            html.contains(&format!("<section id=\"{id}\">")),
+            "no section {id}"
+        );
     }
     // Escaped text, no external resources.
     assert!(html.contains("a &lt;test&gt; run"));

@@ -102,7 +102,11 @@ pub(super) fn section(
             .as_ref()
             .map(|(id, ty)| format!("<br><small>{} · {}</small>", esc(id), esc(ty)))
             .unwrap_or_default();
-        let _ = write!(html, "<th><code>{}/</code>{sub}</th>", esc(&c.dir.display().to_string()));
+        let _ = write!(
+            html,
+            "<th><code>{}/</code>{sub}</th>",
+            esc(&c.dir.display().to_string())
+        );
     }
     html.push_str("</tr>");
     for (name, row) in views.iter().filter(|(n, _)| shown.contains(n)) {

@@ -378,9 +378,21 @@ mod extent_tests {
         // A negative stride from the start reads before the buffer.
         assert!(view(&[3], &[-1], 12, p).check_extent().is_err());
         // Huge shapes and strides do not overflow the check.
-        assert!(view(&[u64::MAX, 2], &[i64::MAX, 1], u64::MAX, p).check_extent().is_err());
+        assert!(
+            view(&[u64::MAX, 2], &[i64::MAX, 1], u64::MAX, p)
+                .check_extent()
+                .is_err()
+        );
         // Null data is refused unless the view is empty.
-        assert!(view(&[3, 4], &[4, 1], 12, std::ptr::null()).check_extent().is_err());
-        assert!(view(&[0, 4], &[4, 1], 0, std::ptr::null()).check_extent().is_ok());
+        assert!(
+            view(&[3, 4], &[4, 1], 12, std::ptr::null())
+                .check_extent()
+                .is_err()
+        );
+        assert!(
+            view(&[0, 4], &[4, 1], 0, std::ptr::null())
+                .check_extent()
+                .is_ok()
+        );
     }
 }

@@ -60,7 +60,11 @@ fn plugin() -> Plugin {
     Plugin::new("broken", "0.0.1", "Misbehaving nodes")
         .node(node("panics", "Panics", panics))
         .node(node("wrong_shape", "Returns H×(W+1)", wrong_shape))
-        .node(node("short", "Returns a view claiming fewer elements than its shape", short))
+        .node(node(
+            "short",
+            "Returns a view claiming fewer elements than its shape",
+            short,
+        ))
         .node(node("wrong_rank", "Returns a flat H·W vector", wrong_rank))
         .node(node("wrong_dtype", "Returns i32", wrong_dtype))
         .node(
