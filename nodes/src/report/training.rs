@@ -74,18 +74,14 @@ fn zip(x: &[f64], y: &[f64]) -> Vec<(f64, f64)> {
     x.iter().copied().zip(y.iter().copied()).collect()
 }
 
-/// `validation.csv` (`step,loss,samples,seconds`) as (step, loss) points.
+/// `validation.csv` as (step, loss) points.
 fn read_validation_csv(path: &Path) -> Vec<(f64, f64)> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Vec::new();
     };
     text.lines()
-        .skip(1)
-        .filter_map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f.len() == 4).then_some(())?;
-            Some((f[0].trim().parse().ok()?, f[1].trim().parse().ok()?))
-        })
+        .filter_map(mvsflow_core::train::ValidationRow::parse)
+        .map(|r| (r.step as f64, r.loss))
         .collect()
 }
 
