@@ -59,6 +59,7 @@ fn load(path: &Path, sets: &[(String, String)], reg: &Registry) -> Option<graph:
 }
 
 fn main() -> ExitCode {
+    mvsflow_core::process::keep_freed_memory();
     let cli = Cli::parse();
     init_logging(cli.verbose);
     let reg = match registry(&cli.plugins) {

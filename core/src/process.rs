@@ -9,6 +9,36 @@ pub fn peak_rss_bytes() -> Option<u64> {
     Some(kib * 1024)
 }
 
+/// Keep freed memory in the process for the next allocation instead of
+/// handing it back to the kernel, on glibc: the network allocates and frees
+/// tensors of tens of megabytes per operation, and glibc serves those with
+/// fresh `mmap`s (and trims its heap after large frees), so every one of
+/// them was page-faulted and zeroed anew by the kernel. On the benchmark's
+/// 384x512 view that was a quarter of the process's CPU time as system time
+/// (10.6 s system beside 32 s user); with this call 0.25 s, at the same
+/// peak resident memory (the freed blocks are reused, not added to).
+///
+/// Call once at the start of `main`. Does nothing where the allocator is
+/// not glibc's, or when the user set `MALLOC_MMAP_THRESHOLD_` or
+/// `MALLOC_TRIM_THRESHOLD_` (their choice wins).
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let user_set = ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"]
+            .iter()
+            .any(|v| std::env::var_os(v).is_some());
+        if !user_set {
+            // SAFETY: mallopt only changes allocator parameters; it is
+            // called before this process starts other threads.
+            unsafe {
+                // Blocks up to 1 GiB come from the heap, which is kept.
+                libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+                libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

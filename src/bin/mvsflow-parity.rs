@@ -203,6 +203,7 @@ fn devices(choice: &str) -> Result<Vec<(&'static str, Device)>, String> {
 }
 
 fn main() -> ExitCode {
+    mvsflow_core::process::keep_freed_memory();
     let (device_choice, dir) = match parse_args() {
         Ok(a) => a,
         Err(e) => {

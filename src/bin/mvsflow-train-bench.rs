@@ -34,6 +34,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
+    mvsflow_core::process::keep_freed_memory();
     let args = Args::parse();
     let mut sets = Vec::new();
     for s in &args.sets {

@@ -6,6 +6,7 @@ use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 
 use crate::net::conv::conv2d;
+use crate::net::host_ops;
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Tensor};
 
@@ -37,14 +38,27 @@ impl Norm {
     pub fn forward(self, x: Tensor<4>) -> Tensor<4> {
         match self {
             Norm::None => x,
+            Norm::Instance if host_ops::available(&x) => {
+                host_ops::instance_norm(x, INSTANCE_NORM_EPS, false)
+            }
             Norm::Instance => instance_norm(x),
+        }
+    }
+
+    /// `relu(self.forward(x))`, in one pass for instance norm on the CPU.
+    pub fn forward_relu(self, x: Tensor<4>) -> Tensor<4> {
+        match self {
+            Norm::Instance if host_ops::available(&x) => {
+                host_ops::instance_norm(x, INSTANCE_NORM_EPS, true)
+            }
+            _ => relu(self.forward(x)),
         }
     }
 }
 
 /// Per-sample, per-channel normalisation over the spatial dims with the
 /// biased variance, as `nn.InstanceNorm2d(affine=False)`.
-fn instance_norm(x: Tensor<4>) -> Tensor<4> {
+pub(crate) fn instance_norm(x: Tensor<4>) -> Tensor<4> {
     let [b, c, h, w] = x.dims();
     let flat = x.reshape([b, c, h * w]);
     let (var, mean) = flat.clone().var_mean_bias(2);
@@ -87,8 +101,8 @@ impl ResidualBlock {
 
     /// (B,C_in,H,W) -> (B,C_out,H/stride,W/stride).
     pub fn forward(&self, x: Tensor<4>, norm: Norm) -> Tensor<4> {
-        let y = relu(norm.forward(conv2d(&self.conv1, x.clone())));
-        let y = relu(norm.forward(conv2d(&self.conv2, y)));
+        let y = norm.forward_relu(conv2d(&self.conv1, x.clone()));
+        let y = norm.forward_relu(conv2d(&self.conv2, y));
         let shortcut = match self.downsample.first() {
             Some(projection) => norm.forward(conv2d(projection, x)),
             None => x,
@@ -132,7 +146,7 @@ impl BasicEncoder {
     /// [`Norm::Instance`] for the feature encoder, [`Norm::None`] for the
     /// context encoder.
     pub fn forward(&self, x: Tensor<4>, norm: Norm) -> Tensor<4> {
-        let mut x = relu(norm.forward(conv2d(&self.conv1, x)));
+        let mut x = norm.forward_relu(conv2d(&self.conv1, x));
         for block in self.layer1.iter().chain(&self.layer2) {
             x = block.forward(x, norm);
         }

@@ -11,6 +11,7 @@ use crate::net::correlation::{
 };
 use crate::net::encoder::{Norm, split_context};
 use crate::net::model::CerMvs;
+use crate::net::profile::{self, OpClass};
 use crate::net::update::UpdateBlock;
 
 /// One cascade stage: hypothesis count D, increment between hypotheses and
@@ -90,8 +91,12 @@ pub fn iterate_stage(
 ) -> Result<(Tensor<4>, Tensor<4>), CorrelationError> {
     for _ in 0..iterations {
         let d = disparity.detach();
-        let corr = aggregate(pyramid.lookup(d.clone()), aggregations)?;
-        let (next, delta) = update.forward(net, inp.clone(), corr, d.clone(), stage);
+        let corr = profile::timed(OpClass::Correlation, || {
+            aggregate(pyramid.lookup(d.clone()), aggregations)
+        })?;
+        let (next, delta) = profile::timed(OpClass::Update, || {
+            update.forward(net, inp.clone(), corr, d.clone(), stage)
+        });
         net = next;
         disparity = d + delta.clone();
         on_iteration(&net, &delta, &disparity);
@@ -112,11 +117,13 @@ pub fn forward(
     let [b, v, c, hh, ww] = images.dims();
     let device: Device = images.device();
     let per_view = images.clone().reshape([b * v, c, hh, ww]);
-    let fmaps = model.fnet.forward(per_view, Norm::Instance);
+    let (fmaps, context) = profile::timed(OpClass::Encoders, || {
+        let fmaps = model.fnet.forward(per_view, Norm::Instance);
+        let reference = images.narrow(1, 0, 1).reshape([b, c, hh, ww]);
+        (fmaps, model.cnet.forward(reference, Norm::None))
+    });
     let [_, fc, h, w] = fmaps.dims();
     let features = fmaps.reshape([b, v, fc, h, w]);
-    let reference = images.narrow(1, 0, 1).reshape([b, c, hh, ww]);
-    let context = model.cnet.forward(reference, Norm::None);
     let (mut net, inp) = split_context(context.clone());
     let projections = pair_projections(cam_from_world, pixel_from_cam)?;
 
@@ -140,14 +147,16 @@ pub fn forward(
             Hypotheses::around(disparity.clone(), sc.hypothesis_count, sc.increment)
         };
         out.origins.push(hypotheses.origin.clone());
-        let pyramid = CorrelationPyramid::build(
-            features.clone(),
-            &projections,
-            hypotheses,
-            config.pyramid_levels,
-            config.lookup_radius,
-            Neighbours::for_aggregations(&config.aggregations),
-        )?;
+        let pyramid = profile::timed(OpClass::Correlation, || {
+            CorrelationPyramid::build(
+                features.clone(),
+                &projections,
+                hypotheses,
+                config.pyramid_levels,
+                config.lookup_radius,
+                Neighbours::for_aggregations(&config.aggregations),
+            )
+        })?;
         out.volumes.push(pyramid.levels[0].clone());
         let head = stage.min(1);
         let (n, d) = iterate_stage(

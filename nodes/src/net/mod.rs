@@ -12,8 +12,10 @@ pub mod epipolar_volume;
 pub mod feature_encoder;
 pub mod forward;
 pub mod gru_iterator;
+pub mod host_ops;
 pub mod inputs;
 pub mod model;
+pub mod profile;
 pub mod sampled_dot;
 #[cfg(feature = "gpu")]
 pub mod sampled_dot_gpu;

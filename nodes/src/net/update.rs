@@ -9,10 +9,10 @@ use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 
-use crate::net::conv::{conv2d, conv2d_stacked};
+use crate::net::conv;
+use crate::net::host_ops;
+use crate::net::profile::{OpClass, timed};
 use burn::tensor::activation::{relu, sigmoid, tanh};
-use burn::tensor::module::unfold4d;
-use burn::tensor::ops::UnfoldOptions;
 use burn::tensor::{Device, Tensor};
 
 /// Channels of the GRU state and of the context input.
@@ -26,7 +26,22 @@ pub const DELTA_SCALE: f64 = 0.01;
 /// Scale of the disparity-neighbourhood features.
 pub const DISP_FEATURE_SCALE: f64 = 100.0;
 
-fn conv(device: &Device, c_in: usize, c_out: usize, k: usize) -> Conv2d {
+/// The update block's convolutions, timed as their own op class.
+fn conv2d(c: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    timed(OpClass::UpdateConvs, || conv::conv2d(c, x))
+}
+
+fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
+    timed(OpClass::UpdateConvs, || conv::conv2d_stacked(convs, x))
+}
+
+fn conv2d_stacked_whole(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
+    timed(OpClass::UpdateConvs, || {
+        conv::conv2d_stacked_whole(convs, x)
+    })
+}
+
+fn new_conv(device: &Device, c_in: usize, c_out: usize, k: usize) -> Conv2d {
     let p = k / 2;
     Conv2dConfig::new([c_in, c_out], [k, k])
         .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
@@ -44,14 +59,31 @@ impl ConvGru {
     pub fn new(device: &Device, input: usize) -> Self {
         let c = HIDDEN + input;
         ConvGru {
-            convz: conv(device, c, HIDDEN, 3),
-            convr: conv(device, c, HIDDEN, 3),
-            convq: conv(device, c, HIDDEN, 3),
+            convz: new_conv(device, c, HIDDEN, 3),
+            convr: new_conv(device, c, HIDDEN, 3),
+            convq: new_conv(device, c, HIDDEN, 3),
         }
     }
 
     /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w).
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
+        if host_ops::available(&hx) {
+            // The same values, with the gates and the blend fused (CPU
+            // inference); the composition below is the reference.
+            let zr = conv2d_stacked_whole(&[&self.convz, &self.convr], hx.clone());
+            let gates = host_ops::gru_gates(zr, h.clone(), hx);
+            let [_, c, _, _] = gates.dims();
+            let z = gates.clone().narrow(1, 0, HIDDEN);
+            let q = conv2d(&self.convq, gates.narrow(1, HIDDEN, c - HIDDEN));
+            return host_ops::gru_blend(h, z, q);
+        }
+        self.forward_composed(h, x)
+    }
+
+    /// [`ConvGru::forward`] composed from burn ops (autodiff, wgpu, and the
+    /// reference of the fused CPU path).
+    pub(crate) fn forward_composed(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
         // z and r read the same input: one convolution with both weights.
         let [z, r]: [Tensor<4>; 2] = conv2d_stacked(&[&self.convz, &self.convr], hx)
@@ -81,11 +113,16 @@ impl UpdateBlock {
     /// `aggregations`: how many neighbour aggregations the lookup stacks
     /// (1 for the published checkpoints' mean).
     pub fn new(device: &Device, aggregations: usize) -> Self {
-        let head = || vec![conv(device, HIDDEN, 256, 3), conv(device, 256, 1, 3)];
+        let head = || {
+            vec![
+                new_conv(device, HIDDEN, 256, 3),
+                new_conv(device, 256, 1, 3),
+            ]
+        };
         UpdateBlock {
             corr_encoder: vec![
-                conv(device, LOOKUP_CHANNELS * aggregations, 64, 1),
-                conv(device, 64, 64, 3),
+                new_conv(device, LOOKUP_CHANNELS * aggregations, 64, 1),
+                new_conv(device, 64, 64, 3),
             ],
             gru: ConvGru::new(device, HIDDEN + DISP_FEATURES + 64),
             delta0: head(),
@@ -129,13 +166,81 @@ impl UpdateBlock {
 }
 
 /// The 7x7 zero-padded neighbourhood of the disparity minus its centre,
-/// times 100: (B,1,h,w) -> (B,49,h,w).
+/// times 100: (B,1,h,w) -> (B,49,h,w), channel `7·i + j` holding the value
+/// at row offset `i - 3` and column offset `j - 3` (`unfold4d`'s order, as
+/// the reference's `F.unfold`). Built from 49 shifted slices of the padded
+/// map: burn's `unfold4d` is a convolution with a one-hot kernel, which on
+/// the CPU cost more than the rest of the update block's elementwise work.
 pub fn disparity_features(disp: Tensor<4>) -> Tensor<4> {
     let [b, _, h, w] = disp.dims();
-    let patches = unfold4d(
-        disp.clone(),
-        [7, 7],
-        UnfoldOptions::new([1, 1], [3, 3], [1, 1]),
-    );
-    (patches.reshape([b, DISP_FEATURES, h, w]) - disp) * DISP_FEATURE_SCALE
+    let device = disp.device();
+    let r = 3;
+    let rows = Tensor::<4>::zeros([b, 1, r, w], &device);
+    let tall = Tensor::cat(vec![rows.clone(), disp.clone(), rows], 2);
+    let cols = Tensor::<4>::zeros([b, 1, h + 2 * r, r], &device);
+    let padded = Tensor::cat(vec![cols.clone(), tall, cols], 3);
+    let shifted = (0..2 * r + 1)
+        .flat_map(|i| (0..2 * r + 1).map(move |j| (i, j)))
+        .map(|(i, j)| padded.clone().narrow(2, i, h).narrow(3, j, w))
+        .collect();
+    (Tensor::cat(shifted, 1) - disp) * DISP_FEATURE_SCALE
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+    use burn::tensor::module::unfold4d;
+    use burn::tensor::ops::UnfoldOptions;
+
+    /// `unfold4d`, the direct transcription of the reference's `F.unfold`.
+    fn disparity_features_unfold(disp: Tensor<4>) -> Tensor<4> {
+        let [b, _, h, w] = disp.dims();
+        let patches = unfold4d(
+            disp.clone(),
+            [7, 7],
+            UnfoldOptions::new([1, 1], [3, 3], [1, 1]),
+        );
+        (patches.reshape([b, DISP_FEATURES, h, w]) - disp) * DISP_FEATURE_SCALE
+    }
+
+    #[test]
+    fn fused_gru_matches_composition() {
+        let device = Device::flex();
+        let gru = ConvGru::new(&device, 20);
+        let h = Tensor::<4>::random([1, HIDDEN, 7, 9], Distribution::Uniform(-1.0, 1.0), &device);
+        let x = Tensor::<4>::random([1, 20, 7, 9], Distribution::Uniform(-1.0, 1.0), &device);
+        assert!(host_ops::available(&h));
+        let fused = gru.forward(h.clone(), x.clone()).into_data();
+        let composed = gru.forward_composed(h, x).into_data();
+        assert_eq!(fused.shape, composed.shape);
+        let (a, b) = (
+            fused.to_vec::<f32>().unwrap(),
+            composed.to_vec::<f32>().unwrap(),
+        );
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        // The same operations; sigmoid composed differently (about an ulp).
+        assert!(worst < 1e-6, "worst difference {worst}");
+    }
+
+    #[test]
+    fn disparity_features_match_unfold() {
+        let device = Device::flex();
+        // Smaller than the window in one axis, so every border case shows.
+        for [b, h, w] in [[2, 9, 13], [1, 2, 5]] {
+            let disp = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.0, 0.1), &device);
+            let ours = disparity_features(disp.clone()).into_data();
+            let reference = disparity_features_unfold(disp).into_data();
+            assert_eq!(ours.shape, reference.shape);
+            // Same subtractions and products of the same values: exact.
+            assert_eq!(
+                ours.to_vec::<f32>().unwrap(),
+                reference.to_vec::<f32>().unwrap()
+            );
+        }
+    }
 }

@@ -15,10 +15,14 @@ use mvsflow_nodes::net::conv::{ConvPath, conv2d_path};
 
 /// One convolution of the network: `batch` images of `c_in` x `height` x
 /// `width` in, `c_out` channels out, square `kernel`, `stride`, padding
-/// kernel / 2.
+/// kernel / 2; `uses` is how many times its work is done per forward (or
+/// per GRU iteration for the update block's): several residual blocks
+/// share a shape, and the context encoder runs the feature encoder's
+/// layers on one more image.
 #[derive(Clone, Debug, serde::Serialize)]
 struct Shape {
     name: &'static str,
+    uses: f64,
     batch: usize,
     c_in: usize,
     c_out: usize,
@@ -34,7 +38,7 @@ impl Shape {
         (o(self.height), o(self.width))
     }
 
-    /// Multiply-adds times two.
+    /// Multiply-adds times two, of one call.
     fn flop(&self) -> f64 {
         let (oh, ow) = self.out();
         2.0 * (self.batch * self.c_out * oh * ow * self.c_in * self.kernel * self.kernel) as f64
@@ -46,8 +50,12 @@ impl Shape {
 /// GRU iteration; the GRU's z and r gates as one stacked convolution).
 fn network_shapes(views: usize, height: usize, width: usize) -> Vec<Shape> {
     let (h2, w2, h4, w4) = (height / 2, width / 2, height / 4, width / 4);
-    let s = |name, batch, c_in, c_out, kernel, stride, height, width| Shape {
+    // The feature encoder's layers run again in the context encoder, on
+    // the reference image alone.
+    let both = (views + 1) as f64 / views as f64;
+    let s = |name, uses, batch, c_in, c_out, kernel, stride, height, width| Shape {
         name,
+        uses,
         batch,
         c_in,
         c_out,
@@ -59,6 +67,7 @@ fn network_shapes(views: usize, height: usize, width: usize) -> Vec<Shape> {
     vec![
         s(
             "encoder.conv1 7x7/2 3->32",
+            both,
             views,
             3,
             32,
@@ -67,18 +76,58 @@ fn network_shapes(views: usize, height: usize, width: usize) -> Vec<Shape> {
             height,
             width,
         ),
-        s("encoder.layer1 3x3 32->32", views, 32, 32, 3, 1, h2, w2),
-        s("encoder.layer2 3x3/2 32->64", views, 32, 64, 3, 2, h2, w2),
-        s("encoder.layer2 1x1/2 32->64", views, 32, 64, 1, 2, h2, w2),
-        s("encoder.layer2 3x3 64->64", views, 64, 64, 3, 1, h4, w4),
-        s("fnet.conv2 1x1 64->64", views, 64, 64, 1, 1, h4, w4),
-        s("cnet.conv2 1x1 64->128", 1, 64, 128, 1, 1, h4, w4),
-        s("update.corr 1x1 33->64", 1, 33, 64, 1, 1, h4, w4),
-        s("update.corr 3x3 64->64", 1, 64, 64, 3, 1, h4, w4),
-        s("gru.zr 3x3 241->128", 1, 241, 128, 3, 1, h4, w4),
-        s("gru.q 3x3 241->64", 1, 241, 64, 3, 1, h4, w4),
-        s("head 3x3 64->256", 1, 64, 256, 3, 1, h4, w4),
-        s("head 3x3 256->1", 1, 256, 1, 3, 1, h4, w4),
+        s(
+            "encoder.layer1 3x3 32->32",
+            4.0 * both,
+            views,
+            32,
+            32,
+            3,
+            1,
+            h2,
+            w2,
+        ),
+        s(
+            "encoder.layer2 3x3/2 32->64",
+            both,
+            views,
+            32,
+            64,
+            3,
+            2,
+            h2,
+            w2,
+        ),
+        s(
+            "encoder.layer2 1x1/2 32->64",
+            both,
+            views,
+            32,
+            64,
+            1,
+            2,
+            h2,
+            w2,
+        ),
+        s(
+            "encoder.layer2 3x3 64->64",
+            3.0 * both,
+            views,
+            64,
+            64,
+            3,
+            1,
+            h4,
+            w4,
+        ),
+        s("fnet.conv2 1x1 64->64", 1.0, views, 64, 64, 1, 1, h4, w4),
+        s("cnet.conv2 1x1 64->128", 1.0, 1, 64, 128, 1, 1, h4, w4),
+        s("update.corr 1x1 33->64", 1.0, 1, 33, 64, 1, 1, h4, w4),
+        s("update.corr 3x3 64->64", 1.0, 1, 64, 64, 3, 1, h4, w4),
+        s("gru.zr 3x3 241->128", 1.0, 1, 241, 128, 3, 1, h4, w4),
+        s("gru.q 3x3 241->64", 1.0, 1, 241, 64, 3, 1, h4, w4),
+        s("head 3x3 64->256", 1.0, 1, 64, 256, 3, 1, h4, w4),
+        s("head 3x3 256->1", 1.0, 1, 256, 1, 3, 1, h4, w4),
     ]
 }
 
@@ -86,20 +135,29 @@ fn network_shapes(views: usize, height: usize, width: usize) -> Vec<Shape> {
 /// x `width` with `views` images and `iterations` GRU iterations in all
 /// (both stages): the encoders once, the update block once per iteration.
 pub fn network_conv_flop(views: usize, height: usize, width: usize, iterations: usize) -> f64 {
-    network_shapes(views, height, width)
-        .iter()
-        .map(|s| {
-            let per_iteration = ["update.", "gru.", "head"]
-                .iter()
-                .any(|p| s.name.starts_with(p));
-            s.flop()
-                * if per_iteration {
-                    iterations as f64
-                } else {
-                    1.0
-                }
-        })
-        .sum()
+    let (encoders, update) = network_conv_flop_split(views, height, width, iterations);
+    encoders + update
+}
+
+/// [`network_conv_flop`] as (encoders, update block).
+pub fn network_conv_flop_split(
+    views: usize,
+    height: usize,
+    width: usize,
+    iterations: usize,
+) -> (f64, f64) {
+    let (mut encoders, mut update) = (0.0, 0.0);
+    for s in network_shapes(views, height, width) {
+        let per_iteration = ["update.", "gru.", "head"]
+            .iter()
+            .any(|p| s.name.starts_with(p));
+        if per_iteration {
+            update += s.flop() * s.uses * iterations as f64;
+        } else {
+            encoders += s.flop() * s.uses;
+        }
+    }
+    (encoders, update)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -51,6 +51,7 @@ use mvsflow_nodes::net::encoder::Norm;
 use mvsflow_nodes::net::forward::{NetConfig, forward};
 use mvsflow_nodes::net::inputs::prepare;
 use mvsflow_nodes::net::model::CerMvs;
+use mvsflow_nodes::net::profile;
 use mvsflow_nodes::scene::ViewSet;
 use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
@@ -270,9 +271,16 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
         Ok(t.elapsed().as_secs_f64())
     };
     run()?; // warm-up: kernel compilation on wgpu, allocator pools
+    // The op-class split of the timed runs (meaningful on the CPU, where
+    // every op has finished when it returns).
+    profile::take();
+    profile::enable(true);
     let times = (0..repeats.max(1))
         .map(|_| run())
-        .collect::<Result<Vec<_>, _>>()?;
+        .collect::<Result<Vec<_>, _>>();
+    profile::enable(false);
+    let times = times?;
+    let split = profile::take();
 
     // The correlation volume alone (both stages' level 0 over all
     // neighbours), fused and composed.
@@ -360,6 +368,28 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
     // Both stages of 8 iterations; the convolutions are nearly all of the
     // arithmetic (correlation and the rest are memory-bound).
     let conv_gflop = conv_bench::network_conv_flop(neighbours + 1, height, width, 16) / 1e9;
+    let (encoder_gflop, update_gflop) =
+        conv_bench::network_conv_flop_split(neighbours + 1, height, width, 16);
+    let runs = times.len() as f64;
+    let total: f64 = times.iter().sum::<f64>() / runs;
+    let class = |seconds: f64, gflop: Option<f64>| {
+        let seconds = seconds / runs;
+        let mut j = serde_json::json!({"seconds": seconds, "share": seconds / total});
+        if let Some(g) = gflop {
+            j["conv_gflop"] = (g / 1e9).into();
+            j["gflops"] = (g / 1e9 / seconds).into();
+            j["fraction_of_peak"] = (g / 1e9 / seconds / peak).into();
+        }
+        j
+    };
+    let accounted = split.encoders + split.correlation + split.update_convs + split.update_other;
+    let breakdown = serde_json::json!({
+        "encoders": class(split.encoders, Some(encoder_gflop)),
+        "correlation": class(split.correlation, None),
+        "update_convs": class(split.update_convs, Some(update_gflop)),
+        "update_other": class(split.update_other, None),
+        "rest": class((total * runs - accounted).max(0.0), None),
+    });
     let json = serde_json::json!({
         "bench": "cer-mvs forward, 2 stages x 8 iterations",
         "height": height,
@@ -374,6 +404,7 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
         "fma_peak_vector": vector,
         "fraction_of_peak": conv_gflop / seconds / peak,
         "runs": times,
+        "breakdown": breakdown,
         "correlation_seconds": corr_auto,
         "correlation_composed_seconds": corr_composed,
         "gru_gate_conv_seconds": conv_fast,
@@ -466,6 +497,7 @@ fn world(args: &Args) -> Result<(), String> {
 }
 
 fn main() -> ExitCode {
+    mvsflow_core::process::keep_freed_memory();
     let args = Args::parse();
     if let Some(spec) = &args.single_stitch {
         return report(stitch_bench::run_single(spec, args.repeats, args.threads));

@@ -73,17 +73,21 @@ fn pad(x: &[f32], g: &Geometry) -> Padded {
     let plane = g.height * g.width;
     let (top, left) = (g.pad[0], g.pad[1]);
     let row_group = g.c_in * wp;
-    // Only the border is zeroed: the buffer is reused.
-    data[..top * row_group].fill(0.0);
-    data[(top + g.height) * row_group..].fill(0.0);
-    for y in 0..g.height {
-        for c in 0..g.c_in {
-            let row = &mut data[((top + y) * g.c_in + c) * wp..][..wp];
-            row[..left].fill(0.0);
-            row[left..left + g.width].copy_from_slice(&x[c * plane + y * g.width..][..g.width]);
-            row[left + g.width..].fill(0.0);
-        }
-    }
+    // Only the border is zeroed: the buffer is reused. Rows in parallel:
+    // a large input's copy is several milliseconds on one core.
+    let (head, body) = data.split_at_mut(top * row_group);
+    head.fill(0.0);
+    let (body, tail) = body.split_at_mut(g.height * row_group);
+    tail.fill(0.0);
+    body.par_chunks_mut(row_group)
+        .enumerate()
+        .for_each(|(y, group)| {
+            for (c, row) in group.chunks_exact_mut(wp).enumerate() {
+                row[..left].fill(0.0);
+                row[left..left + g.width].copy_from_slice(&x[c * plane + y * g.width..][..g.width]);
+                row[left + g.width..].fill(0.0);
+            }
+        });
     Padded { data, wp }
 }
 
@@ -185,14 +189,18 @@ pub(super) fn conv2d_direct(
     g: &Geometry,
 ) -> Vec<f32> {
     let out_plane = g.out_h * g.out_w;
-    let mut out = vec![0.0f32; g.batch * g.c_out * out_plane];
+    let len = g.batch * g.c_out * out_plane;
+    // Not zeroed: every value is written exactly once below (each job
+    // writes its block's channels of one output row, every column).
+    let mut out: Vec<f32> = Vec::with_capacity(len);
     let blocks = g.c_out.div_ceil(CO_BLOCK);
     let in_image = g.c_in * g.height * g.width;
     let taps = g.kh * g.kw;
     let row_blocks = g.out_w.div_ceil(PX);
     for b in 0..g.batch {
         let padded = pad(&input[b * in_image..][..in_image], g);
-        let dst_addr = out[b * g.c_out * out_plane..].as_mut_ptr() as usize;
+        // SAFETY: the offset is inside the capacity (image b's planes).
+        let dst_addr = unsafe { out.as_mut_ptr().add(b * g.c_out * out_plane) } as usize;
         (0..blocks * g.out_h).into_par_iter().for_each(|job| {
             let (blk, oy) = (job / g.out_h, job % g.out_h);
             let weights = &packed[blk * g.c_in * taps * CO_BLOCK..][..g.c_in * taps * CO_BLOCK];
@@ -227,6 +235,10 @@ pub(super) fn conv2d_direct(
             }
         });
     }
+    // SAFETY: the jobs wrote all `len` values (every image, channel block,
+    // channel of the block, output row and column), and f32 has no invalid
+    // bit patterns.
+    unsafe { out.set_len(len) };
     out
 }
 

@@ -95,6 +95,22 @@ pub fn conv2d_path(conv: &Conv2d, x: Tensor<4>, path: ConvPath) -> Tensor<4> {
 /// output channels, so the input is unfolded once and one GEMM with more
 /// rows runs. Exact: each output channel is its own dot products.
 pub fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
+    let all = conv2d_stacked_whole(convs, x);
+    let mut start = 0;
+    convs
+        .iter()
+        .map(|c| {
+            let n = c.weight.dims()[0];
+            let part = all.clone().narrow(1, start, n);
+            start += n;
+            part
+        })
+        .collect()
+}
+
+/// [`conv2d_stacked`]'s outputs as one tensor, concatenated along the
+/// channels (as the stacked convolution computes them).
+pub fn conv2d_stacked_whole(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
     let same = convs.windows(2).all(|w| {
         let (a, b) = (w[0], w[1]);
         a.weight.dims()[1..] == b.weight.dims()[1..]
@@ -107,10 +123,9 @@ pub fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
     let geometry = convs.first().and_then(|c| fast_geometry(c, &x));
     let stack = same && convs.len() > 1 && path_from_env() == ConvPath::Auto;
     let Some(mut g) = geometry.filter(|_| stack) else {
-        return convs.iter().map(|c| conv2d(c, x.clone())).collect();
+        return Tensor::cat(convs.iter().map(|c| conv2d(c, x.clone())).collect(), 1);
     };
-    let outs: Vec<usize> = convs.iter().map(|c| c.weight.dims()[0]).collect();
-    g.c_out = outs.iter().sum();
+    g.c_out = convs.iter().map(|c| c.weight.dims()[0]).sum();
     let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
     let bias = convs
         .iter()
@@ -118,15 +133,7 @@ pub fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
         .collect::<Option<Vec<_>>>()
         .map(|b| Tensor::cat(b, 0));
     let bias = bias.unwrap_or_else(|| Tensor::<1>::zeros([g.c_out], &x.device()));
-    let all = differentiable(weight, bias, x, g);
-    let mut start = 0;
-    outs.iter()
-        .map(|&n| {
-            let part = all.clone().narrow(1, start, n);
-            start += n;
-            part
-        })
-        .collect()
+    differentiable(weight, bias, x, g)
 }
 
 /// The bias of `conv`, or a constant zero one (its gradient goes nowhere).

@@ -1,0 +1,261 @@
+//! Fused elementwise ops of the network for CPU inference: each is one
+//! multithreaded pass over its tensors where the burn composition it
+//! replaces makes several single-threaded passes, each with a fresh output
+//! buffer (instance norm alone is a mean, a variance, a subtraction, a
+//! square root, a division and then a ReLU).
+//!
+//! They run on the CPU backend without autodiff (inference); under autodiff
+//! (training) and on wgpu the burn compositions run, and they stay the
+//! reference: the tests compare the two. Values are computed as the
+//! compositions compute them (same operations in the same order, f32),
+//! except instance norm's statistics, accumulated in f64 (the composition
+//! accumulates in f32; the difference is within the parity tolerances).
+
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::tensor::{DType, Tensor, TensorData};
+use rayon::prelude::*;
+use std::mem::MaybeUninit;
+
+use crate::tensor::device::on_cpu;
+use crate::tensor::flex::{contiguous_f32, slice};
+
+/// Whether the fused ops run for `t`: f32 on the CPU, no autodiff.
+pub fn available<const D: usize>(t: &Tensor<D>) -> bool {
+    let device = t.device();
+    t.dtype() == DType::F32 && on_cpu(&device) && !device.is_autodiff()
+}
+
+/// The ops, on the CPU backend.
+#[backend_extension(Flex)]
+pub trait HostOps: Backend {
+    /// Instance norm of (B, C, H, W) over each plane (biased variance,
+    /// `eps`), then ReLU when `relu`.
+    fn instance_norm(x: FloatTensor<Self>, eps: f64, relu: bool) -> FloatTensor<Self>;
+    /// The ConvGRU's gates: `zr` (B, 2·N, H, W) the pre-activations of z and
+    /// r, `h` (B, N, H, W) the state, `hx` (B, N + C, H, W) the state and
+    /// the input: (B, N + N + C, H, W) = [σ(z) | σ(r)·h | hx without h].
+    fn gru_gates(
+        zr: FloatTensor<Self>,
+        h: FloatTensor<Self>,
+        hx: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+    /// The ConvGRU's new state `h + z·(tanh(q) − h)`, all (B, N, H, W).
+    fn gru_blend(
+        h: FloatTensor<Self>,
+        z: FloatTensor<Self>,
+        q: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+}
+
+/// Values per parallel piece of the elementwise ops.
+const PIECE: usize = 1 << 14;
+
+fn output(values: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+/// A vector of `len` values written by `fill` (not zeroed first: the
+/// outputs are tens of megabytes, and zeroing would be one more pass).
+/// `fill` gets the whole uninitialised buffer and must write every value.
+fn written(len: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut v = Vec::with_capacity(len);
+    fill(&mut v.spare_capacity_mut()[..len]);
+    // SAFETY: `fill` wrote all `len` values (each op below writes every
+    // element of its output exactly once).
+    unsafe { v.set_len(len) };
+    v
+}
+
+impl HostOps for Flex {
+    fn instance_norm(x: FloatTensor<Self>, eps: f64, relu: bool) -> FloatTensor<Self> {
+        let x = contiguous_f32(x);
+        let shape = x.shape().to_vec();
+        let plane = shape[2] * shape[3];
+        let src = slice(&x);
+        let out = written(src.len(), |out| {
+            if plane > 0 {
+                out.par_chunks_mut(plane)
+                    .zip(src.par_chunks(plane))
+                    .for_each(|(dst, src)| instance_norm_plane(src, dst, eps, relu));
+            }
+        });
+        output(out, shape)
+    }
+
+    fn gru_gates(
+        zr: FloatTensor<Self>,
+        h: FloatTensor<Self>,
+        hx: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let [zr, h, hx] = [zr, h, hx].map(contiguous_f32);
+        let (zs, hs, xs) = (zr.shape().to_vec(), h.shape().to_vec(), hx.shape().to_vec());
+        let (b, n, c, plane) = (hs[0], hs[1], xs[1] - hs[1], hs[2] * hs[3]);
+        assert!(
+            zs[1] == 2 * n && xs[1] >= n && zs[0] == b && xs[0] == b,
+            "gru_gates: zr {zs:?}, h {hs:?}, hx {xs:?}"
+        );
+        let (zr, h, hx) = (slice(&zr), slice(&h), slice(&hx));
+        let per_image = (2 * n + c) * plane;
+        let out = written(b * per_image, |out| {
+            for (i, image) in out.chunks_mut(per_image.max(1)).enumerate() {
+                let (z, rest) = image.split_at_mut(n * plane);
+                let (rh, x) = rest.split_at_mut(n * plane);
+                let zr = &zr[i * 2 * n * plane..][..2 * n * plane];
+                let h = &h[i * n * plane..][..n * plane];
+                let (zs, rs) = zr.split_at(n * plane);
+                z.par_chunks_mut(PIECE)
+                    .zip(zs.par_chunks(PIECE))
+                    .for_each(|(d, s)| {
+                        for (d, &s) in d.iter_mut().zip(s) {
+                            d.write(sigmoid(s));
+                        }
+                    });
+                rh.par_chunks_mut(PIECE)
+                    .zip(rs.par_chunks(PIECE).zip(h.par_chunks(PIECE)))
+                    .for_each(|(d, (r, h))| {
+                        for ((d, &r), &h) in d.iter_mut().zip(r).zip(h) {
+                            d.write(sigmoid(r) * h);
+                        }
+                    });
+                let src = &hx[(i * (n + c) + n) * plane..][..c * plane];
+                for (d, &s) in x.iter_mut().zip(src) {
+                    d.write(s);
+                }
+            }
+        });
+        output(out, vec![b, 2 * n + c, hs[2], hs[3]])
+    }
+
+    fn gru_blend(
+        h: FloatTensor<Self>,
+        z: FloatTensor<Self>,
+        q: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let [h, z, q] = [h, z, q].map(contiguous_f32);
+        let shape = h.shape().to_vec();
+        assert!(
+            z.shape().to_vec() == shape && q.shape().to_vec() == shape,
+            "gru_blend: shapes differ"
+        );
+        let (h, z, q) = (slice(&h), slice(&z), slice(&q));
+        let out = written(h.len(), |out| {
+            out.par_chunks_mut(PIECE)
+                .zip(h.par_chunks(PIECE))
+                .zip(z.par_chunks(PIECE).zip(q.par_chunks(PIECE)))
+                .for_each(|((d, h), (z, q))| {
+                    for (((d, &h), &z), &q) in d.iter_mut().zip(h).zip(z).zip(q) {
+                        d.write(h + z * (q.tanh() - h));
+                    }
+                });
+        });
+        output(out, shape)
+    }
+}
+
+/// The logistic function `1 / (1 + exp(-x))` (burn composes it from exp
+/// and log; the two agree to about an ulp).
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn instance_norm_plane(src: &[f32], dst: &mut [MaybeUninit<f32>], eps: f64, relu: bool) {
+    let n = src.len() as f64;
+    let mean = src.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = src
+        .iter()
+        .map(|&v| {
+            let d = v as f64 - mean;
+            d * d
+        })
+        .sum::<f64>()
+        / n;
+    let (mean, std) = (mean as f32, (var + eps).sqrt() as f32);
+    for (d, &v) in dst.iter_mut().zip(src) {
+        let y = (v - mean) / std;
+        d.write(if relu { y.max(0.0) } else { y });
+    }
+}
+
+/// Instance norm (then ReLU when `relu`) of `x`; call where [`available`].
+pub fn instance_norm(x: Tensor<4>, eps: f64, relu: bool) -> Tensor<4> {
+    Tensor::from_dispatch(<Dispatch as HostOps>::instance_norm(
+        x.into_dispatch(),
+        eps,
+        relu,
+    ))
+}
+
+/// [`HostOps::gru_gates`]; call where [`available`].
+pub fn gru_gates(zr: Tensor<4>, h: Tensor<4>, hx: Tensor<4>) -> Tensor<4> {
+    Tensor::from_dispatch(<Dispatch as HostOps>::gru_gates(
+        zr.into_dispatch(),
+        h.into_dispatch(),
+        hx.into_dispatch(),
+    ))
+}
+
+/// [`HostOps::gru_blend`]; call where [`available`].
+pub fn gru_blend(h: Tensor<4>, z: Tensor<4>, q: Tensor<4>) -> Tensor<4> {
+    Tensor::from_dispatch(<Dispatch as HostOps>::gru_blend(
+        h.into_dispatch(),
+        z.into_dispatch(),
+        q.into_dispatch(),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::activation::relu;
+    use burn::tensor::{Device, Distribution};
+
+    #[test]
+    fn instance_norm_matches_composition() {
+        let device = Device::flex();
+        // A plane offset far from zero: the variance must not cancel.
+        let x =
+            Tensor::<4>::random([2, 3, 11, 17], Distribution::Uniform(-1.0, 1.0), &device) + 40.0;
+        assert!(available(&x));
+        for with_relu in [false, true] {
+            let ours = instance_norm(x.clone(), 1e-5, with_relu).into_data();
+            let mut reference = crate::net::encoder::instance_norm(x.clone());
+            if with_relu {
+                reference = relu(reference);
+            }
+            let reference = reference.into_data();
+            assert_eq!(ours.shape, reference.shape);
+            let (a, b) = (
+                ours.to_vec::<f32>().unwrap(),
+                reference.to_vec::<f32>().unwrap(),
+            );
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            // f64 statistics against f32 ones of values near 40.
+            assert!(worst < 1e-4, "relu {with_relu}: worst difference {worst}");
+            if with_relu {
+                assert!(a.iter().all(|&v| v >= 0.0));
+            }
+        }
+    }
+
+    #[test]
+    fn gates_lay_out_z_rh_and_x() {
+        let device = Device::flex();
+        let t = |v: Vec<f32>, c| Tensor::<4>::from_data(TensorData::new(v, [1, c, 1, 2]), &device);
+        // N = 1, C = 2: zr = [z | r], h, hx = [h | x0 x1].
+        let zr = t(vec![0.0, 100.0, -100.0, 0.0], 2);
+        let h = t(vec![3.0, 5.0], 1);
+        let hx = t(vec![3.0, 5.0, 7.0, 8.0, 9.0, 10.0], 3);
+        let out = gru_gates(zr, h, hx).into_data();
+        assert_eq!(out.shape, vec![1, 4, 1, 2]);
+        let v = out.to_vec::<f32>().unwrap();
+        assert_eq!(&v[..2], &[0.5, 1.0]); // σ(z)
+        assert!(v[2].abs() < 1e-30 && v[3] == 2.5, "σ(r)·h: {:?}", &v[2..4]); // r = -100, 0
+        assert_eq!(&v[4..], &[7.0, 8.0, 9.0, 10.0]); // x
+    }
+}
