@@ -47,6 +47,15 @@ pub trait HostOps: Backend {
         z: FloatTensor<Self>,
         q: FloatTensor<Self>,
     ) -> FloatTensor<Self>;
+    /// One pyramid level's lookup: `index` (B, 1, H, W) the hypothesis
+    /// index at level 0, `level` (B, N, D, H, W); (B, N, 2R+1, H, W) with
+    /// tap t sampled at `index / 2^l + t − R`, linear along D, zero outside.
+    fn pyramid_lookup(
+        index: FloatTensor<Self>,
+        level: FloatTensor<Self>,
+        level_index: usize,
+        radius: usize,
+    ) -> FloatTensor<Self>;
 }
 
 /// Values per parallel piece of the elementwise ops.
@@ -152,6 +161,68 @@ impl HostOps for Flex {
         });
         output(out, shape)
     }
+
+    fn pyramid_lookup(
+        index: FloatTensor<Self>,
+        level: FloatTensor<Self>,
+        level_index: usize,
+        radius: usize,
+    ) -> FloatTensor<Self> {
+        let [index, level] = [index, level].map(contiguous_f32);
+        let s = level.shape().to_vec();
+        let shape = [s[0], s[1], s[2], s[3], s[4]];
+        let (i, l) = (slice(&index), slice(&level));
+        assert_eq!(
+            i.len(),
+            s[0] * s[3] * s[4],
+            "pyramid_lookup: index {:?}",
+            index.shape()
+        );
+        let len = s[0] * s[1] * (2 * radius + 1) * s[3] * s[4];
+        let out = written(len, |out| {
+            lookup_level(i, l, shape, level_index, radius, out)
+        });
+        output(out, vec![s[0], s[1], 2 * radius + 1, s[3], s[4]])
+    }
+}
+
+/// [`HostOps::pyramid_lookup`] on host slices: for every pixel the same
+/// f32 operations as the composed lookup (`pyramid.rs`), in its order.
+fn lookup_level(
+    index: &[f32],
+    level: &[f32],
+    shape: [usize; 5],
+    level_index: usize,
+    radius: usize,
+    out: &mut [MaybeUninit<f32>],
+) {
+    let [_, n, count, h, w] = shape;
+    let plane = h * w;
+    let samples = 2 * radius + 1;
+    let scale = (1u64 << level_index) as f32;
+    let last = count as i64 - 1;
+    // One piece per (image, neighbour, tap): a plane of the output.
+    out.par_chunks_mut(plane.max(1))
+        .enumerate()
+        .for_each(|(piece, dst)| {
+            let (bn, t) = (piece / samples, piece % samples);
+            let image = bn / n.max(1);
+            let tap = t as f32 - radius as f32;
+            let volume = &level[bn * count * plane..][..count * plane];
+            let index = &index[image * plane..][..plane];
+            for (p, d) in dst.iter_mut().enumerate() {
+                let position = index[p] / scale + tap;
+                let i0 = position.floor();
+                let frac = position - i0;
+                let i0 = i0 as i64;
+                let at = |i: i64, weight: f32| {
+                    let inside = (0..=last).contains(&i);
+                    let v = volume[i.clamp(0, last) as usize * plane + p];
+                    v * if inside { weight } else { 0.0 }
+                };
+                d.write(at(i0, -frac + 1.0) + at(i0 + 1, frac));
+            }
+        });
 }
 
 /// The logistic function `1 / (1 + exp(-x))` (burn composes it from exp
@@ -196,6 +267,21 @@ pub fn gru_gates(zr: Tensor<4>, h: Tensor<4>, hx: Tensor<4>) -> Tensor<4> {
     ))
 }
 
+/// [`HostOps::pyramid_lookup`]; call where [`available`].
+pub fn pyramid_lookup(
+    index: Tensor<4>,
+    level: Tensor<5>,
+    level_index: usize,
+    radius: usize,
+) -> Tensor<5> {
+    Tensor::from_dispatch(<Dispatch as HostOps>::pyramid_lookup(
+        index.into_dispatch(),
+        level.into_dispatch(),
+        level_index,
+        radius,
+    ))
+}
+
 /// [`HostOps::gru_blend`]; call where [`available`].
 pub fn gru_blend(h: Tensor<4>, z: Tensor<4>, q: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as HostOps>::gru_blend(
@@ -225,10 +311,10 @@ mod tests {
                 reference = relu(reference);
             }
             let reference = reference.into_data();
-            assert_eq!(ours.shape, reference.shape);
+            assert_eq!(ours.shape(), reference.shape());
             let (a, b) = (
-                ours.to_vec::<f32>().unwrap(),
-                reference.to_vec::<f32>().unwrap(),
+                ours.try_to_vec::<f32>().unwrap(),
+                reference.try_to_vec::<f32>().unwrap(),
             );
             let worst = a
                 .iter()
@@ -252,8 +338,8 @@ mod tests {
         let h = t(vec![3.0, 5.0], 1);
         let hx = t(vec![3.0, 5.0, 7.0, 8.0, 9.0, 10.0], 3);
         let out = gru_gates(zr, h, hx).into_data();
-        assert_eq!(out.shape, vec![1, 4, 1, 2]);
-        let v = out.to_vec::<f32>().unwrap();
+        assert_eq!(out.shape().to_vec(), vec![1, 4, 1, 2]);
+        let v = out.try_to_vec::<f32>().unwrap();
         assert_eq!(&v[..2], &[0.5, 1.0]); // σ(z)
         assert!(v[2].abs() < 1e-30 && v[3] == 2.5, "σ(r)·h: {:?}", &v[2..4]); // r = -100, 0
         assert_eq!(&v[4..], &[7.0, 8.0, 9.0, 10.0]); // x

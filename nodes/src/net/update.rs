@@ -213,10 +213,10 @@ mod tests {
         assert!(host_ops::available(&h));
         let fused = gru.forward(h.clone(), x.clone()).into_data();
         let composed = gru.forward_composed(h, x).into_data();
-        assert_eq!(fused.shape, composed.shape);
+        assert_eq!(fused.shape(), composed.shape());
         let (a, b) = (
-            fused.to_vec::<f32>().unwrap(),
-            composed.to_vec::<f32>().unwrap(),
+            fused.try_to_vec::<f32>().unwrap(),
+            composed.try_to_vec::<f32>().unwrap(),
         );
         let worst = a
             .iter()
@@ -235,11 +235,11 @@ mod tests {
             let disp = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.0, 0.1), &device);
             let ours = disparity_features(disp.clone()).into_data();
             let reference = disparity_features_unfold(disp).into_data();
-            assert_eq!(ours.shape, reference.shape);
+            assert_eq!(ours.shape(), reference.shape());
             // Same subtractions and products of the same values: exact.
             assert_eq!(
-                ours.to_vec::<f32>().unwrap(),
-                reference.to_vec::<f32>().unwrap()
+                ours.try_to_vec::<f32>().unwrap(),
+                reference.try_to_vec::<f32>().unwrap()
             );
         }
     }

@@ -61,14 +61,19 @@ pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Vec<f32> {
 /// together: (hp, c_in, wp), so the rows one output row reads are a few
 /// contiguous regions (not c_in·kh pages apart), with `slack` values after
 /// it so a microkernel call past the end of a row reads inside the buffer.
-struct Padded {
-    data: Vec<f32>,
-    wp: usize,
+pub(super) struct Padded {
+    pub(super) data: Vec<f32>,
+    pub(super) wp: usize,
 }
 
+/// [`pad_with_slack`] with the slack this kernel's microkernel needs.
 fn pad(x: &[f32], g: &Geometry) -> Padded {
+    pad_with_slack(x, g, PX * g.stride[1] + (g.kw - 1) * g.dilation[1] + 1)
+}
+
+/// The padded input of one image with `slack` values after it.
+pub(super) fn pad_with_slack(x: &[f32], g: &Geometry, slack: usize) -> Padded {
     let (hp, wp) = (g.height + 2 * g.pad[0], g.width + 2 * g.pad[1]);
-    let slack = PX * g.stride[1] + (g.kw - 1) * g.dilation[1] + 1;
     let mut data = take_buffer(g.c_in * hp * wp + slack);
     let plane = g.height * g.width;
     let (top, left) = (g.pad[0], g.pad[1]);

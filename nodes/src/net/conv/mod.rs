@@ -18,6 +18,7 @@ use burn::tensor::{DType, Tensor, TensorData};
 mod autodiff;
 mod direct;
 mod gemm;
+mod narrow;
 #[cfg(test)]
 mod tests;
 
@@ -237,6 +238,8 @@ fn conv_on_host(
     if path != ConvPath::Gemm && direct::suits(g) {
         let packed = direct::pack_weights(weight, g);
         direct::conv2d_direct(input, &packed, bias, g)
+    } else if path != ConvPath::Gemm && narrow::suits(g) {
+        narrow::conv2d_narrow(input, weight, bias, g)
     } else {
         conv2d_host(input, weight, bias, g)
     }

@@ -117,13 +117,45 @@ impl CorrelationPyramid {
     /// along the hypothesis axis, zero outside `[0, D_l - 1]` (reference
     /// `bilinear_sampler1`, i.e. `grid_sample` with align_corners and zero padding).
     pub fn lookup(&self, disparity: Tensor<4>) -> Tensor<5> {
-        let h = &self.hypotheses;
         let [batch, _, height, width] = disparity.dims();
-        let device = disparity.device();
-        let index = (disparity - h.origin.clone())
+        let index = self.level0_index(disparity);
+        if crate::net::host_ops::available(&index) {
+            // The same values in one pass per level (CPU inference).
+            let parts = (self.levels.iter().enumerate())
+                .map(|(l, level)| {
+                    crate::net::host_ops::pyramid_lookup(
+                        index.clone(),
+                        level.clone(),
+                        l,
+                        self.lookup_radius,
+                    )
+                })
+                .collect();
+            return Tensor::cat(parts, 2);
+        }
+        self.lookup_composed(index, batch, height, width)
+    }
+
+    /// `c = max((d - origin)/incr + D/2, 0)`, the level-0 hypothesis index
+    /// of disparity `d` (B, 1, h, w).
+    pub(crate) fn level0_index(&self, disparity: Tensor<4>) -> Tensor<4> {
+        let h = &self.hypotheses;
+        (disparity - h.origin.clone())
             .div_scalar(h.increment)
             .add_scalar((h.count / 2) as f64)
-            .clamp_min(0.0);
+            .clamp_min(0.0)
+    }
+
+    /// The lookup of level-0 hypothesis `index` (B, 1, h, w) composed from
+    /// burn ops: autodiff, wgpu, and the reference of the fused CPU path.
+    pub(crate) fn lookup_composed(
+        &self,
+        index: Tensor<4>,
+        batch: usize,
+        height: usize,
+        width: usize,
+    ) -> Tensor<5> {
+        let device = index.device();
         let index = index.unsqueeze_dim::<5>(2);
         let samples = 2 * self.lookup_radius + 1;
         let taps: Vec<f32> = (0..samples)

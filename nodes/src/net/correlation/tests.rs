@@ -1,5 +1,6 @@
 use super::*;
 use crate::tensor::parity::{Recorded, Vectors, check, host_f32};
+use burn::tensor::Distribution;
 
 fn tensor<const D: usize>(r: &Recorded, device: &Device) -> Tensor<D> {
     r.try_tensor(device).expect("rank of the recorded tensor")
@@ -511,6 +512,30 @@ fn pyramid_pools_pairs_and_floors_odd_counts() {
     assert_eq!(pyramid.levels[2].dims(), [1, 2, 11, 2, 3]);
     // 11 -> 5 floors.
     assert_eq!(pool_hypotheses(pyramid.levels[2].clone()).dims()[2], 5);
+}
+
+/// The fused CPU lookup equals the composed one exactly (same f32
+/// operations), over images, neighbours, levels, borders and disparities
+/// far outside the hypotheses.
+#[test]
+fn fused_lookup_matches_composed() {
+    let dev = Device::flex();
+    let (b, n, d, h, w) = (2, 3, 16, 5, 7);
+    let volume = Tensor::<5>::random([b, n, d, h, w], Distribution::Uniform(-1.0, 1.0), &dev);
+    let origin = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.0, 0.2), &dev);
+    let hyp = Hypotheses {
+        origin,
+        count: d,
+        increment: 0.013,
+    };
+    let pyramid = CorrelationPyramid::from_volume(volume, hyp, 3, 4);
+    let disparity = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(-0.3, 0.5), &dev);
+    assert!(crate::net::host_ops::available(&disparity));
+    let fused = host(pyramid.lookup(disparity.clone()));
+    let index = pyramid.level0_index(disparity);
+    let composed = host(pyramid.lookup_composed(index, b, h, w));
+    assert_eq!(fused.len(), b * n * 27 * h * w);
+    assert_eq!(fused, composed);
 }
 
 /// With volume value = hypothesis index, a lookup returns its own sampling
