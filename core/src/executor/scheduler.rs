@@ -410,6 +410,7 @@ impl<'g> Scheduler<'g> {
         let tx = self.tx.clone();
         let train = self.train;
         let budget = self.opts.memory_budget.zip(self.items_budget());
+        let fixed_store = self.opts.feature_store.is_some();
         let job = move || {
             let start = Instant::now();
             let ctx = RunCtx {
@@ -431,7 +432,7 @@ impl<'g> Scheduler<'g> {
                 (NodeImpl::Map(m), TaskInput::Item(inputs)) => {
                     match (budget, m.working_memory(inputs)) {
                         (Some((total, room)), Some(need)) if need > room => {
-                            Err(over_budget(need, room, total))
+                            Err(over_budget(need, room, total, fixed_store))
                         }
                         _ => m.run(&ctx, inputs),
                     }
@@ -646,12 +647,18 @@ impl Drop for NodePool {
 /// The error of an item that needs more working memory than the budget
 /// leaves for the items in flight: what it needs and the budget that
 /// would hold it (the per-image store keeps its share of any budget).
-fn over_budget(need: u64, room: u64, total: u64) -> NodeError {
+/// The error of an item that needs `need` bytes where the items have
+/// `room` of the `total` budget. The store takes a share of the budget, so
+/// the budget to suggest is scaled by need/room, unless `--feature-store`
+/// fixed its size: then the store stays and the items need `need` beside it.
+fn over_budget(need: u64, room: u64, total: u64, fixed_store: bool) -> NodeError {
     use crate::output::human_bytes;
     let store = total.saturating_sub(room);
-    // The items get what the store leaves: scale the budget by need/room.
-    let share = room as f64 / total.max(1) as f64;
-    let wanted = need as f64 / share.max(1e-9);
+    let wanted = if fixed_store {
+        (need + store) as f64
+    } else {
+        need as f64 / (room as f64 / total.max(1) as f64).max(1e-9)
+    };
     let wanted = if wanted < 1e9 {
         format!("{}M", (wanted / 1e6).ceil().max(1.0))
     } else {
@@ -666,4 +673,23 @@ fn over_budget(need: u64, room: u64, total: u64) -> NodeError {
         human_bytes(total),
         human_bytes(store)
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::over_budget;
+
+    #[test]
+    fn over_budget_suggests_a_budget_that_fits() {
+        // The store takes half of a 1 GB budget; 2 GB needed: 4 GB (the
+        // store grows with the budget).
+        let e = over_budget(2_000_000_000, 500_000_000, 1_000_000_000, false).to_string();
+        assert!(e.contains("--memory-budget 4G or more"), "{e}");
+        // --feature-store fixed the store at 900 MB: it stays, so 2.9 GB.
+        let e = over_budget(2_000_000_000, 100_000_000, 1_000_000_000, true).to_string();
+        assert!(e.contains("--memory-budget 3G or more"), "{e}");
+        // A store as large as the budget leaves no room: still a finite budget.
+        let e = over_budget(5_000_000, 0, 8_000_000, true).to_string();
+        assert!(e.contains("--memory-budget 13M or more"), "{e}");
+    }
 }

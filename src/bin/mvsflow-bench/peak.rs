@@ -3,10 +3,13 @@
 //! accumulators, more than the FMA latency times the FMA ports, so the
 //! ports never wait), on the widest vectors the CPU has (AVX-512, AVX2, or
 //! scalar), and the peak is their total FLOP over the slowest thread's
-//! time. Achieved GFLOP/s of the network and of each convolution are
-//! reported as a fraction of it.
+//! time in the fastest of 7 trials. Achieved GFLOP/s of the network and of
+//! each convolution are reported as a fraction of it.
 
 use std::time::Instant;
+
+/// Timed trials; the fastest counts.
+const TRIALS: usize = 7;
 
 /// FLOP per microkernel iteration per lane: 12 accumulators x 2 (mul + add).
 const FLOP_PER_LANE: f64 = 24.0;
@@ -80,26 +83,34 @@ fn fma_scalar(iterations: u64) -> f32 {
 /// width it ran at (`avx512f`, `avx2+fma`, `scalar`).
 pub fn fma_peak_gflops(threads: usize) -> (f64, &'static str) {
     let threads = threads.max(1);
-    // Calibrate: iterations for about 0.2 s on one thread.
+    // Calibrate: iterations for about 0.1 s on one thread.
     let t = Instant::now();
     let (_, lanes) = kernel(std::hint::black_box(1 << 16));
     let per_iteration = t.elapsed().as_secs_f64() / (1 << 16) as f64;
-    let iterations = ((0.2 / per_iteration.max(1e-12)) as u64).max(1 << 16);
-    let slowest = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..threads)
-            .map(|_| {
-                s.spawn(move || {
-                    let t = Instant::now();
-                    std::hint::black_box(kernel(std::hint::black_box(iterations)));
-                    t.elapsed().as_secs_f64()
-                })
+    let iterations = ((0.1 / per_iteration.max(1e-12)) as u64).max(1 << 16);
+    // The best of several short trials: on a shared machine (a VM whose
+    // cores other tenants use, a clock that steps) one trial can land in a
+    // slow spell, and a peak measured low makes every fraction look better
+    // than it is.
+    let slowest = (0..TRIALS)
+        .map(|_| {
+            std::thread::scope(|s| {
+                let handles: Vec<_> = (0..threads)
+                    .map(|_| {
+                        s.spawn(move || {
+                            let t = Instant::now();
+                            std::hint::black_box(kernel(std::hint::black_box(iterations)));
+                            t.elapsed().as_secs_f64()
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or(f64::INFINITY))
+                    .fold(0.0, f64::max)
             })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or(f64::INFINITY))
-            .fold(0.0, f64::max)
-    });
+        })
+        .fold(f64::INFINITY, f64::min);
     let flop = iterations as f64 * FLOP_PER_LANE * lanes as f64 * threads as f64;
     let width = match lanes {
         16 => "avx512f",

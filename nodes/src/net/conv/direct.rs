@@ -40,20 +40,26 @@ pub(super) fn suits(g: &Geometry) -> bool {
     g.c_out >= 8 && available()
 }
 
-/// `weight` (c_out, c_in, kh, kw) as `[block][c_in][kh][kw][CO_BLOCK]`.
+/// `weight` (c_out, c_in, kh, kw) as `[block][c_in][kh][kw][CO_BLOCK]`,
+/// blocks in parallel (training packs every convolution's weights on every
+/// call, forward and backward).
 pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Vec<f32> {
     let blocks = g.c_out.div_ceil(CO_BLOCK);
     let taps = g.kh * g.kw;
-    let mut packed = vec![0.0f32; blocks * g.c_in * taps * CO_BLOCK];
-    for co in 0..g.c_out {
-        let (blk, lane) = (co / CO_BLOCK, co % CO_BLOCK);
-        for ci in 0..g.c_in {
-            for t in 0..taps {
-                packed[((blk * g.c_in + ci) * taps + t) * CO_BLOCK + lane] =
-                    weight[(co * g.c_in + ci) * taps + t];
+    let per_block = g.c_in * taps * CO_BLOCK;
+    let mut packed = vec![0.0f32; blocks * per_block];
+    packed
+        .par_chunks_mut(per_block.max(1))
+        .enumerate()
+        .for_each(|(blk, dst)| {
+            let lanes = CO_BLOCK.min(g.c_out - blk * CO_BLOCK);
+            for lane in 0..lanes {
+                let src = &weight[(blk * CO_BLOCK + lane) * g.c_in * taps..][..g.c_in * taps];
+                for (k, &v) in src.iter().enumerate() {
+                    dst[k * CO_BLOCK + lane] = v;
+                }
             }
-        }
-    }
+        });
     packed
 }
 
@@ -183,6 +189,9 @@ pub(super) fn input_gradient(weight: &[f32], dy: &[f32], g: &Geometry) -> Option
 
 /// Input channels per pass over an output row: their weights (c·kh·kw·16
 /// values, 18 KiB for 3x3) stay in L1 while the row's pixel blocks use them.
+/// (Jobs of several rows with the channel chunks outermost, which keep a
+/// chunk's weights and input rows cached across the rows, measured the
+/// same on the GRU's 241-channel convolutions, AMD EPYC, same run.)
 const CI_CHUNK: usize = 32;
 
 /// The convolution of NCHW `input` with weights packed by
