@@ -282,6 +282,39 @@ fn a_long_sharded_run_keeps_its_memory_flat() {
     );
 }
 
+/// `mvsflow-bench --scene` runs graphs/bench-scene.toml (both rescales,
+/// fusion, stitch) in a child and reports what the kernel measured of it,
+/// with the per-image store's summary: each image encoded once per
+/// resolution, the other uses reused.
+#[test]
+fn the_scene_benchmark_reports_cpu_seconds_and_memory_per_view() {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_mvsflow-bench"))
+        .args(["--scene", "--scene-views", "3", "--scene-size", "48x64"])
+        .args([
+            "--scene-neighbours",
+            "2",
+            "--scene-iterations",
+            "1",
+            "--threads",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    for key in [
+        "wall_seconds_per_view",
+        "cpu_seconds_per_view",
+        "user_seconds",
+    ] {
+        assert!(r[key].as_f64().is_some_and(|v| v > 0.0), "{key}: {r}");
+    }
+    assert!(r["peak_rss_bytes"].as_u64().unwrap() > 10 << 20, "{r}");
+    // 3 images at two resolutions: 6 encoder passes, 3 x 2 x 2 reuses.
+    let store = r["store"].as_str().unwrap_or_default();
+    assert!(store.contains("6 computed, 12 reused"), "{r}");
+}
+
 /// The memory-budget case of a large scene: 1920x1080 views with 10
 /// neighbours under `--memory-budget 2G` stop at the first view, before
 /// the network runs, saying what budget they need (the network needs

@@ -37,6 +37,16 @@
 //! cargo run --bin mvsflow-bench -- --stitch [--stitch-cases public,synthetic]
 //!     [--threads 2] [--repeats 3]
 //! ```
+//!
+//! With `--scene`, a whole scene instead (`graphs/bench-scene.toml`: 16
+//! views at 640x480, 10 neighbours, rescale 1 and 2, fusion and stitch) in
+//! a child `mvsflow`: wall, user and system seconds, CPU-seconds per view,
+//! peak resident memory, page faults:
+//!
+//! ```text
+//! cargo build --release --bin mvsflow && \
+//!   cargo run --release --bin mvsflow-bench -- --scene [--scene-views 16]
+//! ```
 
 use std::process::{Command, ExitCode};
 use std::time::Instant;
@@ -57,6 +67,7 @@ use mvsflow_nodes::synthetic::{SceneParams, SyntheticScene};
 
 mod conv_bench;
 mod peak;
+mod scene_bench;
 mod soak_bench;
 mod stitch_bench;
 mod world_bench;
@@ -155,6 +166,26 @@ struct Args {
     /// `--feature-store` of the `--soak` run (e.g. `4M`); none by default.
     #[arg(long)]
     soak_store: Option<String>,
+    /// Time a whole scene (`scene_bench.rs`): graphs/bench-scene.toml in a
+    /// child `mvsflow`, wall/user/system seconds, CPU-seconds per view,
+    /// peak RSS and page faults.
+    #[arg(long)]
+    scene: bool,
+    /// Views of the `--scene` scene.
+    #[arg(long, default_value_t = 16)]
+    scene_views: usize,
+    /// Image size HxW for `--scene` (rescale 2 runs the network at twice it).
+    #[arg(long, default_value = "480x640")]
+    scene_size: String,
+    /// Neighbours per view for `--scene`.
+    #[arg(long, default_value_t = 10)]
+    scene_neighbours: usize,
+    /// GRU iterations per stage for `--scene`.
+    #[arg(long, default_value_t = 8)]
+    scene_iterations: usize,
+    /// `--memory-budget` of the `--scene` run (e.g. `2G`); none by default.
+    #[arg(long)]
+    scene_budget: Option<String>,
     /// Internal: run one configuration in this process.
     #[arg(long, hide = true)]
     single: Option<String>,
@@ -507,6 +538,16 @@ fn main() -> ExitCode {
     }
     if let Some(spec) = &args.single {
         return report(run_single(spec, args.repeats));
+    }
+    if args.scene {
+        return report(scene_bench::run(&scene_bench::Scene {
+            views: args.scene_views,
+            size: &args.scene_size,
+            neighbours: args.scene_neighbours,
+            iterations: args.scene_iterations,
+            threads: args.threads,
+            budget: args.scene_budget.as_deref(),
+        }));
     }
     if args.soak {
         return report(soak_bench::run(&soak_bench::Soak {
