@@ -21,10 +21,14 @@ use std::mem::MaybeUninit;
 use crate::tensor::device::on_cpu;
 use crate::tensor::flex::{contiguous_f32, slice};
 
-/// Whether the fused ops run for `t`: f32 on the CPU, no autodiff.
+/// Whether the fused ops run for `t`: f32 on the CPU, no autodiff, and
+/// not turned off with `MVSFLOW_FUSED=0` (to compare against the
+/// compositions in one session, or to rule the fused ops out).
 pub fn available<const D: usize>(t: &Tensor<D>) -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let on = *ON.get_or_init(|| std::env::var("MVSFLOW_FUSED").as_deref() != Ok("0"));
     let device = t.device();
-    t.dtype() == DType::F32 && on_cpu(&device) && !device.is_autodiff()
+    on && t.dtype() == DType::F32 && on_cpu(&device) && !device.is_autodiff()
 }
 
 /// The ops, on the CPU backend.

@@ -40,15 +40,35 @@ pub(super) fn suits(g: &Geometry) -> bool {
     g.c_out >= 8 && available()
 }
 
+/// Packed weights whose first value sits on a 64-byte boundary, so each
+/// `CO_BLOCK` group of 16 values is one cache line: the microkernel loads
+/// it as two 8-lane vectors, and with the allocator's 16-byte alignment one
+/// of the two could straddle two lines (a split load takes a second load
+/// slot). No speed difference measured on AMD EPYC; it rules the split out.
+pub(super) struct Packed {
+    buf: Vec<f32>,
+    offset: usize,
+}
+
+impl std::ops::Deref for Packed {
+    type Target = [f32];
+
+    fn deref(&self) -> &[f32] {
+        &self.buf[self.offset..]
+    }
+}
+
 /// `weight` (c_out, c_in, kh, kw) as `[block][c_in][kh][kw][CO_BLOCK]`,
 /// blocks in parallel (training packs every convolution's weights on every
 /// call, forward and backward).
-pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Vec<f32> {
+pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Packed {
     let blocks = g.c_out.div_ceil(CO_BLOCK);
     let taps = g.kh * g.kw;
     let per_block = g.c_in * taps * CO_BLOCK;
-    let mut packed = vec![0.0f32; blocks * per_block];
-    packed
+    // 15 values of room to start on a 64-byte boundary.
+    let mut buf = vec![0.0f32; blocks * per_block + 15];
+    let offset = buf.as_ptr().align_offset(64).min(15);
+    buf[offset..offset + blocks * per_block]
         .par_chunks_mut(per_block.max(1))
         .enumerate()
         .for_each(|(blk, dst)| {
@@ -60,7 +80,7 @@ pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Vec<f32> {
                 }
             }
         });
-    packed
+    Packed { buf, offset }
 }
 
 /// The padded input of one image, row by row with the channels of a row
