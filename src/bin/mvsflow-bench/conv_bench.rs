@@ -48,6 +48,7 @@ impl Shape {
 /// The network's convolutions for `views` images of `height` x `width`
 /// (encoders on every view; the update block at 1/4 resolution, once per
 /// GRU iteration; the GRU's z and r gates as one stacked convolution).
+#[rustfmt::skip]
 fn network_shapes(views: usize, height: usize, width: usize) -> Vec<Shape> {
     let (h2, w2, h4, w4) = (height / 2, width / 2, height / 4, width / 4);
     // The feature encoder's layers run again in the context encoder, on
@@ -64,62 +65,13 @@ fn network_shapes(views: usize, height: usize, width: usize) -> Vec<Shape> {
         height,
         width,
     };
+    // One row per shape: name, uses, batch, c_in, c_out, kernel, stride, size.
     vec![
-        s(
-            "encoder.conv1 7x7/2 3->32",
-            both,
-            views,
-            3,
-            32,
-            7,
-            2,
-            height,
-            width,
-        ),
-        s(
-            "encoder.layer1 3x3 32->32",
-            4.0 * both,
-            views,
-            32,
-            32,
-            3,
-            1,
-            h2,
-            w2,
-        ),
-        s(
-            "encoder.layer2 3x3/2 32->64",
-            both,
-            views,
-            32,
-            64,
-            3,
-            2,
-            h2,
-            w2,
-        ),
-        s(
-            "encoder.layer2 1x1/2 32->64",
-            both,
-            views,
-            32,
-            64,
-            1,
-            2,
-            h2,
-            w2,
-        ),
-        s(
-            "encoder.layer2 3x3 64->64",
-            3.0 * both,
-            views,
-            64,
-            64,
-            3,
-            1,
-            h4,
-            w4,
-        ),
+        s("encoder.conv1 7x7/2 3->32", both, views, 3, 32, 7, 2, height, width),
+        s("encoder.layer1 3x3 32->32", 4.0 * both, views, 32, 32, 3, 1, h2, w2),
+        s("encoder.layer2 3x3/2 32->64", both, views, 32, 64, 3, 2, h2, w2),
+        s("encoder.layer2 1x1/2 32->64", both, views, 32, 64, 1, 2, h2, w2),
+        s("encoder.layer2 3x3 64->64", 3.0 * both, views, 64, 64, 3, 1, h4, w4),
         s("fnet.conv2 1x1 64->64", 1.0, views, 64, 64, 1, 1, h4, w4),
         s("cnet.conv2 1x1 64->128", 1.0, 1, 64, 128, 1, 1, h4, w4),
         s("update.corr 1x1 33->64", 1.0, 1, 33, 64, 1, 1, h4, w4),

@@ -13,8 +13,7 @@
 //! ```
 
 use std::io::Read;
-use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::Instant;
 
 use crate::{cpu_model, parse_size, simd};
@@ -73,48 +72,30 @@ fn wait_with_usage(mut child: std::process::Child) -> Result<(bool, Option<Usage
 
 pub fn run(s: &Scene) -> Result<serde_json::Value, String> {
     let (height, width) = parse_size(s.size)?;
-    let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
-    let mvsflow = exe.with_file_name("mvsflow");
-    if !mvsflow.is_file() {
-        return Err(format!(
-            "{} not found: build it first (`cargo build --release --bin mvsflow`)",
-            mvsflow.display()
-        ));
-    }
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = std::env::temp_dir().join(format!("mvsflow-scene-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    let mut cmd = Command::new(&mvsflow);
-    cmd.current_dir(root)
-        .args([
-            "run",
-            "graphs/bench-scene.toml",
-            "--no-progress",
-            "--no-report",
-        ])
-        .arg("--out")
-        .arg(&out)
-        .env("RAYON_NUM_THREADS", s.threads.to_string())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped());
-    for (k, v) in [
-        ("views", s.views.to_string()),
-        ("width", width.to_string()),
-        ("height", height.to_string()),
-        ("neighbours", s.neighbours.to_string()),
-        ("iterations", s.iterations.to_string()),
-        ("net_device", "cpu".to_string()),
-        ("stitch_device", "cpu".to_string()),
-    ] {
-        cmd.args(["--set", &format!("{k}={v}")]);
-    }
+    let (mut cmd, out) = crate::soak_bench::mvsflow_run(
+        "graphs/bench-scene.toml",
+        "scene",
+        s.threads,
+        &[],
+        &[
+            ("views", s.views.to_string()),
+            ("width", width.to_string()),
+            ("height", height.to_string()),
+            ("neighbours", s.neighbours.to_string()),
+            ("iterations", s.iterations.to_string()),
+            ("net_device", "cpu".to_string()),
+            ("stitch_device", "cpu".to_string()),
+        ],
+    )?;
+    // The store's summary is printed on stdout.
+    cmd.stdout(Stdio::piped());
     if let Some(b) = s.budget {
         cmd.args(["--memory-budget", b]);
     }
     let began = Instant::now();
     let mut child = cmd
         .spawn()
-        .map_err(|e| format!("cannot start {}: {e}", mvsflow.display()))?;
+        .map_err(|e| format!("cannot start mvsflow: {e}"))?;
     let read = |mut r: Box<dyn Read + Send>| {
         std::thread::spawn(move || {
             let mut text = String::new();

@@ -44,8 +44,17 @@ fn rss(pid: u32) -> Option<u64> {
     Some(kb * 1024)
 }
 
-pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
-    let (height, width) = parse_size(s.size)?;
+/// A `mvsflow run GRAPH` of the `mvsflow` binary beside this one, from the
+/// repository root, into a fresh temporary output folder named after
+/// `tag` (returned, for removal), with `RAYON_NUM_THREADS` = `threads`,
+/// `extra` arguments and `--set name=value` per `sets`; stderr piped.
+pub fn mvsflow_run(
+    graph: &str,
+    tag: &str,
+    threads: usize,
+    extra: &[&str],
+    sets: &[(&str, String)],
+) -> Result<(Command, std::path::PathBuf), String> {
     let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
     let mvsflow = exe.with_file_name("mvsflow");
     if !mvsflow.is_file() {
@@ -55,32 +64,38 @@ pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
         ));
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = std::env::temp_dir().join(format!("mvsflow-soak-{}", std::process::id()));
+    let out = std::env::temp_dir().join(format!("mvsflow-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let mut cmd = Command::new(&mvsflow);
     cmd.current_dir(root)
-        .args([
-            "run",
-            "graphs/demo.toml",
-            "--no-progress",
-            "--no-report",
-            "--shard",
-            "0/1",
-        ])
+        .args(["run", graph, "--no-progress", "--no-report"])
+        .args(extra)
         .arg("--out")
         .arg(&out)
-        .env("RAYON_NUM_THREADS", s.threads.to_string())
+        .env("RAYON_NUM_THREADS", threads.to_string())
         .stdout(Stdio::null())
         .stderr(Stdio::piped());
-    for (k, v) in [
-        ("views", s.views.to_string()),
-        ("width", width.to_string()),
-        ("height", height.to_string()),
-        ("neighbours", s.neighbours.to_string()),
-        ("iterations", s.iterations.to_string()),
-    ] {
+    for (k, v) in sets {
         cmd.args(["--set", &format!("{k}={v}")]);
     }
+    Ok((cmd, out))
+}
+
+pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
+    let (height, width) = parse_size(s.size)?;
+    let (mut cmd, out) = mvsflow_run(
+        "graphs/demo.toml",
+        "soak",
+        s.threads,
+        &["--shard", "0/1"],
+        &[
+            ("views", s.views.to_string()),
+            ("width", width.to_string()),
+            ("height", height.to_string()),
+            ("neighbours", s.neighbours.to_string()),
+            ("iterations", s.iterations.to_string()),
+        ],
+    )?;
     if let Some(b) = s.budget {
         cmd.args(["--memory-budget", b]);
     }
@@ -90,7 +105,7 @@ pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
     let began = Instant::now();
     let child = cmd
         .spawn()
-        .map_err(|e| format!("cannot start {}: {e}", mvsflow.display()))?;
+        .map_err(|e| format!("cannot start mvsflow: {e}"))?;
     let pid = child.id();
     let sampler = std::thread::spawn(move || {
         let mut samples = Vec::new();
