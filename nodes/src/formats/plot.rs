@@ -34,6 +34,32 @@ fn fonts() {
 
 pub type DrawResult = Result<(), Box<dyn Error>>;
 
+/// The running mean of a loss curve over a centred window of about 2 % of
+/// the points on each side (at least 2), skipping values that are not
+/// finite (NaN where a window holds none). One smoothing for `loss.png` and
+/// the report, so the two draw the same curve.
+pub fn running_mean(v: &[f64]) -> Vec<f64> {
+    let k = (v.len() / 50).max(2);
+    // Prefix sums and counts of the finite values.
+    let (mut sum, mut count) = (vec![0.0; v.len() + 1], vec![0usize; v.len() + 1]);
+    for (i, &x) in v.iter().enumerate() {
+        let finite = x.is_finite();
+        sum[i + 1] = sum[i] + if finite { x } else { 0.0 };
+        count[i + 1] = count[i] + usize::from(finite);
+    }
+    (0..v.len())
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(k), (i + k + 1).min(v.len()));
+            let n = count[b] - count[a];
+            if n > 0 {
+                (sum[b] - sum[a]) / n as f64
+            } else {
+                f64::NAN
+            }
+        })
+        .collect()
+}
+
 /// Draw on a `w` x `h` SVG; `None` when drawing failed.
 pub fn svg(
     (w, h): (u32, u32),
@@ -399,6 +425,23 @@ pub fn short_number(v: f64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn running_mean_is_centred_and_skips_non_finite_values() {
+        // 10 points: a window of 2 on each side.
+        let v: Vec<f64> = (0..10).map(f64::from).collect();
+        let m = super::running_mean(&v);
+        assert_eq!(m[5], 5.0); // 3..=7
+        assert_eq!(m[0], 1.0); // 0..=2
+        assert_eq!(m[9], 8.0); // 7..=9
+        let m = super::running_mean(&[1.0, f64::NAN, 3.0, f64::INFINITY, 5.0]);
+        assert_eq!(m[2], 3.0); // (1 + 3 + 5) / 3
+        assert!(
+            super::running_mean(&[f64::NAN; 3])
+                .iter()
+                .all(|x| x.is_nan())
+        );
+    }
 
     fn colored(img: &RgbImage, c: RGBColor) -> usize {
         img.pixels().filter(|p| p.0 == [c.0, c.1, c.2]).count()

@@ -1,6 +1,7 @@
 //! Training curves (`loss.csv` of `mvsflow train`) and an ablation's
 //! comparison (`results.json` of `mvsflow ablate`).
 
+use crate::formats::plot::running_mean;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -48,26 +49,6 @@ fn read_loss_csv(path: &Path) -> Option<LossLog> {
         log.seconds.push(num(t));
     }
     (!log.step.is_empty()).then_some(log)
-}
-
-/// Running mean over a window of about 2 % of the run (at least 5 steps).
-fn running_mean(v: &[f64]) -> Vec<f64> {
-    let w = (v.len() / 50).max(5);
-    let mut out = Vec::with_capacity(v.len());
-    let mut sum = 0.0;
-    let mut n = 0usize;
-    for i in 0..v.len() {
-        if v[i].is_finite() {
-            sum += v[i];
-            n += 1;
-        }
-        if i >= w && v[i - w].is_finite() {
-            sum -= v[i - w];
-            n -= 1;
-        }
-        out.push(if n > 0 { sum / n as f64 } else { f64::NAN });
-    }
-    out
 }
 
 fn zip(x: &[f64], y: &[f64]) -> Vec<(f64, f64)> {

@@ -9,18 +9,6 @@ use crate::formats::plot::{self, PALETTE, Series};
 
 const SIZE: (u32, u32) = (640, 360);
 
-/// Running mean over ~2 % of the steps on each side (at least 1).
-fn running_mean(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
-    let k = (points.len() / 50).max(1);
-    (0..points.len())
-        .map(|i| {
-            let (a, b) = (i.saturating_sub(k), (i + k + 1).min(points.len()));
-            let m = points[a..b].iter().map(|p| p.1).sum::<f64>() / (b - a) as f64;
-            (points[i].0, m)
-        })
-        .collect()
-}
-
 /// The curve of `log` and `validation` (every finite, positive loss)
 /// titled `title`.
 pub fn render(log: &[LossRow], validation: &[ValidationRow], title: &str) -> RgbImage {
@@ -43,7 +31,14 @@ pub fn render(log: &[LossRow], validation: &[ValidationRow], title: &str) -> Rgb
         },
         Series {
             name: "running mean".into(),
-            points: running_mean(&points),
+            points: {
+                let ys: Vec<f64> = points.iter().map(|p| p.1).collect();
+                points
+                    .iter()
+                    .zip(plot::running_mean(&ys))
+                    .map(|(p, m)| (p.0, m))
+                    .collect()
+            },
             faint: false,
             color: PALETTE[0],
         },
