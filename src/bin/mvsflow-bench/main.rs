@@ -540,17 +540,18 @@ fn main() -> ExitCode {
         return report(run_single(spec, args.repeats));
     }
     if args.scene {
-        return report(scene_bench::run(&scene_bench::Scene {
+        return report(scene_bench::run(&soak_bench::ChildRun {
             views: args.scene_views,
             size: &args.scene_size,
             neighbours: args.scene_neighbours,
             iterations: args.scene_iterations,
             threads: args.threads,
             budget: args.scene_budget.as_deref(),
+            store: None,
         }));
     }
     if args.soak {
-        return report(soak_bench::run(&soak_bench::Soak {
+        return report(soak_bench::run(&soak_bench::ChildRun {
             views: args.soak_views,
             size: &args.soak_size,
             neighbours: args.soak_neighbours,

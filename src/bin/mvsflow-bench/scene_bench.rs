@@ -16,17 +16,7 @@ use std::io::Read;
 use std::process::Stdio;
 use std::time::Instant;
 
-use crate::{cpu_model, parse_size, simd};
-
-pub struct Scene<'a> {
-    pub views: usize,
-    pub size: &'a str,
-    pub neighbours: usize,
-    pub iterations: usize,
-    pub threads: usize,
-    /// `--memory-budget` of the run, if any.
-    pub budget: Option<&'a str>,
-}
+use crate::soak_bench::ChildRun;
 
 /// What the kernel counted for a child.
 struct Usage {
@@ -70,28 +60,11 @@ fn wait_with_usage(mut child: std::process::Child) -> Result<(bool, Option<Usage
     Ok((status.success(), None))
 }
 
-pub fn run(s: &Scene) -> Result<serde_json::Value, String> {
-    let (height, width) = parse_size(s.size)?;
-    let (mut cmd, out) = crate::soak_bench::mvsflow_run(
-        "graphs/bench-scene.toml",
-        "scene",
-        s.threads,
-        &[],
-        &[
-            ("views", s.views.to_string()),
-            ("width", width.to_string()),
-            ("height", height.to_string()),
-            ("neighbours", s.neighbours.to_string()),
-            ("iterations", s.iterations.to_string()),
-            ("net_device", "cpu".to_string()),
-            ("stitch_device", "cpu".to_string()),
-        ],
-    )?;
+pub fn run(s: &ChildRun) -> Result<serde_json::Value, String> {
+    let on_cpu = [("net_device", "cpu"), ("stitch_device", "cpu")];
+    let (mut cmd, out) = s.command("graphs/bench-scene.toml", "scene", &[], &on_cpu)?;
     // The store's summary is printed on stdout.
     cmd.stdout(Stdio::piped());
-    if let Some(b) = s.budget {
-        cmd.args(["--memory-budget", b]);
-    }
     let began = Instant::now();
     let mut child = cmd
         .spawn()
@@ -114,22 +87,14 @@ pub fn run(s: &Scene) -> Result<serde_json::Value, String> {
         return Err(format!("the scene run failed:\n{log}"));
     }
     let views = s.views as f64;
-    let mut json = serde_json::json!({
-        "bench": "scene",
+    let fields = serde_json::json!({
         "graph": "graphs/bench-scene.toml",
-        "cpu": cpu_model(),
-        "simd": simd(),
-        "threads": s.threads,
-        "views": s.views,
-        "size": s.size,
-        "neighbours": s.neighbours,
-        "iterations": s.iterations,
-        "memory_budget": s.budget,
         "wall_seconds": wall,
         "wall_seconds_per_view": wall / views,
         // The per-image store's summary: what it computed and reused.
         "store": log.lines().find(|l| l.contains("per-image store")),
     });
+    let mut json = s.describe("scene", fields);
     if let Some(u) = usage {
         json["user_seconds"] = u.user.into();
         json["system_seconds"] = u.system.into();

@@ -19,7 +19,8 @@ use std::time::{Duration, Instant};
 
 use crate::{cpu_model, parse_size, simd};
 
-pub struct Soak<'a> {
+/// A benchmark's `mvsflow run` of a generated scene (`--soak`, `--scene`).
+pub struct ChildRun<'a> {
     pub views: usize,
     pub size: &'a str,
     pub neighbours: usize,
@@ -44,64 +45,85 @@ fn rss(pid: u32) -> Option<u64> {
     Some(kb * 1024)
 }
 
-/// A `mvsflow run GRAPH` of the `mvsflow` binary beside this one, from the
-/// repository root, into a fresh temporary output folder named after
-/// `tag` (returned, for removal), with `RAYON_NUM_THREADS` = `threads`,
-/// `extra` arguments and `--set name=value` per `sets`; stderr piped.
-pub fn mvsflow_run(
-    graph: &str,
-    tag: &str,
-    threads: usize,
-    extra: &[&str],
-    sets: &[(&str, String)],
-) -> Result<(Command, std::path::PathBuf), String> {
-    let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
-    let mvsflow = exe.with_file_name("mvsflow");
-    if !mvsflow.is_file() {
-        return Err(format!(
-            "{} not found: build it first (`cargo build --release --bin mvsflow`)",
-            mvsflow.display()
-        ));
-    }
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = std::env::temp_dir().join(format!("mvsflow-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    let mut cmd = Command::new(&mvsflow);
-    cmd.current_dir(root)
-        .args(["run", graph, "--no-progress", "--no-report"])
-        .args(extra)
-        .arg("--out")
-        .arg(&out)
-        .env("RAYON_NUM_THREADS", threads.to_string())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    for (k, v) in sets {
-        cmd.args(["--set", &format!("{k}={v}")]);
-    }
-    Ok((cmd, out))
-}
-
-pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
-    let (height, width) = parse_size(s.size)?;
-    let (mut cmd, out) = mvsflow_run(
-        "graphs/demo.toml",
-        "soak",
-        s.threads,
-        &["--shard", "0/1"],
-        &[
-            ("views", s.views.to_string()),
+impl ChildRun<'_> {
+    /// `mvsflow run graph` of the `mvsflow` binary beside this one, from
+    /// the repository root, into a fresh temporary output folder named
+    /// after `tag` (returned, for removal), with `RAYON_NUM_THREADS`, the
+    /// scene's `--set`s and `more` of them, the budget and store flags and
+    /// `extra` arguments; stdout discarded, stderr piped.
+    pub fn command(
+        &self,
+        graph: &str,
+        tag: &str,
+        extra: &[&str],
+        more: &[(&str, &str)],
+    ) -> Result<(Command, std::path::PathBuf), String> {
+        let (height, width) = parse_size(self.size)?;
+        let exe =
+            std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
+        let mvsflow = exe.with_file_name("mvsflow");
+        if !mvsflow.is_file() {
+            return Err(format!(
+                "{} not found: build it first (`cargo build --release --bin mvsflow`)",
+                mvsflow.display()
+            ));
+        }
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let out = std::env::temp_dir().join(format!("mvsflow-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let mut cmd = Command::new(&mvsflow);
+        cmd.current_dir(root)
+            .args(["run", graph, "--no-progress", "--no-report"])
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .env("RAYON_NUM_THREADS", self.threads.to_string())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
+        let sets = [
+            ("views", self.views.to_string()),
             ("width", width.to_string()),
             ("height", height.to_string()),
-            ("neighbours", s.neighbours.to_string()),
-            ("iterations", s.iterations.to_string()),
-        ],
-    )?;
-    if let Some(b) = s.budget {
-        cmd.args(["--memory-budget", b]);
+            ("neighbours", self.neighbours.to_string()),
+            ("iterations", self.iterations.to_string()),
+        ];
+        let more = more.iter().map(|&(k, v)| (k, v.to_string()));
+        for (k, v) in sets.into_iter().chain(more) {
+            cmd.args(["--set", &format!("{k}={v}")]);
+        }
+        if let Some(b) = self.budget {
+            cmd.args(["--memory-budget", b]);
+        }
+        if let Some(b) = self.store {
+            cmd.args(["--feature-store", b]);
+        }
+        Ok((cmd, out))
     }
-    if let Some(b) = s.store {
-        cmd.args(["--feature-store", b]);
+
+    /// The result line of `bench`: the run's settings, then `fields` (an
+    /// object).
+    pub fn describe(&self, bench: &str, fields: serde_json::Value) -> serde_json::Value {
+        let mut json = serde_json::json!({
+            "bench": bench,
+            "cpu": cpu_model(),
+            "simd": simd(),
+            "threads": self.threads,
+            "views": self.views,
+            "size": self.size,
+            "neighbours": self.neighbours,
+            "iterations": self.iterations,
+            "memory_budget": self.budget,
+            "feature_store": self.store,
+        });
+        for (k, v) in fields.as_object().into_iter().flatten() {
+            json[k] = v.clone();
+        }
+        json
     }
+}
+
+pub fn run(s: &ChildRun) -> Result<serde_json::Value, String> {
+    let (mut cmd, out) = s.command("graphs/demo.toml", "soak", &["--shard", "0/1"], &[])?;
     let began = Instant::now();
     let child = cmd
         .spawn()
@@ -151,17 +173,9 @@ pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
         .step_by(step)
         .map(|&(t, r)| [(t * 10.0).round() / 10.0, (mib(r) * 10.0).round() / 10.0])
         .collect();
-    Ok(serde_json::json!({
-        "bench": "soak",
-        "cpu": cpu_model(),
-        "simd": simd(),
-        "threads": s.threads,
-        "views": s.views,
-        "size": s.size,
-        "neighbours": s.neighbours,
-        "iterations": s.iterations,
-        "memory_budget": s.budget,
-        "feature_store": s.store,
+    Ok(s.describe(
+        "soak",
+        serde_json::json!({
         "seconds": (seconds * 10.0).round() / 10.0,
         "seconds_per_view": seconds / s.views as f64,
         "peak_rss_mib": quarters.iter().cloned().fold(0.0, f64::max),
@@ -170,5 +184,6 @@ pub fn run(s: &Soak) -> Result<serde_json::Value, String> {
         // view shows as about x * views / 4.
         "growth_mib": quarters[3] - quarters[2],
         "rss_trace_s_mib": trace,
-    }))
+        }),
+    ))
 }
