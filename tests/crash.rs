@@ -343,7 +343,8 @@ fn a_read_only_output_directory_fails_before_any_work_and_changes_nothing() {
 }
 
 /// A full disk when a checkpoint is due: the training stops with an error
-/// naming the checkpoint; the last checkpoint and model are as they were,
+/// naming the file (the model, written first); the last checkpoint and
+/// model are as they were,
 /// and a resume from them (with space again) finishes the run.
 #[test]
 fn a_full_disk_during_training_keeps_the_last_checkpoint() {

@@ -346,8 +346,13 @@ impl Trainer for BurnTrainer {
             }
         }
         let full_bytes = serialize(&full, &metadata)?;
-        write(&dir.join(CHECKPOINT), &full_bytes)?;
+        // The model first: a run killed between the two writes then holds
+        // a model newer than its checkpoint, which --resume recomputes and
+        // rewrites. The other order left a checkpoint at the last step with
+        // the previous step's model, and a resume had no step left to run
+        // (found by tests/crash.rs, killed at 80 % of a run).
         write(&dir.join(MODEL), &model_bytes)?;
+        write(&dir.join(CHECKPOINT), &full_bytes)?;
         let png = dir.join(CURVE);
         let curve = crate::train::curve::render(log, validation, &meta.graph);
         let mut bytes = Vec::new();
