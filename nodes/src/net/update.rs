@@ -67,10 +67,10 @@ impl ConvGru {
 
     /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w).
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
-        let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
-        if host_ops::available(&hx) {
+        if host_ops::available(&h) {
             // The same values, with the gates and the blend fused (CPU
             // inference); the composition below is the reference.
+            let hx = Tensor::cat(vec![h.clone(), x], 1);
             let zr = conv2d_stacked_whole(&[&self.convz, &self.convr], hx.clone());
             let gates = host_ops::gru_gates(zr, h.clone(), hx);
             let [_, c, _, _] = gates.dims();

@@ -96,7 +96,10 @@ pub fn conv2d_path(conv: &Conv2d, x: Tensor<4>, path: ConvPath) -> Tensor<4> {
 /// output channels, so the input is unfolded once and one GEMM with more
 /// rows runs. Exact: each output channel is its own dot products.
 pub fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
-    let all = conv2d_stacked_whole(convs, x);
+    let Some(g) = stacked_geometry(convs, &x) else {
+        return convs.iter().map(|c| conv2d(c, x.clone())).collect();
+    };
+    let all = stacked(convs, x, g);
     let mut start = 0;
     convs
         .iter()
@@ -112,6 +115,16 @@ pub fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
 /// [`conv2d_stacked`]'s outputs as one tensor, concatenated along the
 /// channels (as the stacked convolution computes them).
 pub fn conv2d_stacked_whole(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
+    match stacked_geometry(convs, &x) {
+        Some(g) => stacked(convs, x, g),
+        None => Tensor::cat(convs.iter().map(|c| conv2d(c, x.clone())).collect(), 1),
+    }
+}
+
+/// The geometry of `convs` stacked along their outputs, when they can run
+/// as one convolution (same input channels, kernel, stride, dilation,
+/// groups, padding and bias, on the default path).
+fn stacked_geometry(convs: &[&Conv2d], x: &Tensor<4>) -> Option<Geometry> {
     let same = convs.windows(2).all(|w| {
         let (a, b) = (w[0], w[1]);
         a.weight.dims()[1..] == b.weight.dims()[1..]
@@ -121,12 +134,16 @@ pub fn conv2d_stacked_whole(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
             && a.padding == b.padding
             && a.bias.is_some() == b.bias.is_some()
     });
-    let geometry = convs.first().and_then(|c| fast_geometry(c, &x));
-    let stack = same && convs.len() > 1 && path_from_env() == ConvPath::Auto;
-    let Some(mut g) = geometry.filter(|_| stack) else {
-        return Tensor::cat(convs.iter().map(|c| conv2d(c, x.clone())).collect(), 1);
-    };
+    if !same || convs.len() < 2 || path_from_env() != ConvPath::Auto {
+        return None;
+    }
+    let mut g = fast_geometry(convs[0], x)?;
     g.c_out = convs.iter().map(|c| c.weight.dims()[0]).sum();
+    Some(g)
+}
+
+/// The stacked convolution of `convs` with geometry `g`.
+fn stacked(convs: &[&Conv2d], x: Tensor<4>, g: Geometry) -> Tensor<4> {
     let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
     let bias = convs
         .iter()

@@ -11,7 +11,7 @@
 use rayon::prelude::*;
 
 use super::Geometry;
-use super::direct::pad_with_slack;
+use super::direct::{self, pad_with_slack};
 
 /// Output pixels per block: four 8-lane vectors.
 const PX: usize = 32;
@@ -33,7 +33,7 @@ pub(super) fn conv2d_narrow(
     let mut out = vec![0.0f32; g.batch * g.c_out * out_plane];
     let in_image = g.c_in * g.height * g.width;
     let taps = g.c_in * g.kh * g.kw;
-    let fma = fma_available();
+    let fma = direct::available();
     for (b, image) in out.chunks_mut((g.c_out * out_plane).max(1)).enumerate() {
         // A block at a row's end reads up to PX values past it.
         let slack = PX + (g.kw - 1) * g.dilation[1] + 1;
@@ -53,7 +53,7 @@ pub(super) fn conv2d_narrow(
                     let start =
                         |ci: usize, i: usize| (oy + i * g.dilation[0]) * rows + ci * x.wp + ox0;
                     let sums = if fma {
-                        // SAFETY: `fma_available` checked AVX2 and FMA.
+                        // SAFETY: `direct::available` checked AVX2 and FMA.
                         unsafe { block_fma(&x.data, w, g, &start) }
                     } else {
                         block(&x.data, w, g, &start, |a, x, w| a + x * w)
@@ -66,17 +66,6 @@ pub(super) fn conv2d_narrow(
             });
     }
     out
-}
-
-fn fma_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 /// The sums of one block of [`PX`] output pixels: over every input
