@@ -532,6 +532,105 @@ inputs = {{ state = "net.state", gt = "aug.depth" }}
     );
 }
 
+/// graphs/train-dtu.toml and graphs/train-blendedmvs.toml train, at tiny
+/// settings, on folders in the datasets' own layouts (written here from a
+/// synthetic scene): DTU with its full-resolution naming (Cameras/,
+/// Rectified_raw/scanN/ with 7 lights, Depths_raw/scanN/), BlendedMVS with
+/// five scene folders.
+#[test]
+fn dataset_training_graphs_run_on_their_layouts() {
+    use crate::common::{cam_txt, small_scene};
+    use std::fmt::Write as _;
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = small_scene(4);
+    let views: Vec<_> = (0..4).map(|i| scene.render(i).unwrap()).collect();
+    let mut pair = String::from("4\n");
+    for i in 0..4 {
+        let nb = &scene.neighbours[i];
+        let list: Vec<String> = nb.iter().map(|j| format!("{j} 1.0")).collect();
+        let _ = writeln!(pair, "{i}\n{} {}", nb.len(), list.join(" "));
+    }
+    let write_depth = |path: &Path, i: usize| {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let mut f = std::fs::File::create(path).unwrap();
+        mvsflow_nodes::formats::pfm::write_pfm(&mut f, views[i].gt_depth.as_ref().unwrap())
+            .unwrap();
+    };
+    let cam = |i: usize| {
+        let (lo, hi) = views[i].depth_range.unwrap();
+        cam_txt(&views[i].camera, lo, hi)
+    };
+
+    let dtu = tmp.path().join("dtu");
+    std::fs::create_dir_all(dtu.join("Cameras")).unwrap();
+    std::fs::create_dir_all(dtu.join("Rectified_raw/scan1")).unwrap();
+    std::fs::write(dtu.join("Cameras/pair.txt"), &pair).unwrap();
+    for (i, v) in views.iter().enumerate() {
+        std::fs::write(dtu.join(format!("Cameras/{i:08}_cam.txt")), cam(i)).unwrap();
+        for light in 0..7 {
+            let name = format!("Rectified_raw/scan1/rect_{:03}_{light}_r5000.png", i + 1);
+            v.image.save(dtu.join(name)).unwrap();
+        }
+        write_depth(
+            &dtu.join(format!("Depths_raw/scan1/depth_map_{i:04}.pfm")),
+            i,
+        );
+    }
+
+    let blended = tmp.path().join("blended");
+    for s in 0..5 {
+        let dir = blended.join(format!("scene{s}"));
+        std::fs::create_dir_all(dir.join("cams")).unwrap();
+        std::fs::create_dir_all(dir.join("blended_images")).unwrap();
+        std::fs::write(dir.join("cams/pair.txt"), &pair).unwrap();
+        for (i, v) in views.iter().enumerate() {
+            std::fs::write(dir.join(format!("cams/{i:08}_cam.txt")), cam(i)).unwrap();
+            v.image
+                .save(dir.join(format!("blended_images/{i:08}.jpg")))
+                .unwrap();
+            write_depth(&dir.join(format!("rendered_depth_maps/{i:08}.pfm")), i);
+        }
+    }
+
+    let small = [
+        "--set",
+        "steps=2",
+        "--set",
+        "neighbours=2",
+        "--set",
+        "iterations=1",
+        "--set",
+        "crop_width=32",
+        "--set",
+        "crop_height=24",
+    ];
+    for (graph, data, extra) in [
+        ("train-dtu", &dtu, vec!["--set", "scans=[\"scan1\"]"]),
+        ("train-blendedmvs", &blended, vec![]),
+    ] {
+        let data = format!("data={}", data.display());
+        let mut args = vec!["--set", data.as_str()];
+        args.extend_from_slice(&small);
+        args.extend(extra);
+        let out = tmp.path().join(graph);
+        let g = project_root().join(format!("graphs/{graph}.toml"));
+        ok(&train(&g, &out, &args));
+        let l = losses(&out);
+        assert_eq!(l.len(), 2, "{graph}");
+        assert!(
+            l.iter().all(|x| x.is_finite() && *x > 0.0),
+            "{graph}: {l:?}"
+        );
+    }
+    // Without the data folder: the error says what to set.
+    let err = expect_clean_failure(&train(
+        &project_root().join("graphs/train-dtu.toml"),
+        &tmp.path().join("none"),
+        &small,
+    ));
+    assert!(err.contains("no training data"), "{err}");
+}
+
 /// A published `.pth` checkpoint initialises training: after one step at
 /// a negligible learning rate the model holds the published weights (the
 /// parity vectors keep them also as .safetensors, same keys).

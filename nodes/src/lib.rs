@@ -29,6 +29,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register(Arc::new(io::synthetic_scene::Factory));
     registry.register(Arc::new(io::synthetic_stream::Factory));
     registry.register(Arc::new(io::world_stream::Factory));
+    registry.register(Arc::new(io::training_set::Factory));
     registry.register(Arc::new(io::mvsnet_scene::Factory));
     registry.register(Arc::new(io::colmap_scene::Factory));
     registry.register(Arc::new(io::pfm_writer::Factory));

@@ -21,8 +21,31 @@ pub fn read_pfm(path: impl AsRef<Path>) -> Result<DepthMap, PfmError> {
     parse_pfm(&bytes, path)
 }
 
-/// Parse PFM bytes; `path` only names the source in errors.
-pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<DepthMap, PfmError> {
+/// The size of a PFM file's depth map, from its header alone.
+pub fn read_pfm_size(path: impl AsRef<Path>) -> Result<(u32, u32), PfmError> {
+    use std::io::Read;
+    let path = path.as_ref();
+    let mut head = Vec::with_capacity(HEADER_BYTES);
+    std::fs::File::open(path)
+        .and_then(|f| f.take(HEADER_BYTES as u64).read_to_end(&mut head))
+        .map_err(|e| PfmError::io(path, e))?;
+    let h = parse_header(&head, path)?;
+    Ok((h.width, h.height))
+}
+
+/// A PFM header is three short lines: no more than this many bytes.
+const HEADER_BYTES: usize = 256;
+
+/// What the three header lines say, and where the floats start.
+struct Header {
+    width: u32,
+    height: u32,
+    channels: usize,
+    little_endian: bool,
+    data_start: usize,
+}
+
+fn parse_header(bytes: &[u8], path: &Path) -> Result<Header, PfmError> {
     let mut pos = 0usize;
     let mut token = |what: &str| -> Result<String, PfmError> {
         while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
@@ -89,6 +112,24 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<DepthMap, PfmError> {
         }
     }
 
+    Ok(Header {
+        width,
+        height,
+        channels,
+        little_endian,
+        data_start: pos,
+    })
+}
+
+/// Parse PFM bytes; `path` only names the source in errors.
+pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<DepthMap, PfmError> {
+    let Header {
+        width,
+        height,
+        channels,
+        little_endian,
+        data_start: pos,
+    } = parse_header(bytes, path)?;
     // u128: 2^32 x 2^32 x 3 x 4 bytes would overflow u64.
     let needed = width as u128 * height as u128 * channels as u128 * 4;
     let available = (bytes.len() - pos.min(bytes.len())) as u128;

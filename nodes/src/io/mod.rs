@@ -13,6 +13,7 @@ pub mod photo_png;
 pub mod ply_writer;
 pub mod synthetic_scene;
 pub mod synthetic_stream;
+pub mod training_set;
 pub mod view_select;
 pub mod world_stream;
 

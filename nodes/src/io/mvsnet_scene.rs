@@ -255,7 +255,7 @@ fn find_image(image_dir: &Path, name: &str) -> Option<PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::view_select::testing::{params, write_image};
+    use crate::io::view_select::testing::{cam_text, params, write_image};
     use mvsflow_core::ParamValue;
     use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
 
@@ -270,24 +270,6 @@ mod tests {
         m[(0, 3)] = tx;
         m[(2, 3)] = 2.0;
         m
-    }
-
-    fn cam_text(ext: &Matrix4<f64>, k: &Matrix3<f64>, depth: &str) -> String {
-        let mut s = String::from("extrinsic\n");
-        for r in 0..4 {
-            s += &format!(
-                "{} {} {} {}\n",
-                ext[(r, 0)],
-                ext[(r, 1)],
-                ext[(r, 2)],
-                ext[(r, 3)]
-            );
-        }
-        s += "\nintrinsic\n";
-        for r in 0..3 {
-            s += &format!("{} {} {}\n", k[(r, 0)], k[(r, 1)], k[(r, 2)]);
-        }
-        s + "\n" + depth + "\n"
     }
 
     const PAIR: &str = "3\n0\n2 2 10.0 1 5.0\n1\n2 0 9.0 2 3.0\n2\n1 0 4.0\n";

@@ -251,6 +251,29 @@ pub(crate) mod testing {
         p
     }
 
+    /// An MVSNet `cam.txt` with `depth` as its depth line.
+    pub fn cam_text(
+        ext: &nalgebra::Matrix4<f64>,
+        k: &nalgebra::Matrix3<f64>,
+        depth: &str,
+    ) -> String {
+        let mut s = String::from("extrinsic\n");
+        for r in 0..4 {
+            s += &format!(
+                "{} {} {} {}\n",
+                ext[(r, 0)],
+                ext[(r, 1)],
+                ext[(r, 2)],
+                ext[(r, 3)]
+            );
+        }
+        s += "\nintrinsic\n";
+        for r in 0..3 {
+            s += &format!("{} {} {}\n", k[(r, 0)], k[(r, 1)], k[(r, 2)]);
+        }
+        s + "\n" + depth + "\n"
+    }
+
     /// A small image whose pixel colours encode `seed`, saved by extension.
     pub fn write_image(path: &Path, width: u32, height: u32, seed: u8) {
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();

@@ -117,7 +117,7 @@ fn checked_crop(p: &WorldStreamParams) -> Result<(u32, u32), NodeError> {
     )
 }
 
-struct WorldStream {
+pub(crate) struct WorldStream {
     p: WorldStreamParams,
     crop: (u32, u32),
     items: Vec<ItemKey>,
@@ -212,7 +212,31 @@ impl WorldStream {
         )))
     }
 
-    fn sample(&self, k: usize) -> Result<(ViewSet, Arc<DepthMap>), NodeError> {
+    /// The stream with its defaults but `set` (another source mixing world
+    /// samples into its own).
+    pub(crate) fn with(set: &[(&str, mvsflow_core::ParamValue)]) -> Result<Self, NodeError> {
+        let mut params = Params::new();
+        for spec in WorldStreamParams::specs() {
+            if let Some(d) = spec.default {
+                params.insert(spec.name, d);
+            }
+        }
+        for (name, value) in set {
+            params.insert(*name, value.clone());
+        }
+        let p = WorldStreamParams::from_params(&params)?;
+        let crop = checked_crop(&p)?;
+        Ok(WorldStream {
+            p,
+            crop,
+            items: Vec::new(),
+            skipped: AtomicUsize::new(0),
+        })
+    }
+
+    /// Sample `k`: the first usable draw (degenerate draws are redrawn and
+    /// counted in the log).
+    pub(crate) fn sample(&self, k: usize) -> Result<(ViewSet, Arc<DepthMap>), NodeError> {
         for attempt in 0..ATTEMPTS {
             match self.attempt(k, attempt)? {
                 Ok(sample) => return Ok(sample),

@@ -51,32 +51,98 @@ impl NodeFactory for Factory {
 
     fn build(&self, params: &Params, _ctx: &BuildCtx) -> Result<NodeImpl, NodeError> {
         let p = AugmentParams::from_params(params)?;
-        let (lo, hi) = (p.min_log2_scale, p.max_log2_scale);
+        Ok(NodeImpl::Map(Box::new(Augment::new(
+            (p.min_log2_scale, p.max_log2_scale),
+            (p.crop_width, p.crop_height),
+            p.seed,
+        )?)))
+    }
+}
+
+/// The reference augmentation: one random scale and crop per sample
+/// (`train.augment`, and the training-set sources that augment as they load).
+pub(crate) struct Augment {
+    log2_scale: (f64, f64),
+    /// (0, 0) = no crop.
+    crop: (u32, u32),
+    seed: u64,
+}
+
+impl Augment {
+    /// Scale factors `2^U(lo, hi)` for `log2_scale = (lo, hi)`, then a crop
+    /// (`(0, 0)` = none; otherwise multiples of 8).
+    pub(crate) fn new(
+        log2_scale: (f64, f64),
+        crop: (usize, usize),
+        seed: i64,
+    ) -> Result<Self, NodeError> {
+        let (lo, hi) = log2_scale;
         if lo > hi {
             return Err(NodeError::msg(format!(
                 "min_log2_scale {lo} is above max_log2_scale {hi}"
             )));
         }
-        let crop = (p.crop_width, p.crop_height);
         if crop.0 % 8 != 0 || crop.1 % 8 != 0 {
             return Err(NodeError::msg(format!(
                 "crop {}x{}: width and height must be multiples of 8 (the network's 1/4-resolution pyramid)",
                 crop.0, crop.1
             )));
         }
-        Ok(NodeImpl::Map(Box::new(Augment {
-            log2_scale: (lo, hi),
+        Ok(Augment {
+            log2_scale,
             crop: (crop.0 as u32, crop.1 as u32),
-            seed: p.seed as u64,
-        })))
+            seed: seed as u64,
+        })
+    }
+
+    /// The sample's views and depth scaled and cropped by the draw of `key`
+    /// (every view the same window; the depth at the image resolution).
+    pub(crate) fn apply(
+        &self,
+        views: &ViewSet,
+        depth: &DepthMap,
+        key: u64,
+    ) -> Result<(ViewSet, DepthMap), NodeError> {
+        let r = &views.reference;
+        let (w, h) = (r.image.width(), r.image.height());
+        if (depth.width, depth.height) != (w, h) {
+            return Err(NodeError::msg(format!(
+                "GT depth is {}x{} but image {} is {w}x{h}: augment needs the depth at the image resolution",
+                depth.width, depth.height, r.name
+            )));
+        }
+        if let Some(n) = views
+            .neighbours
+            .iter()
+            .find(|n| (n.image.width(), n.image.height()) != (w, h))
+        {
+            return Err(NodeError::msg(format!(
+                "view {} is {}x{} but the reference {} is {w}x{h}: one scale and crop needs views of one size",
+                n.name,
+                n.image.width(),
+                n.image.height(),
+                r.name
+            )));
+        }
+        let d = self.draw(w, h, key);
+        let out = ViewSet {
+            reference: Arc::new(view_for(r, &d)),
+            neighbours: views
+                .neighbours
+                .iter()
+                .map(|n| Arc::new(view_for(n, &d)))
+                .collect(),
+            scale: views.scale,
+        };
+        Ok((out, depth_for(depth, &d)))
     }
 }
 
-struct Augment {
-    log2_scale: (f64, f64),
-    /// (0, 0) = no crop.
-    crop: (u32, u32),
-    seed: u64,
+/// The draw key of a sample at a training step (a resumed run draws the same).
+pub(crate) fn sample_key(ctx: &RunCtx) -> u64 {
+    let item = ctx.item.map_or(0, |i| i.index as u64);
+    let step = ctx.train.map_or(0, |t| t.step as u64);
+    item ^ mix(step.wrapping_add(0x6175_6700))
 }
 
 use mvsflow_core::rng::{splitmix64 as mix, unit_f64};
@@ -188,44 +254,12 @@ fn view_for(v: &View, d: &Draw) -> View {
 
 impl MapNode for Augment {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
-        let views = inputs.get(IN_VIEWS)?;
-        let depth = inputs.get(IN_DEPTH)?;
-        let r = &views.reference;
-        let (w, h) = (r.image.width(), r.image.height());
-        if (depth.width, depth.height) != (w, h) {
-            return Err(NodeError::msg(format!(
-                "GT depth is {}x{} but image {} is {w}x{h}: augment needs the depth at the image resolution",
-                depth.width, depth.height, r.name
-            )));
-        }
-        if let Some(n) = views
-            .neighbours
-            .iter()
-            .find(|n| (n.image.width(), n.image.height()) != (w, h))
-        {
-            return Err(NodeError::msg(format!(
-                "view {} is {}x{} but the reference {} is {w}x{h}: one scale and crop needs views of one size",
-                n.name,
-                n.image.width(),
-                n.image.height(),
-                r.name
-            )));
-        }
-        let item = ctx.item.map_or(0, |i| i.index as u64);
-        let step = ctx.train.map_or(0, |t| t.step as u64);
-        let d = self.draw(w, h, item ^ mix(step.wrapping_add(0x6175_6700)));
-        let out = ViewSet {
-            reference: Arc::new(view_for(r, &d)),
-            neighbours: views
-                .neighbours
-                .iter()
-                .map(|n| Arc::new(view_for(n, &d)))
-                .collect(),
-            scale: views.scale,
-        };
-        Ok(Outputs::new()
-            .with(OUT_VIEWS, out)
-            .with(OUT_DEPTH, depth_for(depth, &d)))
+        let (views, depth) = self.apply(
+            inputs.get(IN_VIEWS)?,
+            inputs.get(IN_DEPTH)?,
+            sample_key(ctx),
+        )?;
+        Ok(Outputs::new().with(OUT_VIEWS, views).with(OUT_DEPTH, depth))
     }
 }
 
