@@ -197,11 +197,55 @@ pub(crate) enum Command {
         #[arg(long)]
         no_report: bool,
     },
+    /// Run a public benchmark end to end and print its table beside the paper's.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCommand,
+    },
     /// Build (or rebuild) report.html of a run directory from what a
     /// finished or interrupted run left there.
     Report {
         /// The run's output directory.
         dir: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+pub(crate) enum BenchCommand {
+    /// DTU: every evaluation scan through the DTU graph, scored with the DTU
+    /// protocol (ObsMask, plane, 0.2 mm, 20 mm); OUT/dtu.md and OUT/dtu.json
+    /// with the mean beside the paper's Table 2. Resumable scan by scan.
+    Dtu {
+        /// The evaluation scans in the MVSNet layout (scanN/images, cams, pair.txt).
+        #[arg(long, value_name = "DIR")]
+        data: PathBuf,
+        /// DTU's `MVS Data` folder (Points/stl/stlNNN_total.ply, ObsMask/ObsMaskN_10.mat, ObsMask/PlaneN.mat).
+        #[arg(long, value_name = "DIR")]
+        gt: PathBuf,
+        /// The checkpoint (.pth / .safetensors); default: the graph's.
+        #[arg(long, value_name = "FILE")]
+        weights: Option<PathBuf>,
+        /// The reconstruction graph (takes `scene` and `weights`, writes points.ply).
+        #[arg(long, default_value = "graphs/cer-mvs-dtu.toml", value_name = "GRAPH")]
+        graph: PathBuf,
+        /// Scans to run (default: the 22 evaluation scans), e.g. --scans 1,4,9.
+        #[arg(long, value_delimiter = ',', value_name = "N,...")]
+        scans: Vec<u32>,
+        /// Override a graph parameter (repeatable).
+        #[arg(long = "set", value_name = "NAME=VALUE", value_parser = parse_set)]
+        sets: Vec<(String, String)>,
+        /// Results directory: OUT/scanN/ per scan, OUT/dtu.md, OUT/dtu.json.
+        #[arg(long, default_value = "out/bench-dtu", value_name = "DIR")]
+        out: PathBuf,
+        /// Run the scans at positions k % N == I of the list (another machine runs the rest).
+        #[arg(long, value_name = "I/N", value_parser = parse_shard)]
+        shard: Option<mvsflow_core::Shard>,
+        /// CPU worker threads (default: one per core).
+        #[arg(long, value_name = "N", default_value_t = 0)]
+        threads: usize,
+        /// Never draw progress bars.
+        #[arg(long)]
+        no_progress: bool,
     },
 }
 

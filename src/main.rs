@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::Parser;
 
 mod ablate;
+mod bench;
 mod cli;
 
 use cli::{Cli, Command};
@@ -206,6 +207,39 @@ fn main() -> ExitCode {
             }
             code
         }
+        Command::Bench {
+            which:
+                cli::BenchCommand::Dtu {
+                    data,
+                    gt,
+                    weights,
+                    graph,
+                    scans,
+                    sets,
+                    out,
+                    shard,
+                    threads,
+                    no_progress,
+                },
+        } => bench::dtu(
+            &bench::DtuBench {
+                data,
+                gt,
+                weights,
+                graph,
+                sets,
+                out,
+                scans: if scans.is_empty() {
+                    mvsflow_nodes::io::training_set::DTU_TEST_SCANS.to_vec()
+                } else {
+                    scans
+                },
+                shard,
+                threads,
+                progress: !no_progress && std::io::stderr().is_terminal(),
+            },
+            &reg,
+        ),
         Command::Report { dir } => match mvsflow_nodes::report::write_report(
             &dir,
             &mvsflow_nodes::report::ReportOptions::default(),

@@ -96,6 +96,13 @@ pub fn cam_txt(cam: &Camera, depth_min: f64, depth_max: f64) -> String {
 
 /// Write `scene` as an MVSNet folder: images/%08d.png, cams/, pair.txt.
 pub fn write_mvsnet(dir: &Path, scene: &SyntheticScene) {
+    write_mvsnet_scaled(dir, scene, 1.0);
+}
+
+/// [`write_mvsnet`] with every length times `s` (camera translations, depth
+/// ranges): the same images of the scene made `s` times larger, e.g. in
+/// DTU's millimetres.
+pub fn write_mvsnet_scaled(dir: &Path, scene: &SyntheticScene, s: f64) {
     std::fs::create_dir_all(dir.join("images")).unwrap();
     std::fs::create_dir_all(dir.join("cams")).unwrap();
     let n = scene.cameras.len();
@@ -106,9 +113,13 @@ pub fn write_mvsnet(dir: &Path, scene: &SyntheticScene) {
             .save(dir.join(format!("images/{i:08}.png")))
             .unwrap();
         let (lo, hi) = view.depth_range.unwrap();
+        let mut camera = view.camera.clone();
+        for r in 0..3 {
+            camera.cam_from_world[(r, 3)] *= s;
+        }
         std::fs::write(
             dir.join(format!("cams/{i:08}_cam.txt")),
-            cam_txt(&view.camera, lo, hi),
+            cam_txt(&camera, lo * s, hi * s),
         )
         .unwrap();
         let nb = &scene.neighbours[i];

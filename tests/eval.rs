@@ -310,3 +310,145 @@ fn eval_cli_aligns_and_crops_like_tanks_and_temples() {
     let err = expect_clean_failure(&o);
     assert!(err.contains("bad.txt") && err.contains("found 3"), "{err}");
 }
+
+/// `mvsflow bench dtu` end to end on a generated two-scan "DTU" (MVSNet
+/// layout scans, STL clouds, ObsMask and Plane MAT files): a row per scan,
+/// the mean beside the paper's; a second run resumes (nothing recomputed);
+/// two shards fill one table; a missing GT file is named before anything runs.
+#[test]
+fn dtu_benchmark_runner_scores_every_scan() {
+    use crate::common::{mvsflow, small_scene, write_mvsnet_scaled};
+    use mvsflow_nodes::formats::matlab::write::{compressed, doubles, file, matrix};
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, gt) = (tmp.path().join("dtu"), tmp.path().join("MVS Data"));
+    let scene = small_scene(3);
+    let views: Vec<_> = (0..3).map(|i| scene.render(i).unwrap()).collect();
+    let items: Vec<_> = views
+        .iter()
+        .map(|v| (v.gt_depth.as_deref().unwrap(), v))
+        .collect();
+    let mut cloud = mvsflow_nodes::fusion::backproject::backproject(&items, 2).unwrap();
+    // In DTU's millimetres: the nearest surface at about 425.
+    let near = views[0].gt_depth.as_ref().unwrap().valid_range().unwrap().0;
+    let s = 425.0 / near as f64;
+    for p in &mut cloud.positions {
+        p.iter_mut().for_each(|v| *v *= s as f32);
+    }
+    let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
+    for p in &cloud.positions {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a] as f64 - 1.0);
+            hi[a] = hi[a].max(p[a] as f64 + 1.0);
+        }
+    }
+    // Every voxel observed; every point above the plane z = min z - 5.
+    let res = 10.0;
+    let dims: Vec<i32> = (0..3)
+        .map(|a| ((hi[a] - lo[a]) / res).ceil() as i32 + 1)
+        .collect();
+    let occupied = vec![1u8; dims.iter().product::<i32>() as usize];
+    let bb = [lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]];
+    std::fs::create_dir_all(gt.join("Points/stl")).unwrap();
+    std::fs::create_dir_all(gt.join("ObsMask")).unwrap();
+    for n in [1, 4] {
+        write_mvsnet_scaled(&data.join(format!("scan{n}")), &scene, s);
+        write(
+            &gt.join("Points/stl"),
+            &format!("stl{n:03}_total.ply"),
+            &cloud,
+        );
+        let mask = file(&[
+            compressed(&matrix("BB", &[2, 3], 6, false, 9, &doubles(&bb))),
+            compressed(&matrix("Res", &[1, 1], 6, false, 9, &doubles(&[res]))),
+            compressed(&matrix("ObsMask", &dims, 9, true, 2, &occupied)),
+        ]);
+        std::fs::write(gt.join(format!("ObsMask/ObsMask{n}_10.mat")), mask).unwrap();
+        let plane = file(&[matrix(
+            "P",
+            &[4, 1],
+            6,
+            false,
+            9,
+            &doubles(&[0.0, 0.0, 1.0, 5.0 - lo[2]]),
+        )]);
+        std::fs::write(gt.join(format!("ObsMask/Plane{n}.mat")), plane).unwrap();
+    }
+    let graph = crate::common::project_root().join("graphs/cer-mvs-dtu.toml");
+    // The bundled model (trained on scenes like this one): a cloud to score.
+    let weights = crate::common::project_root().join("models/demo-synthetic.safetensors");
+    let bench = |out: &str, extra: &[&str]| {
+        let out = tmp.path().join(out);
+        let mut args = vec![
+            "bench".to_string(),
+            "dtu".into(),
+            "--data".into(),
+            data.display().to_string(),
+            "--gt".into(),
+            gt.display().to_string(),
+            "--graph".into(),
+            graph.display().to_string(),
+            "--weights".into(),
+            weights.display().to_string(),
+            "--scans".into(),
+            "1,4".into(),
+            "--out".into(),
+            out.display().to_string(),
+            "--set".into(),
+            "neighbours=2".into(),
+            "--set".into(),
+            "iterations=1".into(),
+            "--no-progress".into(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        (mvsflow(&args), out)
+    };
+    let (o, out) = bench("all", &[]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    let text = stdout(&o);
+    assert!(
+        text.contains("scan1: accuracy") && text.contains("scan4: accuracy"),
+        "{text}"
+    );
+    let md = std::fs::read_to_string(out.join("dtu.md")).unwrap();
+    for needle in [
+        "| scan1 |",
+        "| scan4 |",
+        "**mean of 2**",
+        "| CER-MVS paper (Table 2) | 0.359 | 0.305 | 0.332 |",
+    ] {
+        assert!(md.contains(needle), "missing {needle}:\n{md}");
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("dtu.json")).unwrap()).unwrap();
+    let acc = json["mean"]["accuracy"].as_f64();
+    assert!(
+        acc.is_some_and(|a| a.is_finite() && a >= 0.0),
+        "{md}\n{text}"
+    );
+    // Resumed: scored scans are not run again.
+    let (o, _) = bench("all", &[]);
+    assert!(
+        stdout(&o).contains("scan1: scored already"),
+        "{}",
+        stdout(&o)
+    );
+    // Two shards, one table.
+    let (o, out) = bench("sharded", &["--shard", "0/2"]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    let md = std::fs::read_to_string(out.join("dtu.md")).unwrap();
+    assert!(md.contains("Not scored yet (1): scan4"), "{md}");
+    let (o, out) = bench("sharded", &["--shard", "1/2"]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    let md = std::fs::read_to_string(out.join("dtu.md")).unwrap();
+    assert!(
+        md.contains("**mean of 2**") && !md.contains("Not scored"),
+        "{md}"
+    );
+    // A missing GT file is named before any scan runs.
+    std::fs::remove_file(gt.join("ObsMask/Plane4.mat")).unwrap();
+    let (o, out) = bench("missing", &[]);
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("Plane4.mat"), "{err}");
+    assert!(!out.join("scan1").exists(), "nothing ran");
+}

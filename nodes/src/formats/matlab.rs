@@ -283,10 +283,9 @@ fn numbers(ty: u32, raw: &[u8]) -> Result<MatData, String> {
     })
 }
 
-/// Writers of tiny MAT files for tests (uncompressed or compressed
-/// variables), so fixtures are generated in code.
-#[cfg(test)]
-pub(crate) mod write {
+/// Writers of MAT v5 files (uncompressed or compressed variables): test
+/// fixtures generated in code, here and in the integration tests.
+pub mod write {
     use std::io::Write;
 
     fn pad(v: &mut Vec<u8>) {

@@ -10,6 +10,8 @@
 mod blendedmvs;
 mod dtu;
 
+pub use dtu::TEST as DTU_TEST_SCANS;
+
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
