@@ -320,7 +320,7 @@ mod tests {
             std::fs::create_dir_all(&p).unwrap();
             std::fs::write(p.join("score.json"), serde_json::to_string(&s).unwrap()).unwrap();
         }
-        let md = write_table(dir.path(), &[1, 4, 9]).unwrap();
+        write_table(dir.path(), &[1, 4, 9]).unwrap();
         // An empty cloud's NaN scores are written as null and read back as n/a.
         let empty = ScanScore {
             scan: 9,

@@ -54,7 +54,7 @@ enum Example {
     Graph,
     /// "Training": the `[train]` table.
     TrainTable,
-    /// "Training data": a DTU training folder through `train.augment`.
+    /// "Training data": DTU, BlendedMVS and the world mixed by `io.training_set`.
     TrainingData,
     /// "Writing a plugin": the plugin's `Cargo.toml`.
     PluginManifest,
@@ -76,7 +76,7 @@ fn kind(block: &str) -> Option<Example> {
         Some(Example::Graph)
     } else if block.trim_start().starts_with("[train]") {
         Some(Example::TrainTable)
-    } else if block.contains("type = \"train.augment\"") {
+    } else if block.contains("type = \"io.training_set\"") {
         Some(Example::TrainingData)
     } else if block.contains("crate-type = [\"cdylib\"]") {
         Some(Example::PluginManifest)
@@ -204,27 +204,21 @@ fn train_table_example_validates() {
     assert_eq!(stdout(&o).trim(), "ok");
 }
 
-/// "Training data": the DTU training folder with its GT depth through
-/// `train.augment`, completed as its last comment says (the network on
-/// `aug.views`, `train.loss` with `gt = "aug.depth"`), validates against a
-/// folder laid out like DTU's training set.
+/// "Training data": the `io.training_set` mix, completed as its last
+/// comment says (the network on `samples.views`, `train.loss` with
+/// `gt = "samples.depth"`), validates.
 #[test]
 fn training_data_example_validates() {
     let fragment = example(Example::TrainingData);
     assert!(
-        fragment.contains("\"aug.views\"") && fragment.contains("gt = \"aug.depth\""),
+        fragment.contains("\"samples.views\"") && fragment.contains("gt = \"samples.depth\""),
         "the example says how it continues:\n{fragment}"
     );
+    // The dataset folders the example names, beside the graph (validation
+    // checks they exist; tests/train.rs trains on real layouts).
     let dir = tempfile::tempdir().unwrap();
-    let scan = dir.path().join("dtu/scan1");
-    let scene = small_scene(3);
-    write_mvsnet(&scan, &scene);
-    let depths = scan.join("Depths/scan1_train");
-    std::fs::create_dir_all(&depths).unwrap();
-    for i in 0..3 {
-        let view = scene.render(i).unwrap();
-        let mut f = std::fs::File::create(depths.join(format!("depth_map_{i:04}.pfm"))).unwrap();
-        pfm::write_pfm(&mut f, view.gt_depth.as_ref().unwrap()).unwrap();
+    for d in ["dtu_training", "BlendedMVS"] {
+        std::fs::create_dir_all(dir.path().join(d)).unwrap();
     }
     let net = project_root().join("graphs/cer-mvs-net.toml");
     let text = format!(
@@ -238,19 +232,19 @@ path = ""
 [nodes.net]
 type = "graph"
 file = {net}
-inputs = {{ views = "aug.views" }}
+inputs = {{ views = "samples.views" }}
 
 [nodes.loss]
 type = "train.loss"
-inputs = {{ state = "net.state", gt = "aug.depth" }}
+inputs = {{ state = "net.state", gt = "samples.depth" }}
 
 [train]
 steps = 1
 "#,
         net = toml_path(&net)
     );
-    write_graph(dir.path(), "dtu-train.toml", &text);
-    let o = mvsflow_in(dir.path(), &["validate", "dtu-train.toml"]);
+    write_graph(dir.path(), "mix-train.toml", &text);
+    let o = mvsflow_in(dir.path(), &["validate", "mix-train.toml"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(stdout(&o).trim(), "ok");
 }
