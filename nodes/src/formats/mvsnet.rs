@@ -35,6 +35,19 @@ pub struct CamFile {
     pub depth_range: (f64, f64),
 }
 
+impl CamFile {
+    /// The camera, with width and height 0: a `cam.txt` does not state the
+    /// image size (the decoded image does).
+    pub fn camera(&self) -> crate::scene::Camera {
+        crate::scene::Camera {
+            pixel_from_cam: self.pixel_from_cam,
+            cam_from_world: self.cam_from_world,
+            width: 0,
+            height: 0,
+        }
+    }
+}
+
 fn parse_number<T: FromStr>(
     path: &Path,
     line: usize,

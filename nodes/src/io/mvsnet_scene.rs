@@ -15,7 +15,7 @@ use mvsflow_core::{
 
 use super::view_select::{ItemPlan, ScenePlan, ViewSpec};
 use crate::formats::mvsnet::{depth_file, extend_neighbours, parse_cam, parse_pair};
-use crate::scene::{Camera, DepthMap, ScaleRule, ViewSet};
+use crate::scene::{DepthMap, ScaleRule, ViewSet};
 
 const VIEWS: Port<ViewSet> = Port::new("views", "A reference view and its neighbours");
 const DEPTH: Port<DepthMap> = Port::new(
@@ -144,13 +144,7 @@ impl MvsnetScene {
                 index: id,
                 name,
                 image_path,
-                // cam.txt does not state the image size; the decoded image does.
-                camera: Camera {
-                    pixel_from_cam: cam.pixel_from_cam,
-                    cam_from_world: cam.cam_from_world,
-                    width: 0,
-                    height: 0,
-                },
+                camera: cam.camera(),
                 depth_range: Some(cam.depth_range),
             });
         }

@@ -22,7 +22,6 @@ use mvsflow_core::NodeError;
 
 use super::{FileScene, FileView, SampleScale, camera_at, existing, list_entries, size_factor};
 use crate::formats::mvsnet::{parse_cam, parse_pair};
-use crate::scene::Camera;
 
 /// The median GT depth a BlendedMVS sample is scaled to (cer-mvs-reference.md).
 const MEDIAN_DEPTH: f64 = 600.0;
@@ -148,12 +147,7 @@ fn scene(dir: &Path, name: &str, s: &Settings) -> Result<(Option<FileScene>, usi
             name: format!("{id:08}"),
             image,
             depth,
-            camera: Camera {
-                pixel_from_cam: cam.pixel_from_cam,
-                cam_from_world: cam.cam_from_world,
-                width: 0,
-                height: 0,
-            },
+            camera: cam.camera(),
             depth_range: Some(cam.depth_range),
         });
         Ok(views.len() - 1)

@@ -118,13 +118,7 @@ pub(crate) fn scenes(s: &Settings) -> Result<Vec<FileScene>, NodeError> {
             )?;
             let text = fs::read_to_string(&path).map_err(|e| NodeError::io(&path, e))?;
             let cam = parse_cam(&path, &text)?;
-            let camera = Camera {
-                pixel_from_cam: cam.pixel_from_cam,
-                cam_from_world: cam.cam_from_world,
-                width: 0,
-                height: 0,
-            };
-            cameras.insert(id, (camera, cam.depth_range));
+            cameras.insert(id, (cam.camera(), cam.depth_range));
         }
     }
     let mut lights = Vec::with_capacity(s.lights.len());
