@@ -227,6 +227,24 @@ pub(crate) fn top_neighbours(scores: &[HashMap<usize, f64>], count: usize) -> Ve
         .collect()
 }
 
+/// The parameters a node gets from its declared defaults, overridden by
+/// `set` (a node building another node's settings; tests).
+pub(crate) fn with_defaults(
+    specs: &[mvsflow_core::ParamSpec],
+    set: &[(&str, mvsflow_core::ParamValue)],
+) -> mvsflow_core::Params {
+    let mut p = mvsflow_core::Params::new();
+    for spec in specs {
+        if let Some(d) = &spec.default {
+            p.insert(spec.name.clone(), d.clone());
+        }
+    }
+    for (name, value) in set {
+        p.insert(*name, value.clone());
+    }
+    p
+}
+
 #[cfg(test)]
 pub(crate) mod testing {
     //! Helpers for the loaders' tests.
@@ -238,17 +256,10 @@ pub(crate) mod testing {
     /// The validated parameters a node would get: the descriptor's defaults,
     /// overridden by `set`.
     pub fn params(desc: &NodeDescriptor, set: &[(&str, ParamValue)]) -> Params {
-        let mut p = Params::new();
-        for spec in &desc.params {
-            if let Some(d) = &spec.default {
-                p.insert(spec.name.clone(), d.clone());
-            }
-        }
-        for (name, value) in set {
+        for (name, _) in set {
             assert!(desc.param_spec(name).is_some(), "no parameter `{name}`");
-            p.insert(*name, value.clone());
         }
-        p
+        super::with_defaults(&desc.params, set)
     }
 
     /// An MVSNet `cam.txt` with `depth` as its depth line.

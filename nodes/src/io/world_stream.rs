@@ -215,15 +215,7 @@ impl WorldStream {
     /// The stream with its defaults but `set` (another source mixing world
     /// samples into its own).
     pub(crate) fn with(set: &[(&str, mvsflow_core::ParamValue)]) -> Result<Self, NodeError> {
-        let mut params = Params::new();
-        for spec in WorldStreamParams::specs() {
-            if let Some(d) = spec.default {
-                params.insert(spec.name, d);
-            }
-        }
-        for (name, value) in set {
-            params.insert(*name, value.clone());
-        }
+        let params = crate::io::view_select::with_defaults(&WorldStreamParams::specs(), set);
         let p = WorldStreamParams::from_params(&params)?;
         let crop = checked_crop(&p)?;
         Ok(WorldStream {

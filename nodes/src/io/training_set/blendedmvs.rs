@@ -142,14 +142,13 @@ fn scene(dir: &Path, name: &str, s: &Settings) -> Result<(Option<FileScene>, usi
             &format!("depth map of {named}"),
         )?;
         position.insert(id, views.len());
-        views.push(FileView {
-            index: id,
-            name: format!("{id:08}"),
+        views.push(FileView::new(
+            id,
             image,
             depth,
-            camera: cam.camera(),
-            depth_range: Some(cam.depth_range),
-        });
+            cam.camera(),
+            cam.depth_range,
+        ));
         Ok(views.len() - 1)
     };
     let mut pairs = Vec::new();

@@ -135,6 +135,30 @@ pub(crate) fn scenes(s: &Settings) -> Result<Vec<FileScene>, NodeError> {
             "dtu_lights is empty: name at least one of 0-6",
         ));
     }
+    // Views in camera-id order; every (scan, light) has them all, so the
+    // pairs are the same for every scene.
+    let position: BTreeMap<usize, usize> =
+        cameras.keys().enumerate().map(|(p, &id)| (id, p)).collect();
+    let mut pairs = Vec::with_capacity(entries.len());
+    for e in &entries {
+        if e.neighbours.len() < s.neighbours {
+            return Err(NodeError::at_line(
+                &pair_path,
+                e.line + 1,
+                format!(
+                    "view {} has {} neighbours, fewer than neighbours = {}",
+                    e.reference,
+                    e.neighbours.len(),
+                    s.neighbours
+                ),
+            ));
+        }
+        let ns = e.neighbours[..s.neighbours]
+            .iter()
+            .map(|n| position[&n.0])
+            .collect();
+        pairs.push((position[&e.reference], ns));
+    }
     let scans = list_entries(root, s.scans, "dtu_scans", split)?;
     let mut scenes = Vec::with_capacity(scans.len() * lights.len());
     for scan in &scans {
@@ -144,9 +168,10 @@ pub(crate) fn scenes(s: &Settings) -> Result<Vec<FileScene>, NodeError> {
         };
         let image_dir = scan_dir(&root.join(s.images), &scan, "image")?;
         let depth_dir = scan_dir(&root.join(s.depths), &scan, "depth")?;
+        // One scan's images share a size (every light): read it once.
+        let mut size: Option<((u32, u32), u32)> = None;
         for &light in &lights {
             let mut views = Vec::with_capacity(cameras.len());
-            let mut position = BTreeMap::new();
             for (&id, (camera, range)) in &cameras {
                 let image = existing(
                     &image_dir,
@@ -158,45 +183,19 @@ pub(crate) fn scenes(s: &Settings) -> Result<Vec<FileScene>, NodeError> {
                     &format!("depth_map_{id:04}.pfm"),
                     &format!("depth map of view {id}"),
                 )?;
-                position.insert(id, views.len());
-                views.push(FileView {
-                    index: id,
-                    name: format!("{id:08}"),
-                    image,
-                    depth,
-                    camera: camera.clone(),
-                    depth_range: Some(*range),
-                });
+                views.push(FileView::new(id, image, depth, camera.clone(), *range));
             }
-            // One scan's images share a size: read it once.
-            let (depth_size, factor) = size_factor(&views[0])?;
+            let (depth_size, factor) = match size {
+                Some(s) => s,
+                None => *size.insert(size_factor(&views[0])?),
+            };
             for v in &mut views {
                 v.camera = camera_at(v.camera.clone(), depth_size, factor);
-            }
-            let mut pairs = Vec::with_capacity(entries.len());
-            for e in &entries {
-                if e.neighbours.len() < s.neighbours {
-                    return Err(NodeError::at_line(
-                        &pair_path,
-                        e.line + 1,
-                        format!(
-                            "view {} has {} neighbours, fewer than neighbours = {}",
-                            e.reference,
-                            e.neighbours.len(),
-                            s.neighbours
-                        ),
-                    ));
-                }
-                let ns = e.neighbours[..s.neighbours]
-                    .iter()
-                    .map(|n| position[&n.0])
-                    .collect();
-                pairs.push((position[&e.reference], ns));
             }
             scenes.push(FileScene {
                 label: format!("dtu-{scan}-l{light}"),
                 views,
-                pairs,
+                pairs: pairs.clone(),
                 scale: SampleScale::Unit,
                 depth_size,
                 factor,

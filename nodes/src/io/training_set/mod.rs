@@ -119,6 +119,27 @@ pub(crate) struct FileView {
     pub depth_range: Option<(f64, f64)>,
 }
 
+impl FileView {
+    /// View `index` (named by it, `{index:08}`), its camera still for the
+    /// depth maps' resolution until [`camera_at`] scales it.
+    pub(crate) fn new(
+        index: usize,
+        image: PathBuf,
+        depth: PathBuf,
+        camera: Camera,
+        depth_range: (f64, f64),
+    ) -> Self {
+        FileView {
+            index,
+            name: format!("{index:08}"),
+            image,
+            depth,
+            camera,
+            depth_range: Some(depth_range),
+        }
+    }
+}
+
 /// How a sample's scene scale `s` is chosen (cer-mvs-reference.md).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(crate) enum SampleScale {
@@ -330,27 +351,15 @@ impl TrainingSet {
                 "no training data: set `dtu` or `blendedmvs` to a dataset folder, or `world_weight` above 0",
             ));
         }
-        let file_pairs: usize = sets.iter().map(|s| s.pairs.len()).sum();
-        let total = match p.samples {
-            0 if sets.is_empty() => {
-                return Err(NodeError::msg(
-                    "samples = 0 means every pair of the datasets once, but only the world is used: set `samples`",
-                ));
-            }
-            0 => file_pairs + if world.is_some() { file_pairs } else { 0 },
-            n => n,
-        };
+        if p.samples == 0 && sets.is_empty() {
+            return Err(NodeError::msg(
+                "samples = 0 means every pair of the datasets once, but only the world is used: set `samples`",
+            ));
+        }
         if world.is_some() {
             weights.push(p.world_weight);
         }
-        let entries = mix(
-            &sets,
-            world.is_some(),
-            &weights,
-            total,
-            p.samples == 0,
-            p.seed as u64,
-        );
+        let entries = mix(&sets, world.is_some(), &weights, p.samples, p.seed as u64);
         // A pair listed again (a share larger than the dataset) gets `-2`, `-3`, ...
         let mut seen = std::collections::HashMap::new();
         let keys = entries
@@ -530,29 +539,22 @@ fn load_pair(
     Ok(Some((views, upsampled(depth, scene.factor))))
 }
 
-/// The item list: `total` items shared out by `weights` (largest
+/// The item list: `samples` items shared out by `weights` (largest
 /// remainder), each file set's share taken from a seeded order of its
 /// pairs (cycled when the share is larger), the world's as its samples
 /// 0, 1, ...; several sources are shuffled together so the held-out tail
-/// mixes them. `every_pair` (samples = 0) gives each file set its pairs
-/// exactly once instead, and the world as many as the file sets.
-fn mix(
-    sets: &[FileSet],
-    world: bool,
-    weights: &[f64],
-    total: usize,
-    every_pair: bool,
-    seed: u64,
-) -> Vec<Entry> {
+/// mixes them. `samples = 0` gives each file set its pairs exactly once
+/// instead, and the world as many as the file sets.
+fn mix(sets: &[FileSet], world: bool, weights: &[f64], samples: usize, seed: u64) -> Vec<Entry> {
     let sources = sets.len() + usize::from(world);
-    let shares = if every_pair {
+    let shares = if samples == 0 {
         let mut s: Vec<usize> = sets.iter().map(|s| s.pairs.len()).collect();
         if world {
             s.push(s.iter().sum());
         }
         s
     } else {
-        apportion(weights, total)
+        apportion(weights, samples)
     };
     let mut rng = SplitMix64::new(mix64(seed ^ 0x7472_6169_6e73_6574));
     let mut entries = Vec::with_capacity(shares.iter().sum());
