@@ -49,10 +49,15 @@ pub(crate) enum Command {
         #[arg(long, default_value_t = 4, value_name = "N")]
         max_in_flight: usize,
         /// CPU worker threads (default: one per core).
-        #[arg(long, value_name = "N", default_value_t = 0)]
+        #[arg(
+            long,
+            overrides_with = "threads",
+            value_name = "N",
+            default_value_t = 0
+        )]
         threads: usize,
         /// Never draw progress bars.
-        #[arg(long)]
+        #[arg(long, overrides_with = "no_progress")]
         no_progress: bool,
         /// Run shard I of N (0-based, 0 <= I < N): the views at positions
         /// k % N == I up to the gather nodes; their inputs go to OUT/shards/.
@@ -210,6 +215,40 @@ pub(crate) enum Command {
     },
 }
 
+/// What every benchmark runner takes.
+#[derive(clap::Args)]
+pub(crate) struct BenchOptions {
+    /// The checkpoint (.pth / .safetensors); default: the graph's.
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// The reconstruction graph (takes `scene` and `weights`, writes points.ply); default: the benchmark's.
+    #[arg(long, value_name = "GRAPH")]
+    pub graph: Option<PathBuf>,
+    /// Override a graph parameter (repeatable).
+    #[arg(long = "set", value_name = "NAME=VALUE", value_parser = parse_set)]
+    pub sets: Vec<(String, String)>,
+    /// Results directory (default out/bench-<benchmark>): OUT/<scene>/ per scene, the table in OUT.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Run the scenes at positions k % N == I of the list (another machine runs the rest).
+    #[arg(long, value_name = "I/N", value_parser = parse_shard, conflicts_with = "gather")]
+    pub shard: Option<mvsflow_core::Shard>,
+    /// Run nothing: write the table from the scores in OUT, failing while a scene is unscored (the job after the shards).
+    #[arg(long)]
+    pub gather: bool,
+    /// CPU worker threads (default: one per core).
+    #[arg(
+        long,
+        overrides_with = "threads",
+        value_name = "N",
+        default_value_t = 0
+    )]
+    pub threads: usize,
+    /// Never draw progress bars.
+    #[arg(long, overrides_with = "no_progress")]
+    pub no_progress: bool,
+}
+
 #[derive(Subcommand)]
 pub(crate) enum BenchCommand {
     /// DTU: every evaluation scan through the DTU graph, scored with the DTU
@@ -222,31 +261,48 @@ pub(crate) enum BenchCommand {
         /// DTU's `MVS Data` folder (Points/stl/stlNNN_total.ply, ObsMask/ObsMaskN_10.mat, ObsMask/PlaneN.mat).
         #[arg(long, value_name = "DIR")]
         gt: PathBuf,
-        /// The checkpoint (.pth / .safetensors); default: the graph's.
-        #[arg(long, value_name = "FILE")]
-        weights: Option<PathBuf>,
-        /// The reconstruction graph (takes `scene` and `weights`, writes points.ply).
-        #[arg(long, default_value = "graphs/cer-mvs-dtu.toml", value_name = "GRAPH")]
-        graph: PathBuf,
         /// Scans to run (default: the 22 evaluation scans), e.g. --scans 1,4,9.
         #[arg(long, value_delimiter = ',', value_name = "N,...")]
         scans: Vec<u32>,
-        /// Override a graph parameter (repeatable).
-        #[arg(long = "set", value_name = "NAME=VALUE", value_parser = parse_set)]
-        sets: Vec<(String, String)>,
-        /// Results directory: OUT/scanN/ per scan, OUT/dtu.md, OUT/dtu.json.
-        #[arg(long, default_value = "out/bench-dtu", value_name = "DIR")]
-        out: PathBuf,
-        /// Run the scans at positions k % N == I of the list (another machine runs the rest).
-        #[arg(long, value_name = "I/N", value_parser = parse_shard)]
-        shard: Option<mvsflow_core::Shard>,
-        /// CPU worker threads (default: one per core).
-        #[arg(long, value_name = "N", default_value_t = 0)]
-        threads: usize,
-        /// Never draw progress bars.
-        #[arg(long)]
-        no_progress: bool,
+        #[command(flatten)]
+        options: BenchOptions,
     },
+    /// Tanks and Temples: every scene through the T&T graph, the
+    /// leaderboard's submission layout (OUT/submission/<set>/<Scene>.ply and
+    /// .log), and the scenes with GT on disk scored as the official script
+    /// does (alignment + ICP, crop, τ/2 voxels, F at the scene's τ);
+    /// OUT/tnt.md and OUT/tnt.json beside the paper's Table 3.
+    Tnt {
+        /// The scenes in the MVSNet layout: DIR/intermediate/Family/{images,cams,pair.txt} (the MVSNet release) or DIR/Family/...
+        #[arg(long, value_name = "DIR")]
+        data: PathBuf,
+        /// The evaluation data: GT/<Scene>/{<Scene>.ply, <Scene>.json, <Scene>_trans.txt}; scenes without them go to the leaderboard only.
+        #[arg(long, value_name = "DIR")]
+        gt: Option<PathBuf>,
+        /// Scenes or sets (intermediate, advanced, training), e.g. --scenes training or --scenes Barn,Truck.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            value_name = "SCENE,...",
+            default_value = "intermediate,advanced"
+        )]
+        scenes: Vec<String>,
+        /// τ of a scene, over the official one (repeatable), e.g. --tau Barn=0.01.
+        #[arg(long, value_name = "SCENE=TAU", value_parser = parse_tau)]
+        tau: Vec<(String, f64)>,
+        #[command(flatten)]
+        options: BenchOptions,
+    },
+}
+
+pub(crate) fn parse_tau(s: &str) -> Result<(String, f64), String> {
+    let (k, v) = parse_set(s)?;
+    match v.trim().parse::<f64>() {
+        Ok(t) if t.is_finite() && t > 0.0 => Ok((k, t)),
+        _ => Err(format!(
+            "expected SCENE=TAU with a positive number, found `{s}`"
+        )),
+    }
 }
 
 pub(crate) fn parse_shard(s: &str) -> Result<mvsflow_core::Shard, String> {

@@ -207,39 +207,58 @@ fn main() -> ExitCode {
             }
             code
         }
-        Command::Bench {
-            which:
+        Command::Bench { which } => {
+            let runner = |o: cli::BenchOptions, name: &str| bench::Runner {
+                graph: o
+                    .graph
+                    .unwrap_or_else(|| PathBuf::from(format!("graphs/cer-mvs-{name}.toml"))),
+                weights: o.weights,
+                sets: o.sets,
+                out: o
+                    .out
+                    .unwrap_or_else(|| PathBuf::from(format!("out/bench-{name}"))),
+                shard: o.shard,
+                gather: o.gather,
+                threads: o.threads,
+                progress: !o.no_progress && std::io::stderr().is_terminal(),
+            };
+            match which {
                 cli::BenchCommand::Dtu {
                     data,
                     gt,
-                    weights,
-                    graph,
                     scans,
-                    sets,
-                    out,
-                    shard,
-                    threads,
-                    no_progress,
-                },
-        } => bench::dtu(
-            &bench::DtuBench {
-                data,
-                gt,
-                weights,
-                graph,
-                sets,
-                out,
-                scans: if scans.is_empty() {
-                    mvsflow_nodes::io::training_set::DTU_TEST_SCANS.to_vec()
-                } else {
-                    scans
-                },
-                shard,
-                threads,
-                progress: !no_progress && std::io::stderr().is_terminal(),
-            },
-            &reg,
-        ),
+                    options,
+                } => bench::dtu::dtu(
+                    &bench::dtu::DtuBench {
+                        runner: runner(options, "dtu"),
+                        data,
+                        gt,
+                        scans: if scans.is_empty() {
+                            mvsflow_nodes::io::training_set::DTU_TEST_SCANS.to_vec()
+                        } else {
+                            scans
+                        },
+                    },
+                    &reg,
+                ),
+                cli::BenchCommand::Tnt {
+                    data,
+                    gt,
+                    scenes,
+                    tau,
+                    options,
+                } => bench::tnt::tnt(
+                    &bench::tnt::TntBench {
+                        runner: runner(options, "tnt"),
+                        data,
+                        gt,
+                        scenes: bench::tnt::expand_scenes(&scenes),
+                        taus: tau,
+                    },
+                    &reg,
+                ),
+            }
+        }
         Command::Report { dir } => match mvsflow_nodes::report::write_report(
             &dir,
             &mvsflow_nodes::report::ReportOptions::default(),

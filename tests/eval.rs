@@ -315,22 +315,37 @@ fn eval_cli_aligns_and_crops_like_tanks_and_temples() {
 /// layout scans, STL clouds, ObsMask and Plane MAT files): a row per scan,
 /// the mean beside the paper's; a second run resumes (nothing recomputed);
 /// two shards fill one table; a missing GT file is named before anything runs.
-#[test]
-fn dtu_benchmark_runner_scores_every_scan() {
-    use crate::common::{mvsflow, small_scene, write_mvsnet_scaled};
-    use mvsflow_nodes::formats::matlab::write::{compressed, doubles, file, matrix};
-    let tmp = tempfile::tempdir().unwrap();
-    let (data, gt) = (tmp.path().join("dtu"), tmp.path().join("MVS Data"));
-    let scene = small_scene(3);
-    let views: Vec<_> = (0..3).map(|i| scene.render(i).unwrap()).collect();
-    let items: Vec<_> = views
+/// The GT cloud of a small synthetic scene (its exact depth back-projected)
+/// with every length times `s`, and the scene.
+fn scene_cloud(views: usize) -> (mvsflow_nodes::synthetic::SyntheticScene, PointCloud, f64) {
+    use crate::common::small_scene;
+    let scene = small_scene(views);
+    let rendered: Vec<_> = (0..views).map(|i| scene.render(i).unwrap()).collect();
+    let items: Vec<_> = rendered
         .iter()
         .map(|v| (v.gt_depth.as_deref().unwrap(), v))
         .collect();
-    let mut cloud = mvsflow_nodes::fusion::backproject::backproject(&items, 2).unwrap();
+    let cloud = mvsflow_nodes::fusion::backproject::backproject(&items, 2).unwrap();
+    let near = rendered[0]
+        .gt_depth
+        .as_ref()
+        .unwrap()
+        .valid_range()
+        .unwrap()
+        .0;
+    (scene, cloud, near as f64)
+}
+
+/// A generated two-scan DTU under `root`: the evaluation scans 1 and 4 in
+/// the MVSNet layout (`root/dtu`), their STL clouds, observation masks and
+/// table planes in DTU's `MVS Data` layout (`root/MVS Data`).
+pub(crate) fn dtu_fixture(root: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    use crate::common::write_mvsnet_scaled;
+    use mvsflow_nodes::formats::matlab::write::{compressed, doubles, file, matrix};
+    let (data, gt) = (root.join("dtu"), root.join("MVS Data"));
+    let (scene, mut cloud, near) = scene_cloud(3);
     // In DTU's millimetres: the nearest surface at about 425.
-    let near = views[0].gt_depth.as_ref().unwrap().valid_range().unwrap().0;
-    let s = 425.0 / near as f64;
+    let s = 425.0 / near;
     for p in &mut cloud.positions {
         p.iter_mut().for_each(|v| *v *= s as f32);
     }
@@ -373,9 +388,35 @@ fn dtu_benchmark_runner_scores_every_scan() {
         )]);
         std::fs::write(gt.join(format!("ObsMask/Plane{n}.mat")), plane).unwrap();
     }
-    let graph = crate::common::project_root().join("graphs/cer-mvs-dtu.toml");
-    // The bundled model (trained on scenes like this one): a cloud to score.
-    let weights = crate::common::project_root().join("models/demo-synthetic.safetensors");
+    (data, gt)
+}
+
+/// The bench options of the tests: the bundled model, the smallest settings.
+pub(crate) fn bench_args(graph: &str) -> Vec<String> {
+    let root = crate::common::project_root();
+    [
+        "--graph",
+        &root.join("graphs").join(graph).display().to_string(),
+        // The bundled model (trained on scenes like these): a cloud to score.
+        "--weights",
+        &root
+            .join("models/demo-synthetic.safetensors")
+            .display()
+            .to_string(),
+        "--set",
+        "iterations=1",
+        "--no-progress",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+
+#[test]
+fn dtu_benchmark_runner_scores_every_scan() {
+    use crate::common::mvsflow;
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, gt) = dtu_fixture(tmp.path());
     let bench = |out: &str, extra: &[&str]| {
         let out = tmp.path().join(out);
         let mut args = vec![
@@ -385,20 +426,14 @@ fn dtu_benchmark_runner_scores_every_scan() {
             data.display().to_string(),
             "--gt".into(),
             gt.display().to_string(),
-            "--graph".into(),
-            graph.display().to_string(),
-            "--weights".into(),
-            weights.display().to_string(),
             "--scans".into(),
             "1,4".into(),
             "--out".into(),
             out.display().to_string(),
             "--set".into(),
             "neighbours=2".into(),
-            "--set".into(),
-            "iterations=1".into(),
-            "--no-progress".into(),
         ];
+        args.extend(bench_args("cer-mvs-dtu.toml"));
         args.extend(extra.iter().map(|s| s.to_string()));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         (mvsflow(&args), out)
@@ -426,6 +461,15 @@ fn dtu_benchmark_runner_scores_every_scan() {
         acc.is_some_and(|a| a.is_finite() && a >= 0.0),
         "{md}\n{text}"
     );
+    // The report: the table, each scan linked to its own report (with its metrics).
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(
+        html.contains("Benchmark: <code>dtu.json</code>"),
+        "no table in the report"
+    );
+    assert!(html.contains("<a href=\"scan1/report.html\">scan1</a>"));
+    let scan = std::fs::read_to_string(out.join("scan1/report.html")).unwrap();
+    assert!(scan.contains("Point cloud: <code>eval/cloud.json</code>"));
     // Resumed: scored scans are not run again.
     let (o, _) = bench("all", &[]);
     assert!(
@@ -438,6 +482,13 @@ fn dtu_benchmark_runner_scores_every_scan() {
     assert!(o.status.success(), "{}", crate::common::stderr(&o));
     let md = std::fs::read_to_string(out.join("dtu.md")).unwrap();
     assert!(md.contains("Not scored yet (1): scan4"), "{md}");
+    // The gather job refuses while a shard has not finished.
+    let (o, _) = bench("sharded", &["--gather"]);
+    let err = expect_clean_failure(&o);
+    assert!(
+        err.contains("1 of the benchmark's scenes not scored") && err.contains("scan4"),
+        "{err}"
+    );
     let (o, out) = bench("sharded", &["--shard", "1/2"]);
     assert!(o.status.success(), "{}", crate::common::stderr(&o));
     let md = std::fs::read_to_string(out.join("dtu.md")).unwrap();
@@ -445,10 +496,203 @@ fn dtu_benchmark_runner_scores_every_scan() {
         md.contains("**mean of 2**") && !md.contains("Not scored"),
         "{md}"
     );
+    std::fs::remove_file(out.join("dtu.md")).unwrap();
+    let (o, _) = bench("sharded", &["--gather"]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    assert!(!stdout(&o).contains("reconstructing"), "{}", stdout(&o));
+    assert_eq!(std::fs::read_to_string(out.join("dtu.md")).unwrap(), md);
     // A missing GT file is named before any scan runs.
     std::fs::remove_file(gt.join("ObsMask/Plane4.mat")).unwrap();
     let (o, out) = bench("missing", &[]);
     let err = expect_clean_failure(&o);
     assert!(err.contains("Plane4.mat"), "{err}");
     assert!(!out.join("scan1").exists(), "nothing ran");
+}
+
+/// A 4x4 similarity as rows: rotation about z by `angle`, scale `s`, translation `t`.
+fn similarity(angle: f64, s: f64, t: [f64; 3]) -> [[f64; 4]; 4] {
+    let (sin, cos) = angle.sin_cos();
+    [
+        [s * cos, -s * sin, 0.0, t[0]],
+        [s * sin, s * cos, 0.0, t[1]],
+        [0.0, 0.0, s, t[2]],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+}
+
+#[test]
+fn tnt_benchmark_runner_scores_scenes_with_gt_and_writes_the_submission() {
+    use crate::common::{mvsflow, write_mvsnet};
+    use mvsflow_nodes::eval::cloud::Decimation;
+    use mvsflow_nodes::eval::pointcloud::{
+        CloudEvalParams, ObservationMask, Outliers, evaluate_clouds,
+    };
+    use mvsflow_nodes::formats::ply::read_ply;
+    use mvsflow_nodes::formats::tnt::{CropVolume, read_log};
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, gt) = (tmp.path().join("tnt"), tmp.path().join("eval"));
+    let (scene, cloud, _) = scene_cloud(3);
+    // Barn (training: GT here) as the MVSNet release nests it, Family
+    // (intermediate: GT withheld) flat.
+    write_mvsnet(&data.join("training/Barn"), &scene);
+    write_mvsnet(&data.join("Family"), &scene);
+    // The GT in its own frame: the reconstruction's frame rotated, scaled
+    // by 2 and moved; `_trans.txt` takes the reconstruction there.
+    let t = similarity(0.3, 2.0, [5.0, -1.0, 0.5]);
+    let mut gt_cloud = cloud.clone();
+    for p in &mut gt_cloud.positions {
+        let q = [p[0] as f64, p[1] as f64, p[2] as f64];
+        for (r, out) in p.iter_mut().enumerate() {
+            *out = (t[r][0] * q[0] + t[r][1] * q[1] + t[r][2] * q[2] + t[r][3]) as f32;
+        }
+    }
+    let barn = gt.join("Barn");
+    std::fs::create_dir_all(&barn).unwrap();
+    write(&barn, "Barn.ply", &gt_cloud);
+    let rows: Vec<String> = t
+        .iter()
+        .map(|r| {
+            r.iter()
+                .map(|x| format!("{x:.12}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .collect();
+    std::fs::write(barn.join("Barn_trans.txt"), rows.join("\n")).unwrap();
+    // A crop around the GT in x-y, all of z.
+    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+    for p in &gt_cloud.positions {
+        for a in 0..2 {
+            lo[a] = lo[a].min(p[a] as f64 - 0.1);
+            hi[a] = hi[a].max(p[a] as f64 + 0.1);
+        }
+    }
+    let crop = serde_json::json!({
+        "class_name": "SelectionPolygonVolume",
+        "orthogonal_axis": "Z",
+        "axis_min": -1e3,
+        "axis_max": 1e3,
+        "bounding_polygon": [[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0], [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]],
+        "version_major": 1,
+        "version_minor": 0,
+    });
+    std::fs::write(barn.join("Barn.json"), crop.to_string()).unwrap();
+    let out = tmp.path().join("out");
+    let bench = |scenes: &str, out: &std::path::Path, extra: &[&str]| {
+        let mut args = vec![
+            "bench".to_string(),
+            "tnt".into(),
+            "--data".into(),
+            data.display().to_string(),
+            "--gt".into(),
+            gt.display().to_string(),
+            "--scenes".into(),
+            scenes.into(),
+            "--out".into(),
+            out.display().to_string(),
+            "--set".into(),
+            "neighbours=2".into(),
+            "--set".into(),
+            "neighbours_hr=2".into(),
+            "--set".into(),
+            "sources=2".into(),
+        ];
+        args.extend(bench_args("cer-mvs-tnt.toml"));
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        mvsflow(&args)
+    };
+    // τ in the GT's units (twice the scene's): a scene-sized tolerance.
+    let o = bench("Barn,Family", &out, &["--tau", "Barn=0.1"]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("Barn: precision"), "{text}");
+    assert!(
+        text.contains("Family: ") && text.contains("for the leaderboard"),
+        "{text}"
+    );
+    // The submission layout: a cloud and a trajectory per scene.
+    for (set, s) in [("training", "Barn"), ("intermediate", "Family")] {
+        let sub = out.join("submission").join(set);
+        let ply = read_ply(&sub.join(format!("{s}.ply"))).unwrap();
+        assert_eq!(ply, read_ply(&out.join(s).join("points.ply")).unwrap());
+        let log = read_log(&sub.join(format!("{s}.log"))).unwrap();
+        assert_eq!(log.len(), 3);
+        for (i, pose) in log.iter().enumerate() {
+            assert_eq!(pose.metadata, [i as i64, i as i64, 0]);
+            // Camera to world: the camera centre maps the origin.
+            let c = scene.cameras[i].cam_from_world.try_inverse().unwrap();
+            for r in 0..4 {
+                for k in 0..4 {
+                    assert!((pose.world_from_cam[r][k] - c[(r, k)]).abs() < 1e-9);
+                }
+            }
+        }
+    }
+    // The score is the official protocol's on the submitted cloud.
+    let score: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("Barn/score.json")).unwrap())
+            .unwrap();
+    let pred = read_ply(&out.join("Barn/points.ply")).unwrap();
+    let m = evaluate_clouds(
+        &pred,
+        &gt_cloud,
+        &CloudEvalParams {
+            spacing: 0.05,
+            decimation: Decimation::Voxel,
+            max_dist: f64::INFINITY,
+            outliers: Outliers::Exclude,
+            tau: 0.1,
+            mask: ObservationMask::default(),
+            plane: None,
+            alignment: Some(t),
+            crop: Some(CropVolume::read(&barn.join("Barn.json")).unwrap()),
+            refine: true,
+        },
+    )
+    .unwrap();
+    assert_eq!(score["f_score"].as_f64(), Some(m.fscore), "{score}");
+    assert_eq!(score["precision"].as_f64(), Some(m.precision));
+    // A real cloud in the GT's frame (one GRU iteration at 64x48: a rough one).
+    assert!(m.precision > 0.25, "precision {}", m.precision);
+    let md = std::fs::read_to_string(out.join("tnt.md")).unwrap();
+    for needle in [
+        "| Barn | training | 0.1 |",
+        "| Family | intermediate | - | leaderboard | leaderboard | leaderboard | 81.16 |",
+        "**mean of 1 (training)**",
+        "**intermediate: 1 scenes for the leaderboard**",
+        "**64.82**",
+    ] {
+        assert!(md.contains(needle), "missing {needle}:\n{md}");
+    }
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("Benchmark: <code>tnt.json</code>"));
+    assert!(html.contains("<a href=\"Barn/report.html\">Barn</a>"));
+    // Resumed: nothing runs again.
+    let o = bench("Barn,Family", &out, &["--tau", "Barn=0.1"]);
+    assert!(
+        stdout(&o).contains("Barn: scored already"),
+        "{}",
+        stdout(&o)
+    );
+    // Without a τ for a scene with GT, or with part of its GT: named before anything runs.
+    let o2 = tmp.path().join("o2");
+    let o = bench("Mine", &o2, &[]);
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("Mine") && err.contains("cams"), "{err}");
+    std::fs::create_dir_all(gt.join("Horse")).unwrap();
+    write(&gt.join("Horse"), "Horse.ply", &gt_cloud);
+    write_mvsnet(&data.join("Horse"), &scene);
+    let o = bench("Horse", &o2, &[]);
+    let err = expect_clean_failure(&o);
+    assert!(
+        err.contains("Horse.json") && err.contains("Horse_trans.txt"),
+        "{err}"
+    );
+    std::fs::write(gt.join("Horse/Horse.json"), crop.to_string()).unwrap();
+    std::fs::write(gt.join("Horse/Horse_trans.txt"), rows.join("\n")).unwrap();
+    let o = bench("Horse", &o2, &[]);
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("--tau Horse="), "{err}");
+    assert!(!o2.join("Horse").exists(), "nothing ran");
 }

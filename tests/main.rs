@@ -15,4 +15,5 @@ mod readme;
 mod report;
 mod scenes;
 mod shard;
+mod slurm;
 mod train;

@@ -9,6 +9,10 @@
 # k % N == I, their per-view outputs, and the gather nodes' inputs in
 # OUT/shards/shard-I-of-N/), then this script in gather mode with
 # `--dependency=afterok:<array job>` (`mvsflow run GRAPH --gather --out OUT`).
+# `bench-shard dtu|tnt [bench options...]` and `bench-gather dtu|tnt ...`
+# do the same for a benchmark (`mvsflow bench ... --shard I/N`, then
+# `mvsflow bench ... --gather`, which writes the table and fails while a
+# scene is unscored); `submit.sh N bench dtu ...` submits both.
 # By hand, the same is:
 #
 #   jid=$(sbatch --parsable --array=0-7 scripts/slurm/mvsflow.sbatch shard g.toml out)
@@ -34,32 +38,52 @@ set -euo pipefail
 
 usage() {
     echo "usage: mvsflow.sbatch shard|gather GRAPH OUT [mvsflow run options...]" >&2
+    echo "       mvsflow.sbatch bench-shard|bench-gather dtu|tnt [mvsflow bench options...]" >&2
     exit 2
 }
-[ $# -ge 3 ] || usage
+[ $# -ge 2 ] || usage
 mode=$1
-graph=$2
-out=$3
-shift 3
+shift
 bin=${MVSFLOW:-mvsflow}
 threads=${SLURM_CPUS_PER_TASK:-0}
 
-case $mode in
-shard)
+# The array task's shard, I/N.
+task_shard() {
     if [ -z "${SLURM_ARRAY_TASK_ID:-}" ]; then
-        echo "mvsflow.sbatch shard: not a job array task (submit with sbatch --array=0-(N-1))" >&2
+        echo "mvsflow.sbatch $mode: not a job array task (submit with sbatch --array=0-(N-1))" >&2
         exit 2
     fi
     shards=${MVSFLOW_SHARDS:-${SLURM_ARRAY_TASK_COUNT:-}}
     if [ -z "$shards" ]; then
-        echo "mvsflow.sbatch shard: set MVSFLOW_SHARDS to the number of shards" >&2
+        echo "mvsflow.sbatch $mode: set MVSFLOW_SHARDS to the number of shards" >&2
         exit 2
     fi
-    exec "$bin" run "$graph" --out "$out" --shard "$SLURM_ARRAY_TASK_ID/$shards" \
-        --threads "$threads" --no-progress "$@"
-    ;;
-gather)
+    echo "$SLURM_ARRAY_TASK_ID/$shards"
+}
+
+case $mode in
+shard | gather)
+    [ $# -ge 2 ] || usage
+    graph=$1
+    out=$2
+    shift 2
+    if [ "$mode" = shard ]; then
+        shard=$(task_shard)
+        exec "$bin" run "$graph" --out "$out" --shard "$shard" \
+            --threads "$threads" --no-progress "$@"
+    fi
     exec "$bin" run "$graph" --out "$out" --gather --threads "$threads" --no-progress "$@"
+    ;;
+bench-shard)
+    which=$1
+    shift
+    shard=$(task_shard)
+    exec "$bin" bench "$which" --shard "$shard" --threads "$threads" --no-progress "$@"
+    ;;
+bench-gather)
+    which=$1
+    shift
+    exec "$bin" bench "$which" --gather --no-progress "$@"
     ;;
 *)
     usage

@@ -155,3 +155,113 @@ impl CropVolume {
         inside
     }
 }
+
+/// One camera of a trajectory `.log` (the Redwood format the T&T toolbox
+/// reads): a metadata line of three integers, then the 4x4 camera-to-world
+/// pose, row by row.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LogPose {
+    pub metadata: [i64; 3],
+    pub world_from_cam: Alignment,
+}
+
+/// Write a trajectory `.log`: per camera `id id 0` (as the toolbox's
+/// converters write them), then its camera-to-world pose.
+pub fn write_log(w: &mut dyn std::io::Write, poses: &[LogPose]) -> std::io::Result<()> {
+    for p in poses {
+        let [a, b, c] = p.metadata;
+        writeln!(w, "{a} {b} {c}")?;
+        for row in &p.world_from_cam {
+            let cells: Vec<String> = row.iter().map(|x| format!("{x:.12}")).collect();
+            writeln!(w, "{}", cells.join(" "))?;
+        }
+    }
+    Ok(())
+}
+
+/// Read a trajectory `.log` (blank lines between entries are allowed).
+pub fn read_log(path: &Path) -> Result<Vec<LogPose>, TntError> {
+    let text = std::fs::read_to_string(path).map_err(|e| TntError::io(path, e))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let mut out = Vec::new();
+    while let Some((no, meta)) = lines.next() {
+        let m: Vec<i64> = meta
+            .split_whitespace()
+            .map(str::parse)
+            .collect::<Result<_, _>>()
+            .map_err(|_| TntError::at_line(path, no + 1, format!("`{meta}` is not 3 integers")))?;
+        let metadata: [i64; 3] = m
+            .try_into()
+            .map_err(|_| TntError::at_line(path, no + 1, format!("`{meta}` is not 3 integers")))?;
+        let mut pose = [[0.0; 4]; 4];
+        for row in &mut pose {
+            let Some((no, line)) = lines.next() else {
+                return Err(TntError::invalid(
+                    path,
+                    format!("the pose of camera {metadata:?} ends early"),
+                ));
+            };
+            let nums: Vec<f64> = line
+                .split_whitespace()
+                .map(str::parse)
+                .collect::<Result<_, _>>()
+                .map_err(|_| TntError::at_line(path, no + 1, "a pose row is 4 numbers"))?;
+            *row = nums
+                .try_into()
+                .map_err(|_| TntError::at_line(path, no + 1, "a pose row is 4 numbers"))?;
+        }
+        out.push(LogPose {
+            metadata,
+            world_from_cam: pose,
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod log_tests {
+    use super::*;
+
+    #[test]
+    fn a_log_reads_back_what_was_written_and_names_a_short_pose() {
+        let poses = vec![
+            LogPose {
+                metadata: [0, 0, 0],
+                world_from_cam: [
+                    [1.0, 0.0, 0.0, 0.5],
+                    [0.0, 0.0, -1.0, 2.25],
+                    [0.0, 1.0, 0.0, -3.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ],
+            },
+            LogPose {
+                metadata: [7, 7, 0],
+                world_from_cam: [
+                    [0.0, 1.0, 0.0, 1e-3],
+                    [-1.0, 0.0, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 10.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ],
+            },
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.log");
+        let mut bytes = Vec::new();
+        write_log(&mut bytes, &poses).unwrap();
+        std::fs::write(&path, &bytes).unwrap();
+        assert_eq!(read_log(&path).unwrap(), poses);
+        let text = String::from_utf8(bytes).unwrap();
+        assert!(
+            text.starts_with(
+                "0 0 0\n1.000000000000 0.000000000000 0.000000000000 0.500000000000\n"
+            )
+        );
+        let short: String = text.lines().take(8).collect::<Vec<_>>().join("\n");
+        std::fs::write(&path, short).unwrap();
+        let err = read_log(&path).unwrap_err().to_string();
+        assert!(err.contains("ends early"), "{err}");
+    }
+}

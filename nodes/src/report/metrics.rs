@@ -51,7 +51,11 @@ pub(super) fn section(dir: &Path, files: &[PathBuf]) -> Option<Section> {
             continue;
         };
         let name = esc(&rel.display().to_string());
-        if v.get("summary").is_some() && v.get("per_view").is_some() {
+        if v.get("benchmark").is_some() && v.get("table").is_some() {
+            found += 1;
+            let _ = write!(html, "<h3>Benchmark: <code>{name}</code></h3>");
+            html.push_str(&benchmark_table(&v));
+        } else if v.get("summary").is_some() && v.get("per_view").is_some() {
             found += 1;
             let _ = write!(html, "<h3>Depth: <code>{name}</code></h3>");
             html.push_str(&depth_tables(&v));
@@ -66,6 +70,56 @@ pub(super) fn section(dir: &Path, files: &[PathBuf]) -> Option<Section> {
         title: "Metrics".into(),
         html,
     })
+}
+
+/// A benchmark runner's table (`mvsflow bench`: `table` of dtu.json,
+/// tnt.json), each scene linked to its own report.
+fn benchmark_table(v: &Value) -> String {
+    let t = &v["table"];
+    let strs = |x: &Value| -> Vec<String> {
+        x.as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|c| c.as_str().unwrap_or_default().to_string())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let mut html = String::new();
+    if let Some(p) = v.get("protocol").and_then(Value::as_str) {
+        let _ = write!(html, "<p class=\"protocol\">{}</p>", esc(p));
+    }
+    html.push_str("<table class=\"grid\"><tr>");
+    for h in strs(&t["header"]) {
+        let _ = write!(html, "<th>{}</th>", esc(&h));
+    }
+    html.push_str("</tr>");
+    for row in t["rows"].as_array().map(Vec::as_slice).unwrap_or_default() {
+        let strong = row["strong"].as_bool().unwrap_or(false);
+        let link = row.get("link").and_then(Value::as_str);
+        html.push_str(if strong {
+            "<tr class=\"pooled\">"
+        } else {
+            "<tr>"
+        });
+        for (i, c) in strs(&row["cells"]).iter().enumerate() {
+            let class = if i == 0 { "" } else { " class=\"num\"" };
+            match link {
+                Some(l) if i == 0 => {
+                    let _ = write!(html, "<td><a href=\"{}\">{}</a></td>", esc(l), esc(c));
+                }
+                _ => {
+                    let _ = write!(html, "<td{class}>{}</td>", esc(c));
+                }
+            }
+        }
+        html.push_str("</tr>");
+    }
+    html.push_str("</table>");
+    for n in strs(&t["notes"]) {
+        let _ = write!(html, "<p>{}</p>", esc(&n));
+    }
+    html
 }
 
 fn depth_tables(v: &Value) -> String {
