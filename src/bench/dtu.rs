@@ -206,13 +206,11 @@ pub(crate) fn table(
         strong: false,
         link: None,
     });
-    if !pending.is_empty() {
-        t.notes.push(format!(
-            "Not scored yet ({}): {}; the mean is over the scans above.",
-            pending.len(),
-            pending.join(", ")
-        ));
-    }
+    t.pending(
+        &pending,
+        "Not scored yet",
+        "the mean is over the scans above",
+    );
     let json = serde_json::json!({
         "benchmark": "dtu",
         "protocol": "ObsMask and Plane of each scan, 0.2 mm radius decimation, distances >= 20 mm left out of the means",

@@ -190,6 +190,17 @@ impl Table {
         });
     }
 
+    /// A note naming the scenes not done yet (`what`: "Not scored yet"), if any.
+    pub fn pending(&mut self, pending: &[String], what: &str, scope: &str) {
+        if !pending.is_empty() {
+            self.notes.push(format!(
+                "{what} ({}): {}; {scope}.",
+                pending.len(),
+                pending.join(", ")
+            ));
+        }
+    }
+
     pub fn markdown(&self) -> String {
         let mut md = format!("| {} |\n|", self.header.join(" | "));
         for i in 0..self.header.len() {

@@ -424,7 +424,6 @@ pub(crate) fn table(
     }
     let mut means = serde_json::Map::new();
     let mut sets: Vec<&str> = done.iter().map(|s| s.set.as_str()).collect();
-    sets.dedup();
     sets.sort();
     sets.dedup();
     for set in sets {
@@ -479,13 +478,11 @@ pub(crate) fn table(
             "Scenes marked \"leaderboard\" have no ground truth here (the benchmark withholds it for the intermediate and advanced sets): upload `submission/intermediate/` and `submission/advanced/` (a `.ply` and a `.log` per scene) to tanksandtemples.org to score them. The paper's means are over all the scenes of a set, scored by the leaderboard.".into(),
         );
     }
-    if !pending.is_empty() {
-        t.notes.push(format!(
-            "Not run yet ({}): {}; the means are over the scenes above.",
-            pending.len(),
-            pending.join(", ")
-        ));
-    }
+    t.pending(
+        &pending,
+        "Not run yet",
+        "the means are over the scenes above",
+    );
     let json = serde_json::json!({
         "benchmark": "tnt",
         "protocol": "the official evaluation: alignment <Scene>_trans.txt refined by three ICP passes, crop <Scene>.json, voxel downsampling at tau/2, precision/recall/F at the scene's tau",
