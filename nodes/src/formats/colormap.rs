@@ -42,11 +42,40 @@ pub fn turbo(t: f32) -> [u8; 3] {
     [q(r), q(g), q(b)]
 }
 
+/// The share of valid depths left out at each end of a preview's colour
+/// range: a few far-off pixels (sky edges, a wild prediction) then clamp to
+/// the ends instead of squeezing every other depth into one colour.
+pub const PREVIEW_TAIL: f64 = 0.01;
+
+/// The colour range of a depth preview: the [`PREVIEW_TAIL`] and
+/// 1 - [`PREVIEW_TAIL`] quantiles (nearest rank) of the valid (finite,
+/// > 0) depths; the min and max of a map with few of them.
+pub fn preview_range(depth: &DepthMap) -> Option<(f32, f32)> {
+    let mut v: Vec<f32> = depth
+        .data
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite() && *d > 0.0)
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    let last = v.len() - 1;
+    let (i, j) = (
+        (PREVIEW_TAIL * last as f64).round() as usize,
+        ((1.0 - PREVIEW_TAIL) * last as f64).round() as usize,
+    );
+    let lo = *v.select_nth_unstable_by(i, f32::total_cmp).1;
+    let hi = *v.select_nth_unstable_by(j, f32::total_cmp).1;
+    Some((lo, hi))
+}
+
 /// The preview image: valid (finite, > 0) depths mapped linearly from the
-/// map's own min..max onto turbo, everything else black.
+/// map's [`preview_range`] onto turbo (clamped at its ends), everything
+/// else black.
 pub fn colorize_depth(depth: &DepthMap) -> RgbImage {
     let mut img = RgbImage::new(depth.width, depth.height);
-    let Some((lo, hi)) = depth.valid_range() else {
+    let Some((lo, hi)) = preview_range(depth) else {
         return img;
     };
     let span = hi - lo;
@@ -54,7 +83,11 @@ pub fn colorize_depth(depth: &DepthMap) -> RgbImage {
         if !(d.is_finite() && d > 0.0) {
             continue;
         }
-        let t = if span > 0.0 { (d - lo) / span } else { 0.5 };
+        let t = if span > 0.0 {
+            ((d - lo) / span).clamp(0.0, 1.0)
+        } else {
+            0.5
+        };
         // Turbo's ends are near-black; keep valid pixels off them so they
         // never read as "no depth".
         px.0 = turbo(0.04 + 0.92 * t);
@@ -109,6 +142,28 @@ mod tests {
                 .pixels()
                 .all(|p| p.0 == [0, 0, 0])
         );
+    }
+
+    #[test]
+    fn a_few_outliers_clamp_to_the_ends_instead_of_flattening_the_map() {
+        let mut d = DepthMap::new(1000, 1);
+        for (i, v) in d.data.iter_mut().enumerate() {
+            *v = 1.0 + i as f32 / 999.0;
+        }
+        d.data[500] = 1e6;
+        d.data[10] = 1e-6;
+        let (lo, hi) = preview_range(&d).unwrap();
+        assert!(lo > 1.0 && lo < 1.02 && hi > 1.98 && hi < 2.0, "{lo} {hi}");
+        let img = colorize_depth(&d);
+        // The outliers take the end colours; the ramp still spans the map.
+        assert_eq!(img.get_pixel(500, 0).0, turbo(0.96));
+        assert_eq!(img.get_pixel(10, 0).0, turbo(0.04));
+        assert_eq!(
+            img.get_pixel(499, 0).0,
+            turbo(0.04 + 0.92 * ((d.data[499] - lo) / (hi - lo)))
+        );
+        assert_ne!(img.get_pixel(250, 0).0, img.get_pixel(750, 0).0);
+        assert_eq!(preview_range(&DepthMap::new(2, 2)), None);
     }
 
     #[test]

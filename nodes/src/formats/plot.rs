@@ -173,14 +173,14 @@ where
         .x_label_area_size(40)
         .y_label_area_size(72);
     macro_rules! draw {
-        ($chart:expr) => {{
+        ($chart:expr, $y_label:expr) => {{
             let mut chart = $chart;
             chart
                 .configure_mesh()
                 .x_desc(x_desc)
                 .y_desc(y_desc)
                 .x_label_formatter(&|v| short_number(*v))
-                .y_label_formatter(&|v| short_number(*v))
+                .y_label_formatter(&$y_label)
                 .label_style((SANS, 12))
                 .light_line_style(RGBColor(235, 235, 235))
                 .draw()?;
@@ -214,10 +214,16 @@ where
     }
     // Within one decade a log axis has no labelled ticks; a linear one reads better.
     if log_y && y1 >= 10.0 * y0 {
-        draw!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())?);
+        draw!(
+            builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())?,
+            |v: &f64| log_tick_label(*v)
+        );
     } else {
         let pad = (y1 - y0) * 0.05;
-        draw!(builder.build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?);
+        draw!(
+            builder.build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?,
+            |v: &f64| short_number(*v)
+        );
     }
     Ok(())
 }
@@ -400,6 +406,24 @@ where
     Ok(())
 }
 
+/// A log axis's tick label: only 1, 2 and 5 times a power of ten are
+/// labelled (the axis ticks every integer multiple, and labels at 9e-4 and
+/// 1e-3 would overlap); the other ticks stay unlabelled.
+pub fn log_tick_label(v: f64) -> String {
+    if !(v.is_finite() && v > 0.0) {
+        return String::new();
+    }
+    let mantissa = v / 10f64.powf(v.log10().floor());
+    if [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .any(|m| (mantissa - m).abs() < 1e-6 * m)
+    {
+        short_number(v)
+    } else {
+        String::new()
+    }
+}
+
 /// A tick label that stays short over many magnitudes.
 pub fn short_number(v: f64) -> String {
     let a = v.abs();
@@ -425,6 +449,17 @@ pub fn short_number(v: f64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_log_axis_labels_one_two_and_five_per_decade() {
+        assert_eq!(log_tick_label(1e-3), "0.001");
+        assert_eq!(log_tick_label(2e-4), "2e-4");
+        assert_eq!(log_tick_label(5e-4), "5e-4");
+        assert_eq!(log_tick_label(9e-4), "");
+        assert_eq!(log_tick_label(3e-4), "");
+        assert_eq!(log_tick_label(0.0), "");
+        assert_eq!(log_tick_label(100.0), "100");
+    }
 
     #[test]
     fn running_mean_is_centred_and_skips_non_finite_values() {

@@ -1,6 +1,7 @@
 //! `io.depth_png`: a colour-mapped PNG preview of each depth map, `{dir}/{item}.png`.
 //! Turbo colormap (Mikhailov 2019, polynomial fit by Ruofei Du), near = blue,
-//! far = red, stretched over the valid depths of each map; no depth = black.
+//! far = red, stretched over the valid depths of each map (1st to 99th
+//! percentile: the rare far-off pixel takes an end colour); no depth = black.
 
 use std::path::{Path, PathBuf};
 
