@@ -577,6 +577,43 @@ fn tnt_benchmark_runner_scores_scenes_with_gt_and_writes_the_submission() {
         "version_minor": 0,
     });
     std::fs::write(barn.join("Barn.json"), crop.to_string()).unwrap();
+    // Truck: the same GT, but our cameras are not in the frame its
+    // `_trans.txt` starts from; its `_COLMAP_SfM.log` has the cameras in
+    // that frame (ours moved by `a`), and the runner registers ours to them
+    // first, as the official script does.
+    let m4 = |t: [[f64; 4]; 4]| nalgebra::Matrix4::from_fn(|r, c| t[r][c]);
+    let rows4 = |m: nalgebra::Matrix4<f64>| -> [[f64; 4]; 4] {
+        std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
+    };
+    let a = m4(similarity(-0.7, 0.5, [1.0, 2.0, 3.0]));
+    let truck_trans = rows4(m4(t) * a.try_inverse().unwrap());
+    let truck = gt.join("Truck");
+    write_mvsnet(&data.join("Truck"), &scene);
+    std::fs::create_dir_all(&truck).unwrap();
+    write(&truck, "Truck.ply", &gt_cloud);
+    std::fs::write(truck.join("Truck.json"), crop.to_string()).unwrap();
+    let text: Vec<String> = truck_trans
+        .iter()
+        .map(|r| {
+            r.iter()
+                .map(|x| format!("{x:.15}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .collect();
+    std::fs::write(truck.join("Truck_trans.txt"), text.join("\n")).unwrap();
+    let colmap: Vec<mvsflow_nodes::formats::tnt::LogPose> = scene
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| mvsflow_nodes::formats::tnt::LogPose {
+            metadata: [i as i64, i as i64, 0],
+            world_from_cam: rows4(a * c.cam_from_world.try_inverse().unwrap()),
+        })
+        .collect();
+    let mut log = Vec::new();
+    mvsflow_nodes::formats::tnt::write_log(&mut log, &colmap).unwrap();
+    std::fs::write(truck.join("Truck_COLMAP_SfM.log"), log).unwrap();
     let out = tmp.path().join("out");
     let bench = |scenes: &str, out: &std::path::Path, extra: &[&str]| {
         let mut args = vec![
@@ -603,7 +640,11 @@ fn tnt_benchmark_runner_scores_scenes_with_gt_and_writes_the_submission() {
         mvsflow(&args)
     };
     // τ in the GT's units (twice the scene's): a scene-sized tolerance.
-    let o = bench("Barn,Family", &out, &["--tau", "Barn=0.1"]);
+    let o = bench(
+        "Barn,Family,Truck",
+        &out,
+        &["--tau", "Barn=0.1", "--tau", "Truck=0.1"],
+    );
     assert!(o.status.success(), "{}", crate::common::stderr(&o));
     let text = stdout(&o);
     assert!(text.contains("Barn: precision"), "{text}");
@@ -653,13 +694,25 @@ fn tnt_benchmark_runner_scores_scenes_with_gt_and_writes_the_submission() {
     .unwrap();
     assert_eq!(score["f_score"].as_f64(), Some(m.fscore), "{score}");
     assert_eq!(score["precision"].as_f64(), Some(m.precision));
+    assert_eq!(score["registered"], false);
+    // Registered through the cameras, Truck scores as Barn does.
+    let truck: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("Truck/score.json")).unwrap())
+            .unwrap();
+    assert_eq!(truck["registered"], true, "{truck}");
+    let truck_pred = read_ply(&out.join("Truck/points.ply")).unwrap();
+    assert_eq!(truck_pred, pred, "the same scene, the same cloud");
+    for k in ["precision", "recall", "f_score"] {
+        let (x, y) = (truck[k].as_f64().unwrap(), score[k].as_f64().unwrap());
+        assert!((x - y).abs() < 1e-3, "{k}: Truck {x} vs Barn {y}");
+    }
     // A real cloud in the GT's frame (one GRU iteration at 64x48: a rough one).
     assert!(m.precision > 0.25, "precision {}", m.precision);
     let md = std::fs::read_to_string(out.join("tnt.md")).unwrap();
     for needle in [
         "| Barn | training | 0.1 |",
         "| Family | intermediate | - | leaderboard | leaderboard | leaderboard | 81.16 |",
-        "**mean of 1 (training)**",
+        "**mean of 2 (training)**",
         "**intermediate: 1 scenes for the leaderboard**",
         "**64.82**",
     ] {

@@ -19,9 +19,10 @@ use mvsflow_nodes::eval::cloud::Decimation;
 use mvsflow_nodes::eval::pointcloud::{
     CloudEvalParams, ObservationMask, Outliers, evaluate_clouds,
 };
+use mvsflow_nodes::eval::tnt::register_trajectory;
 use mvsflow_nodes::formats::mvsnet::parse_cam;
 use mvsflow_nodes::formats::ply::read_ply;
-use mvsflow_nodes::formats::tnt::{CropVolume, LogPose, read_alignment, write_log};
+use mvsflow_nodes::formats::tnt::{CropVolume, LogPose, read_alignment, read_log, write_log};
 use serde::{Deserialize, Serialize};
 
 use super::{Runner, Table, finish, fixed, read_scores, report_missing, run_scenes};
@@ -137,6 +138,55 @@ fn gt_files(gt: &Path, scene: &str) -> [PathBuf; 3] {
     ]
 }
 
+/// The GT's camera trajectory, when the evaluation data has it: the
+/// reconstruction is registered to it first, as the official script does.
+fn colmap_log(gt: &Path, scene: &str) -> PathBuf {
+    gt.join(scene).join(format!("{scene}_COLMAP_SfM.log"))
+}
+
+/// The similarity taking the reconstruction into the GT's frame: our
+/// cameras registered to `<Scene>_COLMAP_SfM.log` mapped by `_trans.txt`
+/// where that log is given, else `_trans.txt` itself (the reconstruction
+/// then has to be in the log's frame already).
+fn initial_alignment(
+    gt: &Path,
+    scene: &str,
+    poses: &[LogPose],
+    trans: &Path,
+) -> Result<(mvsflow_nodes::formats::tnt::Alignment, bool), String> {
+    let trans = read_alignment(trans).map_err(|e| crate::error_chain(&e))?;
+    let log = colmap_log(gt, scene);
+    if !log.is_file() {
+        return Ok((trans, false));
+    }
+    let theirs = read_log(&log).map_err(|e| crate::error_chain(&e))?;
+    if theirs.len() != poses.len() {
+        return Err(format!(
+            "the reconstruction has {} cameras and {} lists {}: the registration pairs them by index, so cams/ must hold every image of the scene in the log's order",
+            poses.len(),
+            log.display(),
+            theirs.len()
+        ));
+    }
+    let centre = |p: &LogPose| {
+        [
+            p.world_from_cam[0][3],
+            p.world_from_cam[1][3],
+            p.world_from_cam[2][3],
+        ]
+    };
+    let ours: Vec<[f64; 3]> = poses.iter().map(centre).collect();
+    let theirs: Vec<[f64; 3]> = theirs.iter().map(centre).collect();
+    register_trajectory(&ours, &theirs, &trans, 0.2, 0)
+        .map(|t| (t, true))
+        .ok_or_else(|| {
+            format!(
+                "the cameras do not register to {} (fewer than 3 of them agree within 0.2 after a similarity)",
+                log.display()
+            )
+        })
+}
+
 /// The score of one scene, as `OUT/<Scene>/score.json` keeps it.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub(crate) struct SceneScore {
@@ -148,6 +198,10 @@ pub(crate) struct SceneScore {
     pub precision: Option<f64>,
     pub recall: Option<f64>,
     pub f_score: Option<f64>,
+    /// Whether the cameras were registered to the GT's `_COLMAP_SfM.log`
+    /// (else `_trans.txt` was applied as it is).
+    #[serde(default)]
+    pub registered: bool,
     pub points: usize,
     /// Reconstruction, submission files and scoring, seconds.
     pub seconds: f64,
@@ -297,7 +351,11 @@ fn trajectory(scene: &Path) -> Result<Vec<LogPose>, String> {
 }
 
 /// The official protocol at τ: alignment refined by ICP, crop, voxels of τ/2.
-fn protocol(tau: f64, crop: &Path, align: &Path) -> Result<CloudEvalParams, NodeError> {
+fn protocol(
+    tau: f64,
+    crop: &Path,
+    alignment: mvsflow_nodes::formats::tnt::Alignment,
+) -> Result<CloudEvalParams, NodeError> {
     Ok(CloudEvalParams {
         spacing: tau / 2.0,
         decimation: Decimation::Voxel,
@@ -308,7 +366,7 @@ fn protocol(tau: f64, crop: &Path, align: &Path) -> Result<CloudEvalParams, Node
         tau,
         mask: ObservationMask::default(),
         plane: None,
-        alignment: Some(read_alignment(align)?),
+        alignment: Some(alignment),
         crop: Some(CropVolume::read(crop)?),
         refine: true,
     })
@@ -358,6 +416,7 @@ fn run_scene(
         precision: None,
         recall: None,
         f_score: None,
+        registered: false,
         points: pred.len(),
         seconds: 0.0,
         ply: rel(&ply),
@@ -367,13 +426,15 @@ fn run_scene(
     if let (true, Some(gt_dir), Some(tau)) = (b.has_gt(scene), &b.gt, b.tau(scene)) {
         let [cloud, crop, align] = gt_files(gt_dir, scene);
         let gt = read_ply(&cloud).map_err(|e| crate::error_chain(&e))?;
-        let params = protocol(tau, &crop, &align).map_err(|e| crate::error_chain(&e))?;
+        let (alignment, registered) = initial_alignment(gt_dir, scene, &poses, &align)?;
+        let params = protocol(tau, &crop, alignment).map_err(|e| crate::error_chain(&e))?;
         let m = evaluate_clouds(&pred, &gt, &params).map_err(|e| crate::error_chain(&e))?;
         let finite = |x: f64| x.is_finite().then_some(x);
         s.tau = Some(tau);
         s.precision = finite(m.precision);
         s.recall = finite(m.recall);
         s.f_score = finite(m.fscore);
+        s.registered = registered;
         metrics = Some(m);
     }
     s.seconds = start.elapsed().as_secs_f64();
@@ -511,6 +572,7 @@ mod tests {
             precision: f,
             recall: f,
             f_score: f,
+            registered: false,
             points: 5,
             seconds: 1.0,
             ply: format!("submission/{}/{scene}.ply", set_of(scene)),

@@ -218,10 +218,141 @@ pub fn refine_alignment(
     Ok(t)
 }
 
+/// The T&T script's registration of a reconstruction's camera trajectory
+/// to the GT's (`trajectory_alignment` in `registration.py`): the camera
+/// centres of `ours` paired by index with those of the GT's COLMAP SfM
+/// trajectory `theirs` mapped by `gt_trans`, and the similarity (with
+/// scale) between them found by RANSAC over 6-pair samples with inliers
+/// within `threshold` (the script: 0.2, `RANSACConvergenceCriteria(100000,
+/// 100000)`); here 20 000 seeded samples, the best (most inliers, then the
+/// lowest inlier RMSE) refitted on its inliers. The result takes the
+/// reconstruction into the GT's frame, the start of [`refine_alignment`].
+/// None when fewer than 3 pairs agree.
+pub fn register_trajectory(
+    ours: &[Point],
+    theirs: &[Point],
+    gt_trans: &Alignment,
+    threshold: f64,
+    seed: u64,
+) -> Option<Alignment> {
+    let n = ours.len().min(theirs.len());
+    let target: Vec<Point> = theirs[..n].iter().map(|p| apply(gt_trans, p)).collect();
+    let source = &ours[..n];
+    if n < 3 {
+        return None;
+    }
+    let inliers = |t: &Alignment| -> (Vec<usize>, f64) {
+        let mut idx = Vec::new();
+        let mut sq = 0.0;
+        for (i, (s, d)) in source.iter().zip(&target).enumerate() {
+            let q = apply(t, s);
+            let e: f64 = (0..3).map(|a| (q[a] - d[a]).powi(2)).sum();
+            if e <= threshold * threshold {
+                idx.push(i);
+                sq += e;
+            }
+        }
+        let rmse = if idx.is_empty() {
+            f64::INFINITY
+        } else {
+            (sq / idx.len() as f64).sqrt()
+        };
+        (idx, rmse)
+    };
+    let pick = |idx: &[usize]| -> Option<Alignment> {
+        let a: Vec<Point> = idx.iter().map(|&i| source[i]).collect();
+        let b: Vec<Point> = idx.iter().map(|&i| target[i]).collect();
+        umeyama(&a, &b)
+    };
+    let better = |a: &(Vec<usize>, f64), b: &(Vec<usize>, f64)| {
+        a.0.len() > b.0.len() || (a.0.len() == b.0.len() && a.1 < b.1)
+    };
+    // splitmix64: a seeded, portable sample order.
+    let mut state = seed;
+    let mut next = move || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    let sample = n.min(6);
+    let mut best: Option<(Alignment, (Vec<usize>, f64))> = None;
+    for _ in 0..20_000 {
+        let mut idx: Vec<usize> = Vec::with_capacity(sample);
+        while idx.len() < sample {
+            let i = (next() % n as u64) as usize;
+            if !idx.contains(&i) {
+                idx.push(i);
+            }
+        }
+        let Some(t) = pick(&idx) else { continue };
+        let score = inliers(&t);
+        if best.as_ref().is_none_or(|(_, b)| better(&score, b)) {
+            best = Some((t, score));
+        }
+        if best.as_ref().is_some_and(|(_, b)| b.0.len() == n) {
+            break;
+        }
+    }
+    let (t, (idx, _)) = best?;
+    if idx.len() < 3 {
+        return None;
+    }
+    // Refit on every inlier; keep it if it agrees at least as well.
+    match pick(&idx) {
+        Some(r) if inliers(&r).0.len() >= idx.len() => Some(r),
+        _ => Some(t),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::formats::tnt::read_alignment;
+
+    #[test]
+    fn a_trajectory_registers_to_the_gt_despite_wrong_cameras() {
+        // GT COLMAP centres on a helix; ours = the same cameras in another
+        // frame (rotated, scaled by 0.5, moved), 5 of 40 of them wrong.
+        let theirs: Vec<Point> = (0..40)
+            .map(|i| {
+                let a = i as f64 * 0.3;
+                [3.0 * a.cos(), 3.0 * a.sin(), 0.1 * i as f64]
+            })
+            .collect();
+        let gt_trans = [
+            [0.0, -2.0, 0.0, 1.0],
+            [2.0, 0.0, 0.0, -4.0],
+            [0.0, 0.0, 2.0, 0.5],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let ours_from_theirs = [
+            [0.5, 0.0, 0.0, 7.0],
+            [0.0, 0.0, -0.5, 1.0],
+            [0.0, 0.5, 0.0, -2.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let mut ours: Vec<Point> = theirs.iter().map(|p| apply(&ours_from_theirs, p)).collect();
+        for k in [3, 11, 20, 28, 35] {
+            ours[k] = [ours[k][0] + 5.0, ours[k][1] - 3.0, ours[k][2] + 1.0];
+        }
+        let t = register_trajectory(&ours, &theirs, &gt_trans, 0.2, 7).unwrap();
+        // It takes our cameras where gt_trans takes theirs.
+        for (i, p) in theirs.iter().enumerate() {
+            if [3, 11, 20, 28, 35].contains(&i) {
+                continue;
+            }
+            let (a, b) = (apply(&t, &ours[i]), apply(&gt_trans, p));
+            for k in 0..3 {
+                assert!((a[k] - b[k]).abs() < 1e-9, "camera {i}: {a:?} vs {b:?}");
+            }
+        }
+        assert_eq!(
+            register_trajectory(&ours[..2], &theirs[..2], &gt_trans, 0.2, 7),
+            None
+        );
+    }
 
     #[test]
     fn alignment_files_are_read_and_checked() {
