@@ -236,7 +236,8 @@ fn main() -> ExitCode {
                         scans: if scans.is_empty() {
                             mvsflow_nodes::io::training_set::DTU_TEST_SCANS.to_vec()
                         } else {
-                            scans
+                            let mut seen = std::collections::HashSet::new();
+                            scans.into_iter().filter(|n| seen.insert(*n)).collect()
                         },
                     },
                     &reg,

@@ -456,11 +456,48 @@ fn dtu_benchmark_runner_scores_every_scan() {
     }
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("dtu.json")).unwrap()).unwrap();
-    let acc = json["mean"]["accuracy"].as_f64();
-    assert!(
-        acc.is_some_and(|a| a.is_finite() && a >= 0.0),
-        "{md}\n{text}"
-    );
+    // The scores are the DTU protocol's on the written cloud: the scan's
+    // mask and plane, 0.2 mm, 20 mm.
+    {
+        use mvsflow_nodes::eval::cloud::Decimation;
+        use mvsflow_nodes::eval::pointcloud::{
+            CloudEvalParams, GroundPlane, ObsGrid, ObservationMask, Outliers, evaluate_clouds,
+        };
+        use mvsflow_nodes::formats::ply::read_ply;
+        let m = evaluate_clouds(
+            &read_ply(&out.join("scan4/points.ply")).unwrap(),
+            &read_ply(&gt.join("Points/stl/stl004_total.ply")).unwrap(),
+            &CloudEvalParams {
+                spacing: 0.2,
+                decimation: Decimation::Radius,
+                max_dist: 20.0,
+                outliers: Outliers::Exclude,
+                tau: 1.0,
+                mask: ObservationMask {
+                    grid: Some(ObsGrid::from_mat(&gt.join("ObsMask/ObsMask4_10.mat")).unwrap()),
+                    ..ObservationMask::default()
+                },
+                plane: Some(GroundPlane::from_mat(&gt.join("ObsMask/Plane4.mat")).unwrap()),
+                alignment: None,
+                crop: None,
+                refine: false,
+            },
+        )
+        .unwrap();
+        let scan4 = &json["scans"][1];
+        assert_eq!(scan4["scan"], 4);
+        // Means of parallel sums: equal up to the order of additions.
+        let close = |k: &str, v: f64| {
+            let x = scan4[k].as_f64().unwrap();
+            assert!((x - v).abs() <= 1e-9 * v.abs(), "{k}: {x} vs {v}");
+        };
+        close("accuracy", m.accuracy);
+        close("completeness", m.completeness);
+        assert!(
+            m.accuracy.is_finite() && m.completeness.is_finite(),
+            "{md}\n{text}"
+        );
+    }
     // The report: the table, each scan linked to its own report (with its metrics).
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(
@@ -472,8 +509,11 @@ fn dtu_benchmark_runner_scores_every_scan() {
     assert!(scan.contains("Point cloud: <code>eval/cloud.json</code>"));
     // Resumed: scored scans are not run again.
     let (o, _) = bench("all", &[]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
     assert!(
-        stdout(&o).contains("scan1: scored already"),
+        stdout(&o).contains("scan1: scored already")
+            && stdout(&o).contains("scan4: scored already")
+            && !stdout(&o).contains("reconstructing"),
         "{}",
         stdout(&o)
     );
@@ -723,12 +763,31 @@ fn tnt_benchmark_runner_scores_scenes_with_gt_and_writes_the_submission() {
     assert!(html.contains("<a href=\"Barn/report.html\">Barn</a>"));
     // Resumed: nothing runs again.
     let o = bench("Barn,Family", &out, &["--tau", "Barn=0.1"]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
     assert!(
-        stdout(&o).contains("Barn: scored already"),
+        stdout(&o).contains("Barn: scored already")
+            && stdout(&o).contains("Family: scored already")
+            && !stdout(&o).contains("reconstructing"),
         "{}",
         stdout(&o)
     );
-    // Without a τ for a scene with GT, or with part of its GT: named before anything runs.
+    // Another τ scores the scene again (its reconstruction is kept).
+    let o = bench("Barn", &out, &["--tau", "Barn=0.2"]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    assert!(
+        stdout(&o).contains("Barn: scoring again (τ 0.1 -> 0.2)"),
+        "{}",
+        stdout(&o)
+    );
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("Barn/score.json")).unwrap())
+            .unwrap();
+    assert_eq!(again["tau"].as_f64(), Some(0.2));
+    // A τ for a scene not run, and a GT folder that is not there, are refused.
+    let o = bench("Barn", &out, &["--tau", "barn=0.2"]);
+    let err = expect_clean_failure(&o);
+    assert!(err.contains("barn is not one of the scenes run"), "{err}");
+    // A scene without cameras, with part of its GT, or without a τ: named before anything runs.
     let o2 = tmp.path().join("o2");
     let o = bench("Mine", &o2, &[]);
     let err = expect_clean_failure(&o);

@@ -27,12 +27,14 @@ fn find(name: &str) -> Option<PathBuf> {
         .find(|p| p.is_file())
 }
 
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+/// Two distinct free ports (both held until both are chosen).
+fn free_ports() -> (u16, u16) {
+    let a = TcpListener::bind("127.0.0.1:0").unwrap();
+    let b = TcpListener::bind("127.0.0.1:0").unwrap();
+    (
+        a.local_addr().unwrap().port(),
+        b.local_addr().unwrap().port(),
+    )
 }
 
 /// Why a cluster cannot start here, if it cannot.
@@ -44,6 +46,8 @@ fn unavailable() -> Option<String> {
         "sbatch",
         "squeue",
         "scontrol",
+        "sinfo",
+        "scancel",
     ]
     .into_iter()
     .filter(|b| find(b).is_none())
@@ -54,8 +58,11 @@ fn unavailable() -> Option<String> {
             missing.join(", ")
         ));
     }
-    let uid = Command::new("id").arg("-u").output().ok()?;
-    if String::from_utf8_lossy(&uid.stdout).trim() != "0" {
+    let root = Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
+    if !root {
         return Some("slurmd runs jobs as their user and needs root".into());
     }
     None
@@ -82,6 +89,10 @@ impl Cluster {
             std::fs::create_dir_all(d.join(sub)).unwrap();
         }
         use std::os::unix::fs::PermissionsExt;
+        let conf = d.join("slurm.conf");
+        // From here on, Drop stops whatever was started.
+        let cluster = Cluster { dir, conf };
+        let d = cluster.dir.path();
         let key = d.join("munge.key");
         let bytes: Vec<u8> = (0..1024u32)
             .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8 ^ std::process::id() as u8)
@@ -102,10 +113,13 @@ impl Cluster {
             .unwrap()
             .trim()
             .to_string();
-        let conf = d.join("slurm.conf");
         let p = |name: &str| d.join(name).display().to_string();
+        // What this machine has (slurmd refuses a node configured larger);
+        // the jobs ask for little memory, nothing enforces it.
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let (ctld_port, d_port) = free_ports();
         std::fs::write(
-            &conf,
+            &cluster.conf,
             format!(
                 "ClusterName=mvsflowtest\n\
                  SlurmctldHost={host}(127.0.0.1)\n\
@@ -121,10 +135,10 @@ impl Cluster {
                  ReturnToService=2\nJobAcctGatherType=jobacct_gather/none\n\
                  AccountingStorageType=accounting_storage/none\nJobCompType=jobcomp/none\n\
                  MinJobAge=600\n\
-                 NodeName={host} NodeAddr=127.0.0.1 CPUs=2 RealMemory=4000 State=UNKNOWN\n\
+                 NodeName={host} NodeAddr=127.0.0.1 CPUs={cpus} RealMemory=1000 State=UNKNOWN\n\
                  PartitionName=ci Nodes=ALL Default=YES MaxTime=INFINITE State=UP\n",
-                free_port(),
-                free_port(),
+                ctld_port,
+                d_port,
                 socket.display(),
                 p("state"),
                 p("spool"),
@@ -135,7 +149,6 @@ impl Cluster {
             ),
         )
         .unwrap();
-        let cluster = Cluster { dir, conf };
         run_ok(
             Command::new(find("slurmctld").unwrap())
                 .args(["-f".as_ref(), cluster.conf.as_os_str()]),
@@ -196,7 +209,7 @@ impl Cluster {
             .current_dir(dir)
             .env("MVSFLOW", mvsflow_bin())
             // The script's resources suit a real node; these fit this one.
-            .env("SBATCH_OPTS", "--cpus-per-task=1 --mem=1000M")
+            .env("SBATCH_OPTS", "--cpus-per-task=1 --mem=100M")
             .env_remove("RUST_LOG")
             .output()
             .unwrap();
@@ -273,12 +286,30 @@ impl Cluster {
 
 impl Drop for Cluster {
     fn drop(&mut self) {
-        let _ = self.cmd("scontrol").arg("shutdown").output();
+        // Jobs first (a failed test may leave a shard running), then the
+        // daemons; `kill` of the shell (procps may be missing).
+        if self.conf.is_file() {
+            let _ = self.cmd("scancel").args(["-p", "ci"]).output();
+            let start = Instant::now();
+            while start.elapsed() < Duration::from_secs(30) {
+                let o = self.cmd("squeue").args(["-h", "-o", "%i"]).output();
+                if o.is_ok_and(|o| !o.status.success() || o.stdout.is_empty()) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(300));
+            }
+            let _ = self.cmd("scontrol").arg("shutdown").output();
+            std::thread::sleep(Duration::from_millis(500));
+        }
         let d = self.dir.path();
-        std::thread::sleep(Duration::from_millis(500));
         for pid in ["slurmd.pid", "slurmctld.pid", "munged.pid"] {
-            if let Ok(p) = std::fs::read_to_string(d.join(pid)) {
-                let _ = Command::new("kill").arg(p.trim()).output();
+            if let Ok(p) = std::fs::read_to_string(d.join(pid))
+                && let Ok(p) = p.trim().parse::<u32>()
+            {
+                let _ = Command::new("sh")
+                    .arg("-c")
+                    .arg(format!("kill {p}"))
+                    .output();
             }
         }
     }
@@ -329,6 +360,9 @@ fn a_graph_and_a_benchmark_sharded_on_a_real_slurm_equal_one_process() {
             "--set",
             "views=4",
             "--no-progress",
+            // As each array task runs (--cpus-per-task=1).
+            "--threads",
+            "1",
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
@@ -365,6 +399,7 @@ fn a_graph_and_a_benchmark_sharded_on_a_real_slurm_equal_one_process() {
     cluster.wait(&ids, dir);
     let mut single = vec!["bench".to_string(), "dtu".into()];
     single.extend(with("bench-single"));
+    single.extend(["--threads".to_string(), "1".into()]);
     let single: Vec<&str> = single.iter().map(String::as_str).collect();
     let o = crate::common::mvsflow(&single);
     assert!(o.status.success(), "{}", stderr(&o));

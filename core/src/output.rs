@@ -23,9 +23,10 @@ pub fn write_atomic(
         io::Error::new(io::ErrorKind::InvalidInput, "output path has no file name")
     })?;
     let tmp = dir.join(format!(
-        ".{}{TMP_MARK}{}",
+        ".{}{TMP_MARK}{}{}",
         file_name.to_string_lossy(),
-        std::process::id()
+        std::process::id(),
+        host_suffix()
     ));
     let result = (|| {
         let file = fs::File::create(&tmp)?;
@@ -43,6 +44,26 @@ pub fn write_atomic(
 
 /// The suffix of [`write_atomic`]'s temporary files: `.NAME.tmp-PID`.
 const TMP_MARK: &str = ".tmp-";
+
+/// This machine's name (`/proc/sys/kernel/hostname`), "" where unknown.
+fn host() -> &'static str {
+    static HOST: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    HOST.get_or_init(|| {
+        std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .map(|h| h.trim().replace(['/', '@'], "_"))
+            .unwrap_or_default()
+    })
+}
+
+/// `@host` after the process id of a temporary file: processes of two
+/// machines writing into one shared folder (shards on a cluster) never
+/// share a temporary name, and neither removes the other's as stale.
+fn host_suffix() -> String {
+    match host() {
+        "" => String::new(),
+        h => format!("@{h}"),
+    }
+}
 
 /// Remove the temporary files that [`write_atomic`] of processes no longer
 /// running left anywhere under `dir` (a run killed mid-write), so a resumed
@@ -64,10 +85,17 @@ pub fn remove_stale_temps(dir: &Path) -> io::Result<usize> {
             }
             let name = entry.file_name();
             let name = name.to_string_lossy();
+            // `PID` or `PID@host`; another machine's files are its own business.
             let pid = name
                 .strip_prefix('.')
                 .and_then(|n| n.rsplit_once(TMP_MARK))
-                .and_then(|(_, pid)| pid.parse::<u32>().ok());
+                .and_then(|(_, rest)| {
+                    let (pid, h) = rest.split_once('@').unwrap_or((rest, ""));
+                    (h.is_empty() || h == host())
+                        .then_some(pid)?
+                        .parse::<u32>()
+                        .ok()
+                });
             let Some(pid) = pid else { continue };
             let dead = can_tell && pid != own && !Path::new("/proc").join(pid.to_string()).exists();
             if dead {
@@ -179,17 +207,28 @@ mod tests {
         let dead = sub.join(format!(".00000001.pfm{TMP_MARK}{}", u32::MAX - 1));
         let mine = sub.join(format!(".00000002.pfm{TMP_MARK}{}", std::process::id()));
         let other = dir.path().join("notes.tmp-12");
-        for f in [&dead, &mine, &other] {
+        // A dead process of this machine by name, and one of another
+        // machine sharing the folder (its pid means nothing here).
+        let dead_here = sub.join(format!(
+            ".00000003.pfm{TMP_MARK}{}{}",
+            u32::MAX - 1,
+            host_suffix()
+        ));
+        let elsewhere = sub.join(format!(
+            ".00000004.pfm{TMP_MARK}{}@another-node",
+            u32::MAX - 1
+        ));
+        for f in [&dead, &mine, &other, &dead_here, &elsewhere] {
             fs::write(f, b"x").unwrap();
         }
         let removed = remove_stale_temps(dir.path()).unwrap();
         if Path::new("/proc/self").exists() {
-            assert_eq!(removed, 1);
-            assert!(!dead.exists());
+            assert_eq!(removed, 2);
+            assert!(!dead.exists() && !dead_here.exists());
         } else {
             assert_eq!(removed, 0, "without /proc nothing is known dead");
         }
-        assert!(mine.exists() && other.exists());
+        assert!(mine.exists() && other.exists() && elsewhere.exists());
     }
 
     #[test]

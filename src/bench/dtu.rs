@@ -106,6 +106,7 @@ pub(crate) fn dtu(b: &DtuBench, reg: &Registry) -> ExitCode {
     let ran = run_scenes(
         &b.runner,
         &mine,
+        |_, _: &ScanScore| None,
         |scene, dir| {
             let n: u32 = scene["scan".len()..].parse().unwrap_or_default();
             let start = Instant::now();

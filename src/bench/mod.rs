@@ -90,12 +90,15 @@ pub(crate) fn score_path(out: &Path, name: &str) -> PathBuf {
     out.join(name).join("score.json")
 }
 
-/// Run every scene of this process that has no score yet: `score` builds
-/// it (reconstruction and scoring, the full metrics if any), `line` says it
-/// in one line; then `score.json`, `eval/cloud.json` and the scene's report.
-pub(crate) fn run_scenes<S: Serialize>(
+/// Run every scene of this process that has no score yet (or whose score
+/// `stale` says was made under other settings: the reconstruction is
+/// resumed, so only the scoring runs again): `score` builds it
+/// (reconstruction and scoring, the full metrics if any), `line` says it in
+/// one line; then `score.json`, `eval/cloud.json` and the scene's report.
+pub(crate) fn run_scenes<S: Serialize + DeserializeOwned>(
     r: &Runner,
     mine: &[&str],
+    stale: impl Fn(&str, &S) -> Option<String>,
     mut score: impl FnMut(&str, &Path) -> Result<(S, Option<CloudMetrics>), String>,
     line: impl Fn(&S) -> String,
 ) -> Result<(), String> {
@@ -103,8 +106,17 @@ pub(crate) fn run_scenes<S: Serialize>(
         let dir = r.out.join(name);
         let path = score_path(&r.out, name);
         if path.is_file() {
-            println!("{name}: scored already ({})", path.display());
-            continue;
+            let old = std::fs::read_to_string(&path)
+                .ok()
+                .and_then(|t| serde_json::from_str::<S>(&t).ok());
+            match old.as_ref().and_then(|s| stale(name, s)) {
+                None if old.is_some() => {
+                    println!("{name}: scored already ({})", path.display());
+                    continue;
+                }
+                Some(why) => println!("{name}: scoring again ({why})"),
+                None => println!("{name}: {} is unreadable; scoring again", path.display()),
+            }
         }
         println!("{name} ({} of {}): reconstructing", i + 1, mine.len());
         let (s, metrics) = score(name, &dir).map_err(|e| format!("{name}: {e}"))?;
@@ -261,6 +273,12 @@ pub(crate) fn finish(
         write(format!("{stem}.json"), text.as_bytes())
     })();
     if let Err(e) = written {
+        // A shard's table is a courtesy (the gather writes the real one):
+        // its scores are on disk, so the shard still succeeded.
+        if r.shard.is_some() {
+            eprintln!("warning: {e}; the scores are written, `--gather` writes the table");
+            return ExitCode::SUCCESS;
+        }
         eprintln!("error: {e}");
         return ExitCode::FAILURE;
     }
@@ -270,7 +288,17 @@ pub(crate) fn finish(
         r.out.join(format!("{stem}.md")).display(),
         r.out.join(format!("{stem}.json")).display()
     );
-    crate::write_report(&r.out);
+    // The table and each scene's metrics; the scenes' own reports show
+    // their views and clouds (here those would be the full clouds of every
+    // scene, the submission's copies too).
+    let opts = mvsflow_nodes::report::ReportOptions {
+        max_views: 0,
+        max_clouds: 0,
+        ..Default::default()
+    };
+    if let Err(e) = mvsflow_nodes::report::write_report(&r.out, &opts) {
+        eprintln!("warning: {e}");
+    }
     ExitCode::SUCCESS
 }
 

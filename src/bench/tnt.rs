@@ -159,15 +159,7 @@ fn initial_alignment(
     if !log.is_file() {
         return Ok((trans, false));
     }
-    let theirs = read_log(&log).map_err(|e| crate::error_chain(&e))?;
-    if theirs.len() != poses.len() {
-        return Err(format!(
-            "the reconstruction has {} cameras and {} lists {}: the registration pairs them by index, so cams/ must hold every image of the scene in the log's order",
-            poses.len(),
-            log.display(),
-            theirs.len()
-        ));
-    }
+    let theirs = check_log(gt, scene, poses)?;
     let centre = |p: &LogPose| {
         [
             p.world_from_cam[0][3],
@@ -185,6 +177,24 @@ fn initial_alignment(
                 log.display()
             )
         })
+}
+
+/// The GT's camera log (empty when there is none), checked against our cameras.
+fn check_log(gt: &Path, scene: &str, poses: &[LogPose]) -> Result<Vec<LogPose>, String> {
+    let log = colmap_log(gt, scene);
+    if !log.is_file() {
+        return Ok(Vec::new());
+    }
+    let theirs = read_log(&log).map_err(|e| crate::error_chain(&e))?;
+    if theirs.len() != poses.len() {
+        return Err(format!(
+            "the reconstruction has {} cameras and {} lists {}: the registration pairs them by index, so cams/ must hold every image of the scene in the log's order",
+            poses.len(),
+            log.display(),
+            theirs.len()
+        ));
+    }
+    Ok(theirs)
 }
 
 /// The score of one scene, as `OUT/<Scene>/score.json` keeps it.
@@ -242,11 +252,38 @@ pub(crate) fn tnt(b: &TntBench, reg: &Registry) -> ExitCode {
     // Every input of every scene this process runs, before any network runs.
     let mut missing = Vec::new();
     let mut problems = Vec::new();
+    if let Some(gt) = &b.gt
+        && !gt.is_dir()
+    {
+        problems.push(format!("--gt {}: no such folder", gt.display()));
+    }
+    for (scene, _) in &b.taus {
+        if !b.scenes.contains(scene) {
+            problems.push(format!(
+                "--tau {scene}=...: {scene} is not one of the scenes run ({}); names are case-sensitive",
+                b.scenes.join(", ")
+            ));
+        }
+    }
     for &s in &mine {
         let dir = scene_dir(&b.data, s);
         for f in ["cams", "pair.txt"] {
             if !dir.join(f).exists() {
                 missing.push(dir.join(f));
+            }
+        }
+        // The cameras of the submission's trajectory, and their count
+        // against the GT's log, now rather than after the reconstruction.
+        if dir.join("cams").is_dir() {
+            match trajectory(&dir) {
+                Err(e) => problems.push(format!("{s}: {e}")),
+                Ok(poses) => {
+                    if let Some(gt) = &b.gt
+                        && let Err(e) = check_log(gt, s, &poses)
+                    {
+                        problems.push(format!("{s}: {e}"));
+                    }
+                }
             }
         }
         if let Some(gt) = &b.gt {
@@ -280,6 +317,14 @@ pub(crate) fn tnt(b: &TntBench, reg: &Registry) -> ExitCode {
     let ran = run_scenes(
         &b.runner,
         &mine,
+        |scene, old: &SceneScore| {
+            let wanted = if b.has_gt(scene) { b.tau(scene) } else { None };
+            (old.tau != wanted).then(|| match (old.tau, wanted) {
+                (None, Some(t)) => format!("its GT is here now: τ = {t}"),
+                (Some(_), None) => "its GT is gone".to_string(),
+                (a, b) => format!("τ {} -> {}", a.unwrap_or_default(), b.unwrap_or_default()),
+            })
+        },
         |scene, dir| run_scene(b, reg, scene, dir),
         |s| match s.tau {
             Some(t) => format!(
@@ -461,11 +506,16 @@ pub(crate) fn table(
     ]);
     for s in &done {
         let scored = s.tau.is_some();
+        let unscored = if PAPER_MEAN.iter().any(|(set, _)| *set == s.set) {
+            "leaderboard"
+        } else {
+            "no GT"
+        };
         let cell = |x: Option<f64>| {
             if scored {
                 percent(x)
             } else {
-                "leaderboard".to_string()
+                unscored.to_string()
             }
         };
         t.scene(
@@ -534,7 +584,10 @@ pub(crate) fn table(
             serde_json::json!({ "scored": scored.len(), "precision": p, "recall": r, "f_score": f, "paper_f_score": paper }),
         );
     }
-    if done.iter().any(|s| s.tau.is_none()) {
+    if done
+        .iter()
+        .any(|s| s.tau.is_none() && PAPER_MEAN.iter().any(|(set, _)| *set == s.set))
+    {
         t.notes.push(
             "Scenes marked \"leaderboard\" have no ground truth here (the benchmark withholds it for the intermediate and advanced sets): upload `submission/intermediate/` and `submission/advanced/` (a `.ply` and a `.log` per scene) to tanksandtemples.org to score them. The paper's means are over all the scenes of a set, scored by the leaderboard.".into(),
         );

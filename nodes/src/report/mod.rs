@@ -110,7 +110,7 @@ pub fn write_report(dir: &Path, opts: &ReportOptions) -> Result<ReportSummary, R
                 html: timings_table(m),
             });
         }
-    } else if !dir.join("results.json").is_file() {
+    } else if !dir.join("results.json").is_file() && !is_benchmark(dir) {
         notes.push(format!(
             "{} has no {MANIFEST} (not written by mvsflow run/train, or by a version before it): the graph, settings and timings are unknown",
             dir.display()
@@ -154,6 +154,22 @@ pub fn write_report(dir: &Path, opts: &ReportOptions) -> Result<ReportSummary, R
         views: n_views,
         clouds: n_clouds,
         points_shown,
+    })
+}
+
+/// Whether `dir` is a benchmark's results folder (`mvsflow bench`: a
+/// top-level JSON with a `benchmark` and its `table`), which has no run record.
+fn is_benchmark(dir: &Path) -> bool {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return false;
+    };
+    entries.flatten().any(|e| {
+        let p = e.path();
+        p.extension().is_some_and(|x| x == "json")
+            && std::fs::read_to_string(&p)
+                .ok()
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+                .is_some_and(|v| v.get("benchmark").is_some() && v.get("table").is_some())
     })
 }
 
