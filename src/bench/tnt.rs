@@ -441,10 +441,16 @@ fn run_scene(
     );
     let poses = trajectory(&src)?;
     std::fs::create_dir_all(&sub).map_err(|e| format!("{}: {e}", sub.display()))?;
-    output::write_atomic(&ply, |w| {
-        std::io::copy(&mut std::fs::File::open(&points)?, w).map(|_| ())
-    })
-    .map_err(|e| format!("cannot write {}: {e}", ply.display()))?;
+    // A hard link where the file system has them (a T&T cloud is hundreds
+    // of MB; the graph replaces points.ply by rename, so the link keeps the
+    // submitted bytes), else a copy.
+    let _ = std::fs::remove_file(&ply);
+    if std::fs::hard_link(&points, &ply).is_err() {
+        output::write_atomic(&ply, |w| {
+            std::io::copy(&mut std::fs::File::open(&points)?, w).map(|_| ())
+        })
+        .map_err(|e| format!("cannot write {}: {e}", ply.display()))?;
+    }
     output::write_atomic(&log, |w| write_log(w, &poses))
         .map_err(|e| format!("cannot write {}: {e}", log.display()))?;
     let pred = read_ply(&points).map_err(|e| crate::error_chain(&e))?;
