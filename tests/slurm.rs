@@ -302,6 +302,7 @@ impl Drop for Cluster {
             std::thread::sleep(Duration::from_millis(500));
         }
         let d = self.dir.path();
+        let mut pids = Vec::new();
         for pid in ["slurmd.pid", "slurmctld.pid", "munged.pid"] {
             if let Ok(p) = std::fs::read_to_string(d.join(pid))
                 && let Ok(p) = p.trim().parse::<u32>()
@@ -310,7 +311,21 @@ impl Drop for Cluster {
                     .arg("-c")
                     .arg(format!("kill {p}"))
                     .output();
+                pids.push(p);
             }
+        }
+        // Ended (or a zombie an init that does not reap leaves) before the
+        // folder goes: munged writes its seed file there on exit.
+        let running = |p: &u32| {
+            std::fs::read_to_string(format!("/proc/{p}/stat")).is_ok_and(|s| {
+                s.rsplit(')')
+                    .next()
+                    .is_some_and(|r| !r.trim_start().starts_with('Z'))
+            })
+        };
+        let start = Instant::now();
+        while pids.iter().any(running) && start.elapsed() < Duration::from_secs(5) {
+            std::thread::sleep(Duration::from_millis(100));
         }
     }
 }
