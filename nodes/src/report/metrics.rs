@@ -103,10 +103,21 @@ fn benchmark_table(v: &Value) -> String {
             "<tr>"
         });
         for (i, c) in strs(&row["cells"]).iter().enumerate() {
-            let class = if i == 0 { "" } else { " class=\"num\"" };
+            // Numbers right-aligned; names, sets and words as text.
+            let numeric = c.trim_start_matches('-').parse::<f64>().is_ok();
+            let class = if i > 0 && numeric {
+                " class=\"num\""
+            } else {
+                ""
+            };
             match link {
                 Some(l) if i == 0 => {
-                    let _ = write!(html, "<td><a href=\"{}\">{}</a></td>", esc(l), esc(c));
+                    let _ = write!(
+                        html,
+                        "<td><a href=\"{}\">{}</a></td>",
+                        esc(&url_path(l)),
+                        esc(c)
+                    );
                 }
                 _ => {
                     let _ = write!(html, "<td{class}>{}</td>", esc(c));
@@ -117,9 +128,74 @@ fn benchmark_table(v: &Value) -> String {
     }
     html.push_str("</table>");
     for n in strs(&t["notes"]) {
-        let _ = write!(html, "<p>{}</p>", esc(&n));
+        let _ = write!(html, "<p>{}</p>", code_spans(&esc(&n)));
     }
     html
+}
+
+/// A relative path as a URL path: every byte outside the unreserved set
+/// and `/` percent-encoded (a scene named `a#b` or with spaces links right).
+fn url_path(p: &str) -> String {
+    p.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' | b'/' => {
+                (b as char).to_string()
+            }
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
+}
+
+/// Markdown's `code` spans of already escaped text as <code> elements.
+fn code_spans(text: &str) -> String {
+    let mut out = String::new();
+    for (i, part) in text.split('`').enumerate() {
+        if i % 2 == 1 {
+            let _ = write!(out, "<code>{part}</code>");
+        } else {
+            out.push_str(part);
+        }
+    }
+    // An unpaired backtick stays as it was.
+    if text.matches('`').count() % 2 == 1 {
+        return text.to_string();
+    }
+    out
+}
+
+#[cfg(test)]
+mod benchmark_tests {
+    use super::*;
+
+    #[test]
+    fn a_benchmark_table_links_scenes_encodes_paths_and_sets_code() {
+        let v = serde_json::json!({
+            "benchmark": "tnt",
+            "table": {
+                "header": ["scene", "set", "F (%)"],
+                "rows": [
+                    {"cells": ["My scene#1", "training", "50.00"], "strong": false, "link": "My scene#1/report.html"},
+                    {"cells": ["mean", "", "-"], "strong": true}
+                ],
+                "notes": ["upload `submission/` <now>", "a ` alone"]
+            }
+        });
+        let html = benchmark_table(&v);
+        assert!(
+            html.contains("<a href=\"My%20scene%231/report.html\">My scene#1</a>"),
+            "{html}"
+        );
+        assert!(
+            html.contains("<td>training</td><td class=\"num\">50.00</td>"),
+            "{html}"
+        );
+        assert!(html.contains("<tr class=\"pooled\">"));
+        assert!(
+            html.contains("upload <code>submission/</code> &lt;now&gt;"),
+            "{html}"
+        );
+        assert!(html.contains("<p>a ` alone</p>"), "{html}");
+    }
 }
 
 fn depth_tables(v: &Value) -> String {
