@@ -753,7 +753,7 @@ fn tnt_benchmark_runner_scores_scenes_with_gt_and_writes_the_submission() {
         "| Barn | training | 0.1 |",
         "| Family | intermediate | - | leaderboard | leaderboard | leaderboard | 81.16 |",
         "**mean of 2 (training)**",
-        "**intermediate: 1 scenes for the leaderboard**",
+        "**intermediate: 1 scene for the leaderboard**",
         "**64.82**",
     ] {
         assert!(md.contains(needle), "missing {needle}:\n{md}");

@@ -564,7 +564,10 @@ pub(crate) fn table(
             mean(|s| s.f_score),
         );
         let label = if scored.is_empty() {
-            format!("{set}: {of_set} scenes for the leaderboard")
+            format!(
+                "{set}: {of_set} scene{} for the leaderboard",
+                if of_set == 1 { "" } else { "s" }
+            )
         } else {
             format!("mean of {} ({set})", scored.len())
         };
@@ -686,7 +689,7 @@ mod tests {
             "{md}"
         );
         assert!(
-            md.contains("**intermediate: 1 scenes for the leaderboard**"),
+            md.contains("**intermediate: 1 scene for the leaderboard**"),
             "{md}"
         );
         assert!(md.contains("| **64.82** |"), "{md}");
