@@ -190,13 +190,17 @@ impl DepthMap {
         let w = self.width as usize;
         self.data[row as usize * w + col as usize] = v;
     }
-    /// (min, max) over valid (finite, > 0) pixels.
-    pub fn valid_range(&self) -> Option<(f32, f32)> {
-        let mut it = self
-            .data
+    /// The valid depths (finite, > 0), in pixel order.
+    pub fn valid_values(&self) -> impl Iterator<Item = f32> + '_ {
+        self.data
             .iter()
             .copied()
-            .filter(|d| d.is_finite() && *d > 0.0);
+            .filter(|d| d.is_finite() && *d > 0.0)
+    }
+
+    /// (min, max) over valid (finite, > 0) pixels.
+    pub fn valid_range(&self) -> Option<(f32, f32)> {
+        let mut it = self.valid_values();
         let first = it.next()?;
         Some(it.fold((first, first), |(lo, hi), d| (lo.min(d), hi.max(d))))
     }

@@ -152,14 +152,13 @@ fn initial_alignment(
     gt: &Path,
     scene: &str,
     poses: &[LogPose],
+    theirs: &[LogPose],
     trans: &Path,
 ) -> Result<(mvsflow_nodes::formats::tnt::Alignment, bool), String> {
     let trans = read_alignment(trans).map_err(|e| crate::error_chain(&e))?;
-    let log = colmap_log(gt, scene);
-    if !log.is_file() {
+    if theirs.is_empty() {
         return Ok((trans, false));
     }
-    let theirs = check_log(gt, scene, poses)?;
     let centre = |p: &LogPose| {
         [
             p.world_from_cam[0][3],
@@ -174,7 +173,7 @@ fn initial_alignment(
         .ok_or_else(|| {
             format!(
                 "the cameras do not register to {} (fewer than 3 of them agree within 0.2 after a similarity)",
-                log.display()
+                colmap_log(gt, scene).display()
             )
         })
 }
@@ -265,6 +264,10 @@ pub(crate) fn tnt(b: &TntBench, reg: &Registry) -> ExitCode {
             ));
         }
     }
+    // Per scene: our cameras and the GT's camera log (empty without one),
+    // read once, here, for the run below.
+    let mut cameras: std::collections::HashMap<&str, (Vec<LogPose>, Vec<LogPose>)> =
+        std::collections::HashMap::new();
     for &s in &mine {
         let dir = scene_dir(&b.data, s);
         for f in ["cams", "pair.txt"] {
@@ -275,14 +278,14 @@ pub(crate) fn tnt(b: &TntBench, reg: &Registry) -> ExitCode {
         // The cameras of the submission's trajectory, and their count
         // against the GT's log, now rather than after the reconstruction.
         if dir.join("cams").is_dir() {
-            match trajectory(&dir) {
+            let theirs = |poses: &[LogPose]| match &b.gt {
+                Some(gt) => check_log(gt, s, poses),
+                None => Ok(Vec::new()),
+            };
+            match trajectory(&dir).and_then(|ours| Ok((theirs(&ours)?, ours))) {
                 Err(e) => problems.push(format!("{s}: {e}")),
-                Ok(poses) => {
-                    if let Some(gt) = &b.gt
-                        && let Err(e) = check_log(gt, s, &poses)
-                    {
-                        problems.push(format!("{s}: {e}"));
-                    }
+                Ok((theirs, ours)) => {
+                    cameras.insert(s, (ours, theirs));
                 }
             }
         }
@@ -325,7 +328,10 @@ pub(crate) fn tnt(b: &TntBench, reg: &Registry) -> ExitCode {
                 (a, b) => format!("τ {} -> {}", a.unwrap_or_default(), b.unwrap_or_default()),
             })
         },
-        |scene, dir| run_scene(b, reg, scene, dir),
+        |scene, dir| {
+            let (ours, theirs) = &cameras[scene];
+            run_scene(b, reg, scene, dir, ours, theirs)
+        },
         |s| match s.tau {
             Some(t) => format!(
                 "precision {} %, recall {} %, F {} % at τ = {t} ({} points, {:.0} s)",
@@ -422,6 +428,8 @@ fn run_scene(
     reg: &Registry,
     scene: &str,
     dir: &Path,
+    poses: &[LogPose],
+    theirs: &[LogPose],
 ) -> Result<
     (
         SceneScore,
@@ -439,7 +447,6 @@ fn run_scene(
         sub.join(format!("{scene}.ply")),
         sub.join(format!("{scene}.log")),
     );
-    let poses = trajectory(&src)?;
     std::fs::create_dir_all(&sub).map_err(|e| format!("{}: {e}", sub.display()))?;
     // A hard link where the file system has them (a T&T cloud is hundreds
     // of MB; the graph replaces points.ply by rename, so the link keeps the
@@ -451,7 +458,7 @@ fn run_scene(
         })
         .map_err(|e| format!("cannot write {}: {e}", ply.display()))?;
     }
-    output::write_atomic(&log, |w| write_log(w, &poses))
+    output::write_atomic(&log, |w| write_log(w, poses))
         .map_err(|e| format!("cannot write {}: {e}", log.display()))?;
     let pred = read_ply(&points).map_err(|e| crate::error_chain(&e))?;
     let rel = |p: &Path| {
@@ -477,7 +484,7 @@ fn run_scene(
     if let (true, Some(gt_dir), Some(tau)) = (b.has_gt(scene), &b.gt, b.tau(scene)) {
         let [cloud, crop, align] = gt_files(gt_dir, scene);
         let gt = read_ply(&cloud).map_err(|e| crate::error_chain(&e))?;
-        let (alignment, registered) = initial_alignment(gt_dir, scene, &poses, &align)?;
+        let (alignment, registered) = initial_alignment(gt_dir, scene, poses, theirs, &align)?;
         let params = protocol(tau, &crop, alignment).map_err(|e| crate::error_chain(&e))?;
         let m = evaluate_clouds(&pred, &gt, &params).map_err(|e| crate::error_chain(&e))?;
         let finite = |x: f64| x.is_finite().then_some(x);

@@ -51,12 +51,7 @@ pub const PREVIEW_TAIL: f64 = 0.01;
 /// 1 - [`PREVIEW_TAIL`] quantiles (nearest rank) of the valid (finite,
 /// > 0) depths; the min and max of a map with few of them.
 pub fn preview_range(depth: &DepthMap) -> Option<(f32, f32)> {
-    let mut v: Vec<f32> = depth
-        .data
-        .iter()
-        .copied()
-        .filter(|d| d.is_finite() && *d > 0.0)
-        .collect();
+    let mut v: Vec<f32> = depth.valid_values().collect();
     if v.is_empty() {
         return None;
     }
