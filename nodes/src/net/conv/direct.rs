@@ -1,14 +1,17 @@
 //! A direct convolution kernel for x86-64 with AVX2 and FMA, chosen at run
 //! time (`is_x86_feature_detected!`); other CPUs use the im2col + GEMM path.
 //!
-//! No im2col matrix: the input is copied once into a zero-padded buffer,
-//! and a register-blocked microkernel computes 6 output pixels of one row
-//! times 16 output channels (12 ymm accumulators) by broadcasting one input
+//! No im2col matrix: the input is copied once into a zero-padded buffer in
+//! groups of 8 channels (each pixel's 8 channels adjacent), and a
+//! register-blocked microkernel computes 6 output pixels of one row times
+//! 16 output channels (12 ymm accumulators) by broadcasting one input
 //! value per pixel and multiplying it with two vectors of packed weights,
-//! for every input channel and kernel tap. The weights are packed once per
-//! call as `[channel block][c_in][kh][kw][16]` (zero past `c_out`), which
-//! is c_out·c_in·kh·kw values, about 1/(2·pixels) of the call's arithmetic.
-//! Work is split over (channel block, output row) pairs.
+//! for every input channel and kernel tap; the values one group and tap
+//! broadcast are 6 consecutive pixels' 48 values. The weights are packed
+//! once per call as `[channel block][group][kh][kw][channel][16]` (zero
+//! past `c_out`), which is c_out·c_in·kh·kw values, about 1/(2·pixels) of
+//! the call's arithmetic. Work is split over (channel block, output row)
+//! pairs.
 //!
 //! Machines with AVX-512 run this AVX2 kernel too (a 16-lane variant is
 //! the next step where such a machine is at hand to measure it).
@@ -58,9 +61,11 @@ impl std::ops::Deref for Packed {
     }
 }
 
-/// `weight` (c_out, c_in, kh, kw) as `[block][c_in][kh][kw][CO_BLOCK]`,
-/// blocks in parallel (training packs every convolution's weights on every
-/// call, forward and backward).
+/// `weight` (c_out, c_in, kh, kw) as `[block][channel group][kh][kw][channel
+/// of the group][CO_BLOCK]`, the order the microkernel reads them (groups of
+/// [`CB`] input channels, the last one possibly shorter), blocks in parallel
+/// (training packs every convolution's weights on every call, forward and
+/// backward).
 pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Packed {
     let blocks = g.c_out.div_ceil(CO_BLOCK);
     let taps = g.kh * g.kw;
@@ -75,12 +80,80 @@ pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Packed {
             let lanes = CO_BLOCK.min(g.c_out - blk * CO_BLOCK);
             for lane in 0..lanes {
                 let src = &weight[(blk * CO_BLOCK + lane) * g.c_in * taps..][..g.c_in * taps];
-                for (k, &v) in src.iter().enumerate() {
-                    dst[k * CO_BLOCK + lane] = v;
+                for ci in 0..g.c_in {
+                    let (group, c) = (ci / CB * CB, ci % CB);
+                    let n = CB.min(g.c_in - group);
+                    for t in 0..taps {
+                        dst[((group * taps + t * n) + c) * CO_BLOCK + lane] = src[ci * taps + t];
+                    }
                 }
             }
         });
     Packed { buf, offset }
+}
+
+/// Input channels per group of the blocked padded input: one pixel's 8
+/// channels are adjacent, so the values a microkernel call broadcasts for
+/// one group and tap are 6 consecutive pixels' 48 values (3 cache lines)
+/// instead of 48 values of 48 rows.
+const CB: usize = 8;
+
+/// The padded input of one image in groups of [`CB`] channels: (hp, group,
+/// wp, lanes) with `lanes` = min(CB, c_in) (an input of fewer channels, such
+/// as an image's 3, is stored without empty lanes), the lanes of a short
+/// last group past `c_in` unspecified (never read), with slack after it so
+/// a microkernel call past the end of a row reads inside the buffer.
+struct Blocked {
+    data: Vec<f32>,
+    wp: usize,
+    groups: usize,
+    lanes: usize,
+}
+
+impl Drop for Blocked {
+    fn drop(&mut self) {
+        give_buffer(std::mem::take(&mut self.data));
+    }
+}
+
+/// `x` (c_in, height, width) as a [`Blocked`] padded input for `g`.
+fn pad_blocked(x: &[f32], g: &Geometry) -> Blocked {
+    let (hp, wp) = (g.height + 2 * g.pad[0], g.width + 2 * g.pad[1]);
+    let groups = g.c_in.div_ceil(CB);
+    let lanes = CB.min(g.c_in);
+    let slack = (PX * g.stride[1] + (g.kw - 1) * g.dilation[1] + 1) * lanes;
+    let row_group = groups * wp * lanes;
+    let mut data = take_buffer(hp * row_group + slack);
+    let plane = g.height * g.width;
+    let (top, left) = (g.pad[0], g.pad[1]);
+    // Only the border is zeroed: the buffer is reused. Rows in parallel.
+    let (head, body) = data.split_at_mut(top * row_group);
+    head.fill(0.0);
+    let (body, tail) = body.split_at_mut(g.height * row_group);
+    tail.fill(0.0);
+    body.par_chunks_mut(row_group)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (group, dst) in row.chunks_exact_mut(wp * lanes).enumerate() {
+                let c0 = group * CB;
+                let n = CB.min(g.c_in - c0);
+                dst[..left * lanes].fill(0.0);
+                dst[(left + g.width) * lanes..].fill(0.0);
+                let body = &mut dst[left * lanes..(left + g.width) * lanes];
+                for c in 0..n {
+                    let src = &x[(c0 + c) * plane + y * g.width..][..g.width];
+                    for (px, &v) in body.chunks_exact_mut(lanes).zip(src) {
+                        px[c] = v;
+                    }
+                }
+            }
+        });
+    Blocked {
+        data,
+        wp,
+        groups,
+        lanes,
+    }
 }
 
 /// The padded input of one image, row by row with the channels of a row
@@ -90,11 +163,6 @@ pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Packed {
 pub(super) struct Padded {
     pub(super) data: Vec<f32>,
     pub(super) wp: usize,
-}
-
-/// [`pad_with_slack`] with the slack this kernel's microkernel needs.
-fn pad(x: &[f32], g: &Geometry) -> Padded {
-    pad_with_slack(x, g, PX * g.stride[1] + (g.kw - 1) * g.dilation[1] + 1)
 }
 
 /// The padded input of one image with `slack` values after it.
@@ -207,11 +275,9 @@ pub(super) fn input_gradient(weight: &[f32], dy: &[f32], g: &Geometry) -> Option
     Some(conv2d_direct(dy, &pack_weights(&flipped, &t), None, &t))
 }
 
-/// Input channels per pass over an output row: their weights (c·kh·kw·16
-/// values, 18 KiB for 3x3) stay in L1 while the row's pixel blocks use them.
-/// (Jobs of several rows with the channel chunks outermost, which keep a
-/// chunk's weights and input rows cached across the rows, measured the
-/// same on the GRU's 241-channel convolutions, AMD EPYC, same run.)
+/// Input channels per pass over an output row (4 groups): their weights
+/// (c·kh·kw·16 values, 18 KiB for 3x3) stay in L1 while the row's pixel
+/// blocks use them.
 const CI_CHUNK: usize = 32;
 
 /// The convolution of NCHW `input` with weights packed by
@@ -232,7 +298,7 @@ pub(super) fn conv2d_direct(
     let taps = g.kh * g.kw;
     let row_blocks = g.out_w.div_ceil(PX);
     for b in 0..g.batch {
-        let padded = pad(&input[b * in_image..][..in_image], g);
+        let padded = pad_blocked(&input[b * in_image..][..in_image], g);
         // SAFETY: the offset is inside the capacity (image b's planes).
         let dst_addr = unsafe { out.as_mut_ptr().add(b * g.c_out * out_plane) } as usize;
         (0..blocks * g.out_h).into_par_iter().for_each(|job| {
@@ -276,16 +342,17 @@ pub(super) fn conv2d_direct(
     out
 }
 
-/// `tile[p][lane]` += Σ over the channels `cis` and the taps of the input
-/// under output pixel (oy, ox0 + p) times the packed weight of channel
-/// `lane` of the block (`weights` starts at channel `cis.start`).
+/// `tile[p][lane]` += Σ over the channels `cis` (a run of whole groups of
+/// [`CB`], the last one possibly short) and the taps of the input under
+/// output pixel (oy, ox0 + p) times the packed weight of channel `lane` of
+/// the block (`weights` starts at channel `cis.start`).
 ///
 /// # Safety
 /// The CPU has AVX2 and FMA; `weights` holds the packed weights of `cis`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel_avx2(
-    x: &Padded,
+    x: &Blocked,
     weights: &[f32],
     g: &Geometry,
     cis: std::ops::Range<usize>,
@@ -297,8 +364,12 @@ unsafe fn kernel_avx2(
     // SAFETY: the caller guarantees AVX2 and FMA and that every address
     // read is inside the padded buffer (its slack covers row ends).
     unsafe {
-        let (sx, dx, dy) = (g.stride[1], g.dilation[1], g.dilation[0]);
-        let rows = g.c_in * x.wp;
+        let (sx, dx, dy) = (
+            g.stride[1] * x.lanes,
+            g.dilation[1] * x.lanes,
+            g.dilation[0],
+        );
+        let row_values = x.wp * x.lanes;
         let base = x.data.as_ptr();
         let mut w = weights.as_ptr();
         let mut acc = [[_mm256_setzero_ps(); 2]; PX];
@@ -306,20 +377,38 @@ unsafe fn kernel_avx2(
             a[0] = _mm256_loadu_ps(t.as_ptr());
             a[1] = _mm256_loadu_ps(t.as_ptr().add(8));
         }
-        for ci in cis {
-            for i in 0..g.kh {
-                let row = base.add((oy * g.stride[0] + i * dy) * rows + ci * x.wp + ox0 * sx);
-                for j in 0..g.kw {
-                    let w0 = _mm256_loadu_ps(w);
-                    let w1 = _mm256_loadu_ps(w.add(8));
-                    w = w.add(CO_BLOCK);
-                    let px = row.add(j * dx);
-                    for (p, a) in acc.iter_mut().enumerate() {
-                        let v = _mm256_broadcast_ss(&*px.add(p * sx));
-                        a[0] = _mm256_fmadd_ps(v, w0, a[0]);
-                        a[1] = _mm256_fmadd_ps(v, w1, a[1]);
+        // One group of `$n` channels: every tap, every channel of the group.
+        macro_rules! group {
+            ($group:expr, $n:literal) => {
+                for i in 0..g.kh {
+                    let y = oy * g.stride[0] + i * dy;
+                    let row = base.add((y * x.groups + $group) * row_values + ox0 * sx);
+                    for j in 0..g.kw {
+                        let px = row.add(j * dx);
+                        for c in 0..$n {
+                            let w0 = _mm256_loadu_ps(w);
+                            let w1 = _mm256_loadu_ps(w.add(8));
+                            w = w.add(CO_BLOCK);
+                            for (p, a) in acc.iter_mut().enumerate() {
+                                let v = _mm256_broadcast_ss(&*px.add(p * sx + c));
+                                a[0] = _mm256_fmadd_ps(v, w0, a[0]);
+                                a[1] = _mm256_fmadd_ps(v, w1, a[1]);
+                            }
+                        }
                     }
                 }
+            };
+        }
+        for group in (cis.start / CB)..cis.end.div_ceil(CB) {
+            match CB.min(cis.end - group * CB) {
+                8 => group!(group, 8),
+                7 => group!(group, 7),
+                6 => group!(group, 6),
+                5 => group!(group, 5),
+                4 => group!(group, 4),
+                3 => group!(group, 3),
+                2 => group!(group, 2),
+                _ => group!(group, 1),
             }
         }
         for (t, a) in tile.iter_mut().zip(acc) {
@@ -331,7 +420,7 @@ unsafe fn kernel_avx2(
 
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn kernel_avx2(
-    _x: &Padded,
+    _x: &Blocked,
     _weights: &[f32],
     _g: &Geometry,
     _cis: std::ops::Range<usize>,
