@@ -140,9 +140,16 @@ fn pad_blocked(x: &[f32], g: &Geometry) -> Blocked {
                 dst[..left * lanes].fill(0.0);
                 dst[(left + g.width) * lanes..].fill(0.0);
                 let body = &mut dst[left * lanes..(left + g.width) * lanes];
+                let rows = |c: usize| &x[(c0 + c) * plane + y * g.width..][..g.width];
+                if n == CB && available() {
+                    let rows: [&[f32]; CB] = std::array::from_fn(rows);
+                    // SAFETY: `available` checked AVX2; `body` holds
+                    // width pixels of CB values.
+                    unsafe { interleave8_avx2(rows, body) };
+                    continue;
+                }
                 for c in 0..n {
-                    let src = &x[(c0 + c) * plane + y * g.width..][..g.width];
-                    for (px, &v) in body.chunks_exact_mut(lanes).zip(src) {
+                    for (px, &v) in body.chunks_exact_mut(lanes).zip(rows(c)) {
                         px[c] = v;
                     }
                 }
@@ -233,6 +240,68 @@ pub(super) fn give_buffer(v: Vec<f32>) {
             b.truncate(KEPT_BUFFERS);
         }
     });
+}
+
+/// `dst[8·x + c] = rows[c][x]`: 8 channel rows of one image row as its
+/// pixels' 8 channels, 8 pixels at a time by an 8x8 transpose in registers
+/// (the scalar loop's strided stores cost more than the convolution's
+/// arithmetic on the small inputs of training).
+///
+/// # Safety
+/// The CPU has AVX2; every row holds `dst.len() / 8` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn interleave8_avx2(rows: [&[f32]; CB], dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let width = dst.len() / CB;
+    let full = width / 8 * 8;
+    // SAFETY: loads read 8 values at x < full <= width of each row; stores
+    // write 8 pixels' 8 values at x + 8 <= width pixels of `dst`.
+    unsafe {
+        for x in (0..full).step_by(8) {
+            let r: [__m256; 8] = std::array::from_fn(|c| _mm256_loadu_ps(rows[c].as_ptr().add(x)));
+            let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+            let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+            let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+            let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+            let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+            let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+            let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+            let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+            let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+            let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+            let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+            let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+            let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+            let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+            let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+            let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+            let out = dst.as_mut_ptr().add(x * CB);
+            let pixels = [
+                _mm256_permute2f128_ps::<0x20>(s0, s4),
+                _mm256_permute2f128_ps::<0x20>(s1, s5),
+                _mm256_permute2f128_ps::<0x20>(s2, s6),
+                _mm256_permute2f128_ps::<0x20>(s3, s7),
+                _mm256_permute2f128_ps::<0x31>(s0, s4),
+                _mm256_permute2f128_ps::<0x31>(s1, s5),
+                _mm256_permute2f128_ps::<0x31>(s2, s6),
+                _mm256_permute2f128_ps::<0x31>(s3, s7),
+            ];
+            for (k, v) in pixels.into_iter().enumerate() {
+                _mm256_storeu_ps(out.add(k * CB), v);
+            }
+        }
+    }
+    for x in full..width {
+        for (c, row) in rows.iter().enumerate() {
+            dst[x * CB + c] = row[x];
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn interleave8_avx2(_rows: [&[f32]; CB], _dst: &mut [f32]) {
+    unreachable!("AVX2 is checked before")
 }
 
 /// dX of the convolution `g` for output gradient `dy`, when `g` has stride
@@ -377,38 +446,24 @@ unsafe fn kernel_avx2(
             a[0] = _mm256_loadu_ps(t.as_ptr());
             a[1] = _mm256_loadu_ps(t.as_ptr().add(8));
         }
-        // One group of `$n` channels: every tap, every channel of the group.
-        macro_rules! group {
-            ($group:expr, $n:literal) => {
-                for i in 0..g.kh {
-                    let y = oy * g.stride[0] + i * dy;
-                    let row = base.add((y * x.groups + $group) * row_values + ox0 * sx);
-                    for j in 0..g.kw {
-                        let px = row.add(j * dx);
-                        for c in 0..$n {
-                            let w0 = _mm256_loadu_ps(w);
-                            let w1 = _mm256_loadu_ps(w.add(8));
-                            w = w.add(CO_BLOCK);
-                            for (p, a) in acc.iter_mut().enumerate() {
-                                let v = _mm256_broadcast_ss(&*px.add(p * sx + c));
-                                a[0] = _mm256_fmadd_ps(v, w0, a[0]);
-                                a[1] = _mm256_fmadd_ps(v, w1, a[1]);
-                            }
+        for group in (cis.start / CB)..cis.end.div_ceil(CB) {
+            let n = CB.min(cis.end - group * CB);
+            for i in 0..g.kh {
+                let y = oy * g.stride[0] + i * dy;
+                let row = base.add((y * x.groups + group) * row_values + ox0 * sx);
+                for j in 0..g.kw {
+                    let px = row.add(j * dx);
+                    for c in 0..n {
+                        let w0 = _mm256_loadu_ps(w);
+                        let w1 = _mm256_loadu_ps(w.add(8));
+                        w = w.add(CO_BLOCK);
+                        for (p, a) in acc.iter_mut().enumerate() {
+                            let v = _mm256_broadcast_ss(&*px.add(p * sx + c));
+                            a[0] = _mm256_fmadd_ps(v, w0, a[0]);
+                            a[1] = _mm256_fmadd_ps(v, w1, a[1]);
                         }
                     }
                 }
-            };
-        }
-        for group in (cis.start / CB)..cis.end.div_ceil(CB) {
-            match CB.min(cis.end - group * CB) {
-                8 => group!(group, 8),
-                7 => group!(group, 7),
-                6 => group!(group, 6),
-                5 => group!(group, 5),
-                4 => group!(group, 4),
-                3 => group!(group, 3),
-                2 => group!(group, 2),
-                _ => group!(group, 1),
             }
         }
         for (t, a) in tile.iter_mut().zip(acc) {
