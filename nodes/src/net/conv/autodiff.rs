@@ -135,8 +135,16 @@ impl ConvGemmGrads for Flex {
         let [x, w, dy] = [x, weight, grad].map(flex_f32);
         let (xs, ws) = (x.shape().to_vec(), w.shape().to_vec());
         let g = geometry_of(&xs, &ws, spec);
-        let (dx, dw, db) =
-            conv2d_grads_host(flex_slice(&x), flex_slice(&w), flex_slice(&dy), &g, need_x);
+        // MVSFLOW_CONV=gemm keeps the whole backward on im2col + GEMM.
+        let direct_dw = super::path_from_env() != ConvPath::Gemm;
+        let (dx, dw, db) = conv2d_grads_host(
+            flex_slice(&x),
+            flex_slice(&w),
+            flex_slice(&dy),
+            &g,
+            need_x,
+            direct_dw,
+        );
         (
             dx.map(|v| FlexTensor::from_data(TensorData::new(v, xs))),
             FlexTensor::from_data(TensorData::new(dw, ws)),

@@ -344,6 +344,143 @@ pub(super) fn input_gradient(weight: &[f32], dy: &[f32], g: &Geometry) -> Option
     Some(conv2d_direct(dy, &pack_weights(&flipped, &t), None, &t))
 }
 
+/// Rows of the implicit im2col matrix (input channel and tap) per weight
+/// gradient microkernel call.
+const ITEMS: usize = 6;
+
+/// dW of the convolution `g` (c_out, c_in, kh, kw) for output gradient
+/// `dy`, summed over the batch, without an im2col matrix: for 6 (channel,
+/// tap) pairs and 16 output channels at a time, Σ over the output pixels
+/// of dY (16 channels of a pixel adjacent, transposed once per image) times
+/// the input value under the pixel at that tap (the blocked padded input).
+/// `None` where the CPU lacks AVX2 and FMA (the caller uses im2col + GEMM).
+pub(super) fn weight_gradient(x: &[f32], dy: &[f32], g: &Geometry) -> Option<Vec<f32>> {
+    if !available() {
+        return None;
+    }
+    let taps = g.kh * g.kw;
+    let k = g.c_in * taps;
+    let pixels = g.out_h * g.out_w;
+    let blocks = g.c_out.div_ceil(CO_BLOCK);
+    let chunks = k.div_ceil(ITEMS);
+    let in_image = g.c_in * g.height * g.width;
+    let mut dw = vec![0.0f32; g.c_out * k];
+    let dw_addr = dw.as_mut_ptr() as usize;
+    for b in 0..g.batch {
+        let padded = pad_blocked(&x[b * in_image..][..in_image], g);
+        let dyb = &dy[b * g.c_out * pixels..][..g.c_out * pixels];
+        // dY as (block, pixel, 16 channels), zero past c_out.
+        let mut dyt = take_buffer(blocks * pixels * CO_BLOCK);
+        dyt.par_chunks_mut(pixels * CO_BLOCK)
+            .enumerate()
+            .for_each(|(blk, dst)| {
+                let lanes = CO_BLOCK.min(g.c_out - blk * CO_BLOCK);
+                if lanes < CO_BLOCK {
+                    dst.fill(0.0);
+                }
+                for lane in 0..lanes {
+                    let src = &dyb[(blk * CO_BLOCK + lane) * pixels..][..pixels];
+                    for (px, &v) in dst.chunks_exact_mut(CO_BLOCK).zip(src) {
+                        px[lane] = v;
+                    }
+                }
+            });
+        // Where item (channel, tap) reads, relative to an output pixel's
+        // corner of the padded input.
+        let (wp, groups, lanes) = (padded.wp, padded.groups, padded.lanes);
+        let offset = |item: usize| {
+            let (ci, t) = (item / taps, item % taps);
+            let (i, j) = (t / g.kw, t % g.kw);
+            ((i * g.dilation[0] * groups + ci / CB) * wp + j * g.dilation[1]) * lanes + ci % CB
+        };
+        // Chunks of one block in a row: the block's dY stays in L2 and
+        // consecutive chunks read the same channels.
+        (0..blocks * chunks).into_par_iter().for_each(|job| {
+            let (blk, chunk) = (job / chunks, job % chunks);
+            let items = chunk * ITEMS..(chunk * ITEMS + ITEMS).min(k);
+            // A short last chunk repeats its first item (result unused).
+            let offsets: [usize; ITEMS] = std::array::from_fn(|n| {
+                offset(if items.start + n < items.end {
+                    items.start + n
+                } else {
+                    items.start
+                })
+            });
+            let mut sums = [[0.0f32; CO_BLOCK]; ITEMS];
+            let dyt = &dyt[blk * pixels * CO_BLOCK..][..pixels * CO_BLOCK];
+            // SAFETY: `available` checked AVX2 and FMA; every offset plus
+            // the last pixel's corner is inside the padded buffer.
+            unsafe { weight_kernel_avx2(&padded, dyt, &offsets, g, &mut sums) };
+            let dw = dw_addr as *mut f32;
+            for lane in 0..CO_BLOCK.min(g.c_out - blk * CO_BLOCK) {
+                for (n, item) in items.clone().enumerate() {
+                    // SAFETY: row blk·16 + lane < c_out, column item < k;
+                    // each job owns its (block, chunk) of dW.
+                    unsafe { *dw.add((blk * CO_BLOCK + lane) * k + item) += sums[n][lane] };
+                }
+            }
+        });
+        give_buffer(dyt);
+    }
+    Some(dw)
+}
+
+/// `sums[n][lane]` = Σ over output pixels of `dyt[pixel][lane]` times the
+/// padded input at `offsets[n]` from the pixel's corner.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `dyt` holds `out_h·out_w` pixels of 16 values;
+/// every offset is inside the padded buffer from every pixel's corner.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn weight_kernel_avx2(
+    x: &Blocked,
+    dyt: &[f32],
+    offsets: &[usize; ITEMS],
+    g: &Geometry,
+    sums: &mut [[f32; CO_BLOCK]; ITEMS],
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller guarantees the features and the bounds.
+    unsafe {
+        let base = x.data.as_ptr();
+        let at: [*const f32; ITEMS] = std::array::from_fn(|n| base.add(offsets[n]));
+        let row_step = g.stride[0] * x.groups * x.wp * x.lanes;
+        let sx = g.stride[1] * x.lanes;
+        let mut d = dyt.as_ptr();
+        let mut acc = [[_mm256_setzero_ps(); 2]; ITEMS];
+        for oy in 0..g.out_h {
+            let mut p = oy * row_step;
+            for _ in 0..g.out_w {
+                let w0 = _mm256_loadu_ps(d);
+                let w1 = _mm256_loadu_ps(d.add(8));
+                d = d.add(CO_BLOCK);
+                for (a, &src) in acc.iter_mut().zip(&at) {
+                    let v = _mm256_broadcast_ss(&*src.add(p));
+                    a[0] = _mm256_fmadd_ps(v, w0, a[0]);
+                    a[1] = _mm256_fmadd_ps(v, w1, a[1]);
+                }
+                p += sx;
+            }
+        }
+        for (s, a) in sums.iter_mut().zip(acc) {
+            _mm256_storeu_ps(s.as_mut_ptr(), a[0]);
+            _mm256_storeu_ps(s.as_mut_ptr().add(8), a[1]);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn weight_kernel_avx2(
+    _x: &Blocked,
+    _dyt: &[f32],
+    _offsets: &[usize; ITEMS],
+    _g: &Geometry,
+    _sums: &mut [[f32; CO_BLOCK]; ITEMS],
+) {
+    unreachable!("the direct kernel is chosen only on x86-64 with AVX2")
+}
+
 /// Input channels per pass over an output row (4 groups): their weights
 /// (c·kh·kw·16 values, 18 KiB for 3x3) stay in L1 while the row's pixel
 /// blocks use them.

@@ -19,20 +19,26 @@ fn row_blocks(rows: usize) -> Vec<(usize, usize)> {
 }
 
 /// The gradients of the convolution for output gradient `dy` (NCHW):
-/// (dx if asked, dweight, dbias), per image of the batch:
-/// `dWᵀ += cols · dYᵀ`, and dx by the direct kernel (stride 1) or
-/// `dcols = Wᵀ · dY`, `dx = col2im(dcols)`.
+/// (dx if asked, dweight, dbias), per image of the batch: dW by the direct
+/// kernel where the CPU has it (`direct_dw`; no im2col matrix) or
+/// `dWᵀ += cols · dYᵀ` (the reference), and dx by the direct kernel
+/// (stride 1) or `dcols = Wᵀ · dY`, `dx = col2im(dcols)`.
 pub(super) fn conv2d_grads_host(
     x: &[f32],
     w: &[f32],
     dy: &[f32],
     g: &Geometry,
     need_x: bool,
+    direct_dw: bool,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
     let k = g.c_in * g.kh * g.kw;
     let pixels = g.out_h * g.out_w;
     let plane = g.height * g.width;
-    let mut dw = vec![0.0f32; g.c_out * k];
+    let direct_dw = direct_dw
+        .then(|| super::direct::weight_gradient(x, dy, g))
+        .flatten();
+    let gemm_dw = direct_dw.is_none();
+    let mut dw = direct_dw.unwrap_or_else(|| vec![0.0f32; g.c_out * k]);
     let mut db = vec![0.0f32; g.c_out];
     // dX of a stride-1 convolution is itself a convolution (of dY with the
     // flipped, transposed weights): the direct kernel, no im2col matrices.
@@ -42,7 +48,7 @@ pub(super) fn conv2d_grads_host(
     let need_x = need_x && direct_dx.is_none();
     let mut dx = need_x.then(|| vec![0.0f32; g.batch * g.c_in * plane]);
     // Reused between calls: k x pixels is tens of MB for the GRU's convs.
-    let mut cols = super::direct::take_buffer(k * pixels);
+    let mut cols = super::direct::take_buffer(if gemm_dw { k * pixels } else { 0 });
     let mut dcols = if need_x {
         vec![0.0f32; k * pixels]
     } else {
@@ -54,39 +60,41 @@ pub(super) fn conv2d_grads_host(
         for (c, d) in db.iter_mut().enumerate() {
             *d += dyb[c * pixels..][..pixels].iter().sum::<f32>();
         }
-        im2col_parallel(xb, g, &mut cols);
         let dw_addr = dw.as_mut_ptr() as usize;
-        // dWᵀ (k x c_out) += cols · dYᵀ, split over rows of cols: each
-        // thread packs only its share of the large matrix (split over
-        // c_out, every thread would pack all of cols).
-        row_blocks(k).into_par_iter().for_each(|(r0, r1)| {
-            // SAFETY: rows r0..r1 of dWᵀ are columns r0..r1 of dW (c_out x
-            // k, row stride k), disjoint between blocks; cols rows r0..r1
-            // (stride pixels) and dY (c_out x pixels) are read only.
-            unsafe {
-                gemm::gemm(
-                    r1 - r0,
-                    g.c_out,
-                    pixels,
-                    (dw_addr as *mut f32).add(r0),
-                    k as isize,
-                    1,
-                    true,
-                    cols.as_ptr().add(r0 * pixels),
-                    1,
-                    pixels as isize,
-                    dyb.as_ptr(),
-                    pixels as isize,
-                    1,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                );
-            }
-        });
+        if gemm_dw {
+            im2col_parallel(xb, g, &mut cols);
+            // dWᵀ (k x c_out) += cols · dYᵀ, split over rows of cols: each
+            // thread packs only its share of the large matrix (split over
+            // c_out, every thread would pack all of cols).
+            row_blocks(k).into_par_iter().for_each(|(r0, r1)| {
+                // SAFETY: rows r0..r1 of dWᵀ are columns r0..r1 of dW (c_out x
+                // k, row stride k), disjoint between blocks; cols rows r0..r1
+                // (stride pixels) and dY (c_out x pixels) are read only.
+                unsafe {
+                    gemm::gemm(
+                        r1 - r0,
+                        g.c_out,
+                        pixels,
+                        (dw_addr as *mut f32).add(r0),
+                        k as isize,
+                        1,
+                        true,
+                        cols.as_ptr().add(r0 * pixels),
+                        1,
+                        pixels as isize,
+                        dyb.as_ptr(),
+                        pixels as isize,
+                        1,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            });
+        }
         if let Some(dx) = dx.as_mut() {
             let dc_addr = dcols.as_mut_ptr() as usize;
             row_blocks(k).into_par_iter().for_each(|(r0, r1)| {

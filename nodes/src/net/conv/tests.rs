@@ -187,3 +187,66 @@ fn stacked_convs_equal_separate_ones() {
         }
     }
 }
+
+/// The direct weight gradient equals im2col + GEMM's (the reference) over
+/// strides, dilation, padding, batch, channel counts that leave short
+/// groups, blocks and item chunks, and a 241-channel input like the GRU's.
+#[test]
+fn direct_weight_gradient_matches_gemm() {
+    if !direct_available() {
+        eprintln!("skipped: this CPU has no AVX2+FMA, so the direct kernel never runs");
+        return;
+    }
+    // (batch, c_in, height, width, c_out, kernel, stride, pad, dilation)
+    let cases: &[[usize; 9]] = &[
+        [1, 3, 17, 23, 32, 7, 2, 3, 1],
+        [2, 9, 13, 17, 16, 3, 1, 1, 1],
+        [1, 5, 11, 7, 20, 3, 1, 1, 1],
+        [1, 6, 14, 19, 37, 3, 2, 1, 1],
+        [2, 4, 15, 13, 8, 3, 1, 2, 2],
+        [1, 12, 9, 10, 24, 1, 2, 0, 1],
+        [1, 241, 12, 16, 128, 3, 1, 1, 1],
+        [1, 64, 8, 9, 1, 3, 1, 1, 1],
+    ];
+    let mut seed = 7u32;
+    let mut random = |n: usize| -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (seed >> 8) as f32 / (1u32 << 23) as f32 - 1.0
+            })
+            .collect()
+    };
+    for &[batch, c_in, height, width, c_out, k, s, p, d] in cases {
+        let out = |n: usize| (n + 2 * p - d * (k - 1) - 1) / s + 1;
+        let g = Geometry {
+            batch,
+            c_in,
+            height,
+            width,
+            c_out,
+            kh: k,
+            kw: k,
+            stride: [s, s],
+            dilation: [d, d],
+            pad: [p, p],
+            out_h: out(height),
+            out_w: out(width),
+        };
+        let x = random(batch * c_in * height * width);
+        let w = random(c_out * c_in * k * k);
+        let dy = random(batch * c_out * g.out_h * g.out_w);
+        let (_, want, _) = gemm::conv2d_grads_host(&x, &w, &dy, &g, false, false);
+        let (_, got, _) = gemm::conv2d_grads_host(&x, &w, &dy, &g, false, true);
+        check(
+            &format!("dw {batch}x{c_in}x{height}x{width} -> {c_out}, k{k} s{s} p{p} d{d}"),
+            &got,
+            &Recorded {
+                shape: vec![want.len()],
+                data: want,
+                data_f64: None,
+            },
+            1e-5,
+        );
+    }
+}
