@@ -126,6 +126,7 @@ fn pad_blocked(x: &[f32], g: &Geometry) -> Blocked {
     let mut data = take_buffer(hp * row_group + slack);
     let plane = g.height * g.width;
     let (top, left) = (g.pad[0], g.pad[1]);
+    let avx2 = available();
     // Only the border is zeroed: the buffer is reused. Rows in parallel.
     let (head, body) = data.split_at_mut(top * row_group);
     head.fill(0.0);
@@ -141,7 +142,7 @@ fn pad_blocked(x: &[f32], g: &Geometry) -> Blocked {
                 dst[(left + g.width) * lanes..].fill(0.0);
                 let body = &mut dst[left * lanes..(left + g.width) * lanes];
                 let rows = |c: usize| &x[(c0 + c) * plane + y * g.width..][..g.width];
-                if n == CB && available() {
+                if n == CB && avx2 {
                     let rows: [&[f32]; CB] = std::array::from_fn(rows);
                     // SAFETY: `available` checked AVX2; `body` holds
                     // width pixels of CB values.
