@@ -156,6 +156,7 @@ pub fn run(
     views: usize,
     repeats: usize,
     threads: usize,
+    only: &[String],
 ) -> Result<(), String> {
     let device = Device::flex();
     let (peak, width) = super::peak::fma_peak_gflops(threads);
@@ -163,7 +164,16 @@ pub fn run(
         "{}",
         serde_json::json!({"bench": "fma_peak", "gflops": peak, "vector": width, "threads": threads, "cpu": super::cpu_model()})
     );
-    let shapes = network_shapes(views, size.0, size.1);
+    let mut shapes = network_shapes(views, size.0, size.1);
+    if !only.is_empty() {
+        shapes.retain(|s| only.iter().any(|o| s.name.contains(o.as_str())));
+        if shapes.is_empty() {
+            return Err(format!(
+                "--only {}: no convolution shape has such a name",
+                only.join(",")
+            ));
+        }
+    }
     let torch = torch_seconds(&shapes, threads, repeats);
     if let Err(why) = &torch {
         eprintln!("note: no PyTorch comparison: {why}");
@@ -199,6 +209,7 @@ pub fn run(
         let paths: Vec<_> = paths
             .iter()
             .filter(|(_, p)| *p != ConvPath::Direct || mvsflow_nodes::net::conv::direct_available())
+            .filter(|(_, p)| only.is_empty() || *p == ConvPath::Auto)
             .collect();
         let once = |path: ConvPath| {
             let t = Instant::now();

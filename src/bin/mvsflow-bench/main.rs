@@ -21,6 +21,7 @@
 //!
 //! ```text
 //! cargo run --bin mvsflow-bench -- --convs --sizes 384x512 [--threads 2]
+//!     [--only 3x3/2,1x1]
 //! ```
 //!
 //! With `--stitch`, the point-cloud stitch (`fusion.dcc_stitch`) instead:
@@ -114,6 +115,11 @@ struct Args {
     /// when python3 has torch, instead of the whole network.
     #[arg(long)]
     convs: bool,
+    /// With `--convs`: only the shapes whose name contains one of these
+    /// (e.g. `3x3/2,1x1`), and only the `auto` path beside PyTorch (quick
+    /// comparisons of one kernel while working on it).
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
     /// Time the photoreal training world (`io.world_stream`) instead:
     /// seconds per sample per scene kind at the training crop.
     #[arg(long)]
@@ -567,7 +573,13 @@ fn main() -> ExitCode {
     if args.convs {
         return exit(parse_size(&args.sizes[0]).and_then(|size| {
             compute_threads(args.threads)?;
-            conv_bench::run(size, args.neighbours + 1, args.repeats, args.threads)
+            conv_bench::run(
+                size,
+                args.neighbours + 1,
+                args.repeats,
+                args.threads,
+                &args.only,
+            )
         }));
     }
     for s in &args.sizes {

@@ -19,6 +19,7 @@ mod autodiff;
 mod direct;
 mod gemm;
 mod narrow;
+mod pointwise;
 #[cfg(test)]
 mod tests;
 
@@ -252,7 +253,9 @@ fn conv_on_host(
     g: &Geometry,
     path: ConvPath,
 ) -> Vec<f32> {
-    if path != ConvPath::Gemm && direct::suits(g) {
+    if path != ConvPath::Gemm && pointwise::suits(g) {
+        pointwise::conv2d_pointwise(input, weight, bias, g)
+    } else if path != ConvPath::Gemm && direct::suits(g) {
         let packed = direct::pack_weights(weight, g);
         direct::conv2d_direct(input, &packed, bias, g)
     } else if path != ConvPath::Gemm && narrow::suits(g) {

@@ -35,6 +35,14 @@ fn fast_conv_matches_burn() {
         ([1, 4, 15, 13], 8, 3, 1, 2, 2, true),
         ([1, 12, 9, 10], 24, 1, 2, 0, 1, true),
         ([1, 241, 12, 16], 64, 3, 1, 1, 1, true),
+        // Strides 2 and 3 read the columns by phase, with dilation.
+        ([1, 16, 13, 29], 32, 3, 2, 1, 2, true),
+        ([1, 8, 14, 20], 16, 3, 3, 1, 1, true),
+        // The pointwise kernel: a short last block of 6 channels, a short
+        // last tile and pixel block, several tiles, a stride.
+        ([2, 33, 7, 9], 64, 1, 1, 0, 1, true),
+        ([1, 20, 12, 23], 13, 1, 1, 0, 1, false),
+        ([1, 32, 15, 21], 64, 1, 2, 0, 1, true),
     ];
     for &(dims, c_out, k, s, p, d, bias) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
@@ -83,6 +91,8 @@ fn autodiff_conv_gradients_match_burn() {
         ([2, 16, 9, 11], 9, 3, 1, 2, 2, true),
         ([1, 20, 6, 7], 5, 1, 1, 0, 1, false),
         ([1, 12, 7, 10], 17, 3, 1, 1, 1, true),
+        // A 1x1 whose dX is the pointwise kernel (Wᵀ · dY) with a tail.
+        ([2, 20, 9, 13], 9, 1, 1, 0, 1, true),
     ];
     for &(dims, c_out, k, s, p, d, bias) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
@@ -207,6 +217,8 @@ fn direct_weight_gradient_matches_gemm() {
         [1, 12, 9, 10, 24, 1, 2, 0, 1],
         [1, 241, 12, 16, 128, 3, 1, 1, 1],
         [1, 64, 8, 9, 1, 3, 1, 1, 1],
+        [1, 16, 13, 29, 24, 3, 2, 1, 2],
+        [2, 8, 14, 20, 16, 3, 3, 1, 1],
     ];
     let mut seed = 7u32;
     let mut random = |n: usize| -> Vec<f32> {

@@ -1,0 +1,208 @@
+//! 1x1 convolutions without padding (the encoders' shortcuts and
+//! projections, the update block's first correlation layer): a matrix
+//! product `out = W · X` read and written in the NCHW layout as it is. The
+//! direct kernel would copy the input into its blocked layout and scatter
+//! its output back, which for a 1x1 (c_in multiply-adds per output value,
+//! not 9·c_in) costs about as much as the arithmetic.
+//!
+//! The microkernel computes 6 output channels times 16 consecutive pixels
+//! (12 ymm accumulators, started at the bias) by loading 16 pixels of one
+//! input channel as two vectors and broadcasting the 6 channels' weights,
+//! for every input channel; weights are packed as `[block of 6][c_in][6]`
+//! (zero past `c_out`). Work is split over tiles of [`TILE`] pixels, every
+//! output channel of a tile in one job, so the tile's input (c_in x 128
+//! values) stays in L1/L2 while every block of output channels reads it.
+//! A stride other than 1 gathers the sampled pixels into a contiguous
+//! buffer first. x86-64 with AVX2 and FMA, chosen at run time.
+
+use rayon::prelude::*;
+
+use super::Geometry;
+use super::direct::{self, give_buffer, take_buffer};
+
+/// Output channels per microkernel call (broadcast weights).
+const ROWS: usize = 6;
+/// Output pixels per microkernel call: two 8-lane vectors.
+const LANES: usize = 16;
+/// Pixels per job.
+const TILE: usize = 128;
+
+/// Whether this kernel suits `g` (and the CPU has it): a 1x1 without
+/// padding and enough output channels for the blocks (fewer go to the
+/// narrow kernel).
+pub(super) fn suits(g: &Geometry) -> bool {
+    g.kh == 1 && g.kw == 1 && g.pad == [0, 0] && g.c_out >= 8 && direct::available()
+}
+
+/// `weight` (c_out, c_in) as `[block][c_in][ROWS]`, zero past `c_out`.
+fn pack(weight: &[f32], g: &Geometry) -> Vec<f32> {
+    let blocks = g.c_out.div_ceil(ROWS);
+    let mut packed = vec![0.0f32; blocks * g.c_in * ROWS];
+    for co in 0..g.c_out {
+        let (blk, r) = (co / ROWS, co % ROWS);
+        for ci in 0..g.c_in {
+            packed[(blk * g.c_in + ci) * ROWS + r] = weight[co * g.c_in + ci];
+        }
+    }
+    packed
+}
+
+/// The convolution of NCHW `input` by `weight` (c_out, c_in, 1, 1); the
+/// caller checked [`suits`].
+pub(super) fn conv2d_pointwise(
+    input: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    g: &Geometry,
+) -> Vec<f32> {
+    let pixels = g.out_h * g.out_w;
+    let len = g.batch * g.c_out * pixels;
+    let packed = pack(weight, g);
+    let blocks = g.c_out.div_ceil(ROWS);
+    let bias: Vec<f32> = (0..blocks * ROWS)
+        .map(|co| match bias {
+            Some(b) if co < g.c_out => b[co],
+            _ => 0.0,
+        })
+        .collect();
+    let in_image = g.c_in * g.height * g.width;
+    // Not zeroed: every value is written exactly once below (each job
+    // writes every channel of its tile).
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    let out_addr = out.as_mut_ptr() as usize;
+    let tiles = pixels.div_ceil(TILE);
+    for b in 0..g.batch {
+        let image = &input[b * in_image..][..in_image];
+        // The sampled pixels, contiguous per channel, where the stride
+        // skips some.
+        let sampled = (g.stride != [1, 1]).then(|| {
+            let mut s = take_buffer(g.c_in * pixels);
+            s.par_chunks_mut(pixels.max(1))
+                .enumerate()
+                .for_each(|(c, dst)| {
+                    let plane = &image[c * g.height * g.width..];
+                    for (oy, row) in dst.chunks_exact_mut(g.out_w).enumerate() {
+                        let src = &plane[oy * g.stride[0] * g.width..];
+                        for (ox, d) in row.iter_mut().enumerate() {
+                            *d = src[ox * g.stride[1]];
+                        }
+                    }
+                });
+            s
+        });
+        let x: &[f32] = sampled.as_deref().unwrap_or(image);
+        (0..tiles).into_par_iter().for_each(|tile| {
+            let p0 = tile * TILE;
+            let n = TILE.min(pixels - p0);
+            // SAFETY: image b's planes start inside the output's capacity.
+            let dst = unsafe { (out_addr as *mut f32).add(b * g.c_out * pixels) };
+            for blk in 0..blocks {
+                let rows = ROWS.min(g.c_out - blk * ROWS);
+                let w = &packed[blk * g.c_in * ROWS..][..g.c_in * ROWS];
+                let bias: &[f32; ROWS] = bias[blk * ROWS..][..ROWS].try_into().expect("ROWS");
+                let full = n / LANES * LANES;
+                for q in (0..full).step_by(LANES) {
+                    // SAFETY: `suits` checked AVX2 and FMA; pixels p0 + q ..
+                    // + 16 <= pixels of every channel row of `x` and of
+                    // the `rows` output rows from blk·6; each job owns its
+                    // tile's pixels in every channel.
+                    unsafe {
+                        kernel_avx2(
+                            x.as_ptr().add(p0 + q),
+                            pixels,
+                            w,
+                            bias,
+                            dst.add(blk * ROWS * pixels + p0 + q),
+                            pixels,
+                            rows,
+                        );
+                    }
+                }
+                if full < n {
+                    // The tile's last pixels through a zero-padded copy.
+                    let rest = n - full;
+                    let mut xs = vec![0.0f32; g.c_in * LANES];
+                    for (ci, d) in xs.chunks_exact_mut(LANES).enumerate() {
+                        d[..rest].copy_from_slice(&x[ci * pixels + p0 + full..][..rest]);
+                    }
+                    let mut sums = [0.0f32; ROWS * LANES];
+                    // SAFETY: as above, on the copies (row stride 16).
+                    unsafe {
+                        kernel_avx2(xs.as_ptr(), LANES, w, bias, sums.as_mut_ptr(), LANES, rows);
+                    }
+                    for r in 0..rows {
+                        let co = blk * ROWS + r;
+                        for (k, &v) in sums[r * LANES..][..rest].iter().enumerate() {
+                            // SAFETY: channel co < c_out, pixel < pixels,
+                            // inside this job's tile.
+                            unsafe { *dst.add(co * pixels + p0 + full + k) = v };
+                        }
+                    }
+                }
+            }
+        });
+        if let Some(s) = sampled {
+            give_buffer(s);
+        }
+    }
+    // SAFETY: the jobs wrote all `len` values (every image, tile, channel
+    // and pixel of the tile), and f32 has no invalid bit patterns.
+    unsafe { out.set_len(len) };
+    out
+}
+
+/// `out[r][0..16]` = `bias[r]` + Σ over the `c_in` input rows of `x` (16
+/// values each, `x_stride` apart) times `w[ci][r]`, for the first `rows`
+/// of the 6 output rows (`out_stride` apart).
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `x` holds `w.len() / 6` rows of 16 values at
+/// that stride, `out` `rows` rows of 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_avx2(
+    x: *const f32,
+    x_stride: usize,
+    w: &[f32],
+    bias: &[f32; ROWS],
+    out: *mut f32,
+    out_stride: usize,
+    rows: usize,
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller guarantees the features and the bounds.
+    unsafe {
+        let mut acc: [[__m256; 2]; ROWS] = std::array::from_fn(|r| {
+            let b = _mm256_set1_ps(bias[r]);
+            [b, b]
+        });
+        let mut xp = x;
+        for wc in w.chunks_exact(ROWS) {
+            let x0 = _mm256_loadu_ps(xp);
+            let x1 = _mm256_loadu_ps(xp.add(8));
+            xp = xp.add(x_stride);
+            for (a, wv) in acc.iter_mut().zip(wc) {
+                let v = _mm256_broadcast_ss(wv);
+                a[0] = _mm256_fmadd_ps(v, x0, a[0]);
+                a[1] = _mm256_fmadd_ps(v, x1, a[1]);
+            }
+        }
+        for (r, a) in acc.iter().enumerate().take(rows) {
+            _mm256_storeu_ps(out.add(r * out_stride), a[0]);
+            _mm256_storeu_ps(out.add(r * out_stride + 8), a[1]);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn kernel_avx2(
+    _x: *const f32,
+    _x_stride: usize,
+    _w: &[f32],
+    _bias: &[f32; ROWS],
+    _out: *mut f32,
+    _out_stride: usize,
+    _rows: usize,
+) {
+    unreachable!("the pointwise kernel is chosen only on x86-64 with AVX2")
+}
