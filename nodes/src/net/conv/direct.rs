@@ -11,7 +11,9 @@
 //! once per call as `[channel block][group][kh][kw][channel][16]` (zero
 //! past `c_out`), which is c_out·c_in·kh·kw values, about 1/(2·pixels) of
 //! the call's arithmetic. Work is split over (channel block, output row)
-//! pairs.
+//! pairs; a job's sums (pixel, 16 channels) go to the NCHW output by 8x8
+//! transposes in registers, 8 pixels of 8 channels per store (the scalar
+//! scatter into 16 planes cost up to a quarter of a 64-channel 3x3's time).
 //!
 //! Machines with AVX-512 run this AVX2 kernel too (a 16-lane variant is
 //! the next step where such a machine is at hand to measure it).
@@ -99,35 +101,15 @@ pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Packed {
 const CB: usize = 8;
 
 /// The padded input of one image in groups of [`CB`] channels: (hp, group,
-/// column, lanes) with `lanes` = min(CB, c_in) (an input of fewer channels,
-/// such as an image's 3, is stored without empty lanes), the lanes of a
-/// short last group past `c_in` unspecified (never read), with slack after
-/// it so a microkernel call past the end of a row reads inside the buffer.
-///
-/// The columns of a row are stored by phase of the horizontal stride s
-/// (padded column xp at `(xp mod s)·wq + xp / s`, each phase `wq` columns):
-/// the pixels one tap reads for consecutive output pixels, s columns apart
-/// in the image, are adjacent (stride 1 is the plain order).
+/// wp, lanes) with `lanes` = min(CB, c_in) (an input of fewer channels, such
+/// as an image's 3, is stored without empty lanes), the lanes of a short
+/// last group past `c_in` unspecified (never read), with slack after it so
+/// a microkernel call past the end of a row reads inside the buffer.
 struct Blocked {
     data: Vec<f32>,
-    /// Columns per phase.
-    wq: usize,
-    /// Phases per row: the horizontal stride.
-    phases: usize,
+    wp: usize,
     groups: usize,
     lanes: usize,
-}
-
-impl Blocked {
-    /// Values of one row of one channel group.
-    fn row_values(&self) -> usize {
-        self.phases * self.wq * self.lanes
-    }
-
-    /// Where padded column `xp` starts in a row of a group.
-    fn column(&self, xp: usize) -> usize {
-        ((xp % self.phases) * self.wq + xp / self.phases) * self.lanes
-    }
 }
 
 impl Drop for Blocked {
@@ -141,12 +123,8 @@ fn pad_blocked(x: &[f32], g: &Geometry) -> Blocked {
     let (hp, wp) = (g.height + 2 * g.pad[0], g.width + 2 * g.pad[1]);
     let groups = g.c_in.div_ceil(CB);
     let lanes = CB.min(g.c_in);
-    let phases = g.stride[1];
-    let wq = wp.div_ceil(phases);
-    // A call's last pixel reads at most PX + (kw - 1)·dilation pixels past
-    // its first in a phase, whose columns come before a row's end.
-    let slack = (PX + (g.kw - 1) * g.dilation[1] + 1) * lanes;
-    let row_group = groups * phases * wq * lanes;
+    let slack = (PX * g.stride[1] + (g.kw - 1) * g.dilation[1] + 1) * lanes;
+    let row_group = groups * wp * lanes;
     let mut data = take_buffer(hp * row_group + slack);
     let plane = g.height * g.width;
     let (top, left) = (g.pad[0], g.pad[1]);
@@ -159,43 +137,30 @@ fn pad_blocked(x: &[f32], g: &Geometry) -> Blocked {
     body.par_chunks_mut(row_group)
         .enumerate()
         .for_each(|(y, row)| {
-            // One phase's pixels of the 8 channel rows of a group.
-            let mut gathered = if phases > 1 {
-                vec![0.0f32; CB * wq]
-            } else {
-                Vec::new()
-            };
-            for (group, out) in row.chunks_exact_mut(phases * wq * lanes).enumerate() {
+            for (group, dst) in row.chunks_exact_mut(wp * lanes).enumerate() {
                 let c0 = group * CB;
                 let n = CB.min(g.c_in - c0);
+                dst[..left * lanes].fill(0.0);
+                dst[(left + g.width) * lanes..].fill(0.0);
+                let body = &mut dst[left * lanes..(left + g.width) * lanes];
                 let rows = |c: usize| &x[(c0 + c) * plane + y * g.width..][..g.width];
-                if phases == 1 {
-                    out[..left * lanes].fill(0.0);
-                    out[(left + g.width) * lanes..].fill(0.0);
-                    let body = &mut out[left * lanes..(left + g.width) * lanes];
-                    interleave(rows, n, lanes, 1, avx2, body, &mut []);
+                if n == CB && avx2 {
+                    let rows: [&[f32]; CB] = std::array::from_fn(rows);
+                    // SAFETY: `available` checked AVX2; `body` holds
+                    // width pixels of CB values.
+                    unsafe { interleave8_avx2(rows, body) };
                     continue;
                 }
-                // The padding columns and the ends of shorter phases.
-                out.fill(0.0);
-                for ph in 0..phases {
-                    // Columns ph + phases·k inside the image: k0 <= k < k1.
-                    let k0 = left.saturating_sub(ph).div_ceil(phases);
-                    let k1 = (left + g.width).saturating_sub(ph).div_ceil(phases);
-                    if k1 <= k0 {
-                        continue;
+                for c in 0..n {
+                    for (px, &v) in body.chunks_exact_mut(lanes).zip(rows(c)) {
+                        px[c] = v;
                     }
-                    let x0 = ph + phases * k0 - left;
-                    let rows = |c: usize| &rows(c)[x0..];
-                    let dst = &mut out[(ph * wq + k0) * lanes..(ph * wq + k1) * lanes];
-                    interleave(rows, n, lanes, phases, avx2, dst, &mut gathered);
                 }
             }
         });
     Blocked {
         data,
-        wq,
-        phases,
+        wp,
         groups,
         lanes,
     }
@@ -280,54 +245,6 @@ pub(super) fn give_buffer(v: Vec<f32>) {
     });
 }
 
-/// `dst[lanes·i + c] = rows(c)[step·i]` for the `n` channels of a group
-/// and every pixel i of `dst`: by the 8x8 transpose where the group is
-/// full and the CPU has AVX2 (a stride first gathers each row's pixels
-/// into `gathered`, CB rows of at least `dst.len() / lanes` values).
-fn interleave<'a>(
-    rows: impl Fn(usize) -> &'a [f32],
-    n: usize,
-    lanes: usize,
-    step: usize,
-    avx2: bool,
-    dst: &mut [f32],
-    gathered: &mut [f32],
-) {
-    let count = dst.len() / lanes;
-    if n == CB && avx2 {
-        if step == 1 {
-            let rows: [&[f32]; CB] = std::array::from_fn(|c| &rows(c)[..count]);
-            // SAFETY: `available` checked AVX2; `dst` holds count pixels of
-            // CB values, each row count values.
-            unsafe { interleave8_avx2(rows, dst) };
-            return;
-        }
-        let per_row = gathered.len() / CB;
-        for (c, g) in gathered.chunks_exact_mut(per_row).enumerate() {
-            if step == 2 {
-                // SAFETY: AVX2 as above; the row holds 2·count - 1 values.
-                unsafe { gather2_avx2(rows(c), &mut g[..count]) };
-                continue;
-            }
-            for (v, &s) in g[..count].iter_mut().zip(rows(c).iter().step_by(step)) {
-                *v = s;
-            }
-        }
-        let rows: [&[f32]; CB] = std::array::from_fn(|c| &gathered[c * per_row..][..count]);
-        // SAFETY: as above.
-        unsafe { interleave8_avx2(rows, dst) };
-        return;
-    }
-    for c in 0..n {
-        for (px, &v) in dst
-            .chunks_exact_mut(lanes)
-            .zip(rows(c).iter().step_by(step))
-        {
-            px[c] = v;
-        }
-    }
-}
-
 /// The 8x8 transpose of `r` (`out[j][i] = r[i][j]`) in registers.
 ///
 /// # Safety
@@ -363,39 +280,6 @@ unsafe fn transpose8_avx2(r: [std::arch::x86_64::__m256; 8]) -> [std::arch::x86_
         _mm256_permute2f128_ps::<0x31>(s2, s6),
         _mm256_permute2f128_ps::<0x31>(s3, s7),
     ]
-}
-
-/// `dst[i] = src[2·i]` for every i of `dst` (`src` holds at least
-/// 2·len - 1 values), 8 at a time.
-///
-/// # Safety
-/// The CPU has AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn gather2_avx2(src: &[f32], dst: &mut [f32]) {
-    use std::arch::x86_64::*;
-    // Vectors of 8 outputs whose 16 inputs are all inside `src`.
-    let full = (src.len() / 16).min(dst.len() / 8);
-    // SAFETY: block i reads src[16·i .. 16·i + 16] and writes dst[8·i ..
-    // 8·i + 8], inside both for i < full.
-    unsafe {
-        for i in 0..full {
-            let a = _mm256_loadu_ps(src.as_ptr().add(16 * i));
-            let b = _mm256_loadu_ps(src.as_ptr().add(16 * i + 8));
-            // [a0 a2 b0 b2 | a4 a6 b4 b6], then the middle 64-bit pairs swapped.
-            let even = _mm256_shuffle_ps::<0x88>(a, b);
-            let even = _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(even)));
-            _mm256_storeu_ps(dst.as_mut_ptr().add(8 * i), even);
-        }
-    }
-    for (i, d) in dst.iter_mut().enumerate().skip(8 * full) {
-        *d = src[2 * i];
-    }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn gather2_avx2(_src: &[f32], _dst: &mut [f32]) {
-    unreachable!("AVX2 is checked before")
 }
 
 /// `dst[8·x + c] = rows[c][x]`: 8 channel rows of one image row as its
@@ -522,13 +406,11 @@ pub(super) fn weight_gradient(x: &[f32], dy: &[f32], g: &Geometry) -> Option<Vec
             });
         // Where item (channel, tap) reads, relative to an output pixel's
         // corner of the padded input.
-        let (row_values, groups) = (padded.row_values(), padded.groups);
+        let (wp, groups, lanes) = (padded.wp, padded.groups, padded.lanes);
         let offset = |item: usize| {
             let (ci, t) = (item / taps, item % taps);
             let (i, j) = (t / g.kw, t % g.kw);
-            (i * g.dilation[0] * groups + ci / CB) * row_values
-                + padded.column(j * g.dilation[1])
-                + ci % CB
+            ((i * g.dilation[0] * groups + ci / CB) * wp + j * g.dilation[1]) * lanes + ci % CB
         };
         // Chunks of one block in a row: the block's dY stays in L2 and
         // consecutive chunks read the same channels.
@@ -582,9 +464,8 @@ unsafe fn weight_kernel_avx2(
     unsafe {
         let base = x.data.as_ptr();
         let at: [*const f32; ITEMS] = std::array::from_fn(|n| base.add(offsets[n]));
-        let row_step = g.stride[0] * x.groups * x.row_values();
-        // Consecutive output pixels read adjacent columns of a phase.
-        let sx = x.lanes;
+        let row_step = g.stride[0] * x.groups * x.wp * x.lanes;
+        let sx = g.stride[1] * x.lanes;
         let mut d = dyt.as_ptr();
         let mut acc = [[_mm256_setzero_ps(); 2]; ITEMS];
         for oy in 0..g.out_h {
@@ -644,11 +525,6 @@ pub(super) fn conv2d_direct(
     let avx2 = available();
     for b in 0..g.batch {
         let padded = pad_blocked(&input[b * in_image..][..in_image], g);
-        // Where each kernel column's tap starts in a row (the phase
-        // arithmetic once per call, not per microkernel call).
-        let columns: Vec<usize> = (0..g.kw)
-            .map(|j| padded.column(j * g.dilation[1]))
-            .collect();
         // SAFETY: the offset is inside the capacity (image b's planes).
         let dst_addr = unsafe { out.as_mut_ptr().add(b * g.c_out * out_plane) } as usize;
         (0..blocks * g.out_h).into_par_iter().for_each(|job| {
@@ -664,7 +540,7 @@ pub(super) fn conv2d_direct(
                     // SAFETY: `suits` checked AVX2 and FMA; the kernel reads
                     // `PX` pixels of each padded row from this block's
                     // first, inside the buffer thanks to its slack.
-                    unsafe { kernel_avx2(&padded, &columns, w, g, ci0..ci1, oy, rb * PX, tile) };
+                    unsafe { kernel_avx2(&padded, w, g, ci0..ci1, oy, rb * PX, tile) };
                 }
             }
             let dst = dst_addr as *mut f32;
@@ -765,17 +641,14 @@ unsafe fn store_transposed_avx2(
 /// `tile[p][lane]` += Σ over the channels `cis` (a run of whole groups of
 /// [`CB`], the last one possibly short) and the taps of the input under
 /// output pixel (oy, ox0 + p) times the packed weight of channel `lane` of
-/// the block (`weights` starts at channel `cis.start`); `columns[j]` is
-/// where kernel column j's tap starts in a row ([`Blocked::column`]).
+/// the block (`weights` starts at channel `cis.start`).
 ///
 /// # Safety
-/// The CPU has AVX2 and FMA; `weights` holds the packed weights of `cis`;
-/// `columns` has kw entries.
+/// The CPU has AVX2 and FMA; `weights` holds the packed weights of `cis`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel_avx2(
     x: &Blocked,
-    columns: &[usize],
     weights: &[f32],
     g: &Geometry,
     cis: std::ops::Range<usize>,
@@ -787,9 +660,12 @@ unsafe fn kernel_avx2(
     // SAFETY: the caller guarantees AVX2 and FMA and that every address
     // read is inside the padded buffer (its slack covers row ends).
     unsafe {
-        // Consecutive output pixels read adjacent columns of a phase.
-        let (sx, dy) = (x.lanes, g.dilation[0]);
-        let row_values = x.row_values();
+        let (sx, dx, dy) = (
+            g.stride[1] * x.lanes,
+            g.dilation[1] * x.lanes,
+            g.dilation[0],
+        );
+        let row_values = x.wp * x.lanes;
         let base = x.data.as_ptr();
         let mut w = weights.as_ptr();
         let mut acc = [[_mm256_setzero_ps(); 2]; PX];
@@ -802,8 +678,8 @@ unsafe fn kernel_avx2(
             for i in 0..g.kh {
                 let y = oy * g.stride[0] + i * dy;
                 let row = base.add((y * x.groups + group) * row_values + ox0 * sx);
-                for &column in columns {
-                    let px = row.add(column);
+                for j in 0..g.kw {
+                    let px = row.add(j * dx);
                     for c in 0..n {
                         let w0 = _mm256_loadu_ps(w);
                         let w1 = _mm256_loadu_ps(w.add(8));
@@ -827,7 +703,6 @@ unsafe fn kernel_avx2(
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn kernel_avx2(
     _x: &Blocked,
-    _columns: &[usize],
     _weights: &[f32],
     _g: &Geometry,
     _cis: std::ops::Range<usize>,

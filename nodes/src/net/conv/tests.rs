@@ -35,7 +35,7 @@ fn fast_conv_matches_burn() {
         ([1, 4, 15, 13], 8, 3, 1, 2, 2, true),
         ([1, 12, 9, 10], 24, 1, 2, 0, 1, true),
         ([1, 241, 12, 16], 64, 3, 1, 1, 1, true),
-        // Strides 2 and 3 read the columns by phase, with dilation.
+        // Strides 2 and 3 with dilation, output rows past 8 pixels.
         ([1, 16, 13, 29], 32, 3, 2, 1, 2, true),
         ([1, 8, 14, 20], 16, 3, 3, 1, 1, true),
         // The pointwise kernel: a short last block of 6 channels, a short
