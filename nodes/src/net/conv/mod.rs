@@ -10,6 +10,15 @@
 //! single-threaded convolution). It runs where it is exact and useful: the
 //! CPU backend, f32, one group, explicit symmetric padding. Everything
 //! else, and the reference the tests compare against, is `Conv2d::forward`.
+//!
+//! Where the CPU has AVX2 and FMA (checked at run time), kernels without
+//! an im2col matrix take the shapes they suit, forward and backward:
+//! `pointwise` (1x1 without padding: a matrix product on the NCHW data),
+//! `direct` (at least 8 output channels: a blocked padded input, 6 pixels
+//! x 16 channels in registers; also the weight gradient and the input
+//! gradient of stride-1 convolutions) and `narrow` (fewer than 8 output
+//! channels: vectorised over pixels). im2col + GEMM stays the fallback and
+//! the reference they are tested against (`MVSFLOW_CONV=gemm`).
 
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
@@ -57,7 +66,9 @@ pub enum ConvPath {
     /// The direct kernel where the CPU has it and the shape suits it, else
     /// im2col + GEMM; burn's own where neither applies.
     Auto,
-    /// The direct AVX2 kernel (falls back to `Auto` where it cannot run).
+    /// The direct AVX2 kernels: the pointwise one for 1x1s without
+    /// padding, else the blocked one (falls back to `Auto` where neither
+    /// can run).
     Direct,
     /// im2col + GEMM.
     Gemm,

@@ -96,11 +96,18 @@ pub(super) fn conv2d_pointwise(
             let n = TILE.min(pixels - p0);
             // SAFETY: image b's planes start inside the output's capacity.
             let dst = unsafe { (out_addr as *mut f32).add(b * g.c_out * pixels) };
+            let full = n / LANES * LANES;
+            let rest = n - full;
+            // The tile's last pixels (fewer than 16), zero-padded to 16 per
+            // channel, for every block below.
+            let mut xs = vec![0.0f32; if rest > 0 { g.c_in * LANES } else { 0 }];
+            for (ci, d) in xs.chunks_exact_mut(LANES).enumerate() {
+                d[..rest].copy_from_slice(&x[ci * pixels + p0 + full..][..rest]);
+            }
             for blk in 0..blocks {
                 let rows = ROWS.min(g.c_out - blk * ROWS);
                 let w = &packed[blk * g.c_in * ROWS..][..g.c_in * ROWS];
                 let bias: &[f32; ROWS] = bias[blk * ROWS..][..ROWS].try_into().expect("ROWS");
-                let full = n / LANES * LANES;
                 for q in (0..full).step_by(LANES) {
                     // SAFETY: `suits` checked AVX2 and FMA; pixels p0 + q ..
                     // + 16 <= pixels of every channel row of `x` and of
@@ -118,13 +125,7 @@ pub(super) fn conv2d_pointwise(
                         );
                     }
                 }
-                if full < n {
-                    // The tile's last pixels through a zero-padded copy.
-                    let rest = n - full;
-                    let mut xs = vec![0.0f32; g.c_in * LANES];
-                    for (ci, d) in xs.chunks_exact_mut(LANES).enumerate() {
-                        d[..rest].copy_from_slice(&x[ci * pixels + p0 + full..][..rest]);
-                    }
+                if rest > 0 {
                     let mut sums = [0.0f32; ROWS * LANES];
                     // SAFETY: as above, on the copies (row stride 16).
                     unsafe {
