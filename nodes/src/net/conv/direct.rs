@@ -356,7 +356,9 @@ pub(super) fn input_gradient(weight: &[f32], dy: &[f32], g: &Geometry) -> Option
             }
         }
     }
-    Some(if super::pointwise::suits(&t) {
+    Some(if super::winograd::suits(&t) {
+        super::winograd::conv2d_winograd(dy, &flipped, None, &t)
+    } else if super::pointwise::suits(&t) {
         super::pointwise::conv2d_pointwise(dy, &flipped, None, &t)
     } else {
         conv2d_direct(dy, &pack_weights(&flipped, &t), None, &t)

@@ -31,6 +31,7 @@ mod narrow;
 mod pointwise;
 #[cfg(test)]
 mod tests;
+mod winograd;
 
 use autodiff::differentiable;
 pub use autodiff::{ConvGemmBackend, ConvGemmGrads};
@@ -264,7 +265,9 @@ fn conv_on_host(
     g: &Geometry,
     path: ConvPath,
 ) -> Vec<f32> {
-    if path != ConvPath::Gemm && pointwise::suits(g) {
+    if path == ConvPath::Auto && winograd::suits(g) {
+        winograd::conv2d_winograd(input, weight, bias, g)
+    } else if path != ConvPath::Gemm && pointwise::suits(g) {
         pointwise::conv2d_pointwise(input, weight, bias, g)
     } else if path != ConvPath::Gemm && direct::suits(g) {
         let packed = direct::pack_weights(weight, g);

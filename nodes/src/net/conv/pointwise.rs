@@ -21,9 +21,9 @@ use super::Geometry;
 use super::direct::{self, give_buffer, take_buffer};
 
 /// Output channels per microkernel call (broadcast weights).
-const ROWS: usize = 6;
+pub(super) const ROWS: usize = 6;
 /// Output pixels per microkernel call: two 8-lane vectors.
-const LANES: usize = 16;
+pub(super) const LANES: usize = 16;
 /// Pixels per job.
 const TILE: usize = 128;
 
@@ -161,7 +161,7 @@ pub(super) fn conv2d_pointwise(
 /// that stride, `out` `rows` rows of 16.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn kernel_avx2(
+pub(super) unsafe fn kernel_avx2(
     x: *const f32,
     x_stride: usize,
     w: &[f32],
@@ -196,7 +196,7 @@ unsafe fn kernel_avx2(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel_avx2(
+pub(super) unsafe fn kernel_avx2(
     _x: *const f32,
     _x_stride: usize,
     _w: &[f32],

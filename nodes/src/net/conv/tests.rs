@@ -43,6 +43,13 @@ fn fast_conv_matches_burn() {
         ([2, 33, 7, 9], 64, 1, 1, 0, 1, true),
         ([1, 20, 12, 23], 13, 1, 1, 0, 1, false),
         ([1, 32, 15, 21], 64, 1, 2, 0, 1, true),
+        // Winograd F(2x2, 3x3) (3x3, stride 1, padding 1, >= 48 channels
+        // each side): odd sizes (half tiles at the ends), a 1x1 image,
+        // several jobs along a tile row, a short last block of 6 channels.
+        ([2, 49, 9, 11], 50, 3, 1, 1, 1, true),
+        ([1, 48, 1, 1], 48, 3, 1, 1, 1, false),
+        ([1, 48, 5, 150], 53, 3, 1, 1, 1, true),
+        ([1, 64, 4, 34], 256, 3, 1, 1, 1, true),
     ];
     for &(dims, c_out, k, s, p, d, bias) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
@@ -75,6 +82,54 @@ fn fast_conv_matches_burn() {
     }
 }
 
+/// Winograd's F(2x2, 3x3) on the network's gate, head and motion shapes,
+/// called directly (so a change of the dispatch cannot route around it),
+/// against burn's convolution.
+#[test]
+fn winograd_matches_burn() {
+    if !direct::available() {
+        eprintln!("winograd_matches_burn: skipped, this CPU has no AVX2 and FMA");
+        return;
+    }
+    let device = Device::flex();
+    let cases: &[([usize; 4], usize)] = &[
+        ([1, 241, 7, 9], 128),
+        ([2, 64, 6, 5], 256),
+        ([1, 64, 11, 140], 64),
+    ];
+    for &(dims, c_out) in cases {
+        let conv = Conv2dConfig::new([dims[1], c_out], [3, 3])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .init(&device);
+        let x = Tensor::<4>::random(
+            dims,
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        let g = fast_geometry(&conv, &x).expect("fast geometry");
+        assert!(winograd::suits(&g), "{dims:?} -> {c_out}");
+        let bias = conv.bias.as_ref().expect("bias").val().into_data();
+        let bias = bias.try_into_vec::<f32>().expect("f32");
+        let got = winograd::conv2d_winograd(
+            &values(x.clone()),
+            &values(conv.weight.val()),
+            Some(&bias),
+            &g,
+        );
+        let expected = values(conv.forward(x));
+        check(
+            &format!("winograd {dims:?} -> {c_out}"),
+            &got,
+            &Recorded {
+                shape: vec![expected.len()],
+                data: expected,
+                data_f64: None,
+            },
+            1e-5,
+        );
+    }
+}
+
 /// Under autodiff the fast convolution's output and gradients (input,
 /// weight, bias) equal burn's differentiable convolution.
 #[test]
@@ -93,6 +148,8 @@ fn autodiff_conv_gradients_match_burn() {
         ([1, 12, 7, 10], 17, 3, 1, 1, 1, true),
         // A 1x1 whose dX is the pointwise kernel (Wᵀ · dY) with a tail.
         ([2, 20, 9, 13], 9, 1, 1, 0, 1, true),
+        // Winograd forward and dX (both sides >= 48 channels), odd sizes.
+        ([2, 56, 9, 13], 50, 3, 1, 1, 1, true),
     ];
     for &(dims, c_out, k, s, p, d, bias) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
