@@ -201,6 +201,8 @@ pub fn run(
             "input": format!("{}x{}", size.0, size.1),
             "threads": threads,
             "gflop": shape.flop() / 1e9,
+            "auto_kernel": mvsflow_nodes::net::conv::auto_kernel(&conv, &x),
+            "flop_count": super::FLOP_COUNT,
             "cpu": super::cpu_model(),
         });
         // The paths take turns, repeat after repeat, so a slow spell of a

@@ -52,6 +52,11 @@
 use std::process::{Command, ExitCode};
 use std::time::Instant;
 
+/// How the benchmarks count a convolution's arithmetic (GFLOP/s and the
+/// fraction of peak): the direct sum's, so kernels compare on one scale;
+/// a Winograd kernel does fewer and can exceed the FMA peak on this scale.
+const FLOP_COUNT: &str = "direct convolution: 2 c_in c_out kh kw per output pixel (Winograd F(2x2,3x3), which runs the 3x3s with >= 48 channels, does 4/9 of them)";
+
 use burn::tensor::{Device, Tensor};
 use clap::Parser;
 use mvsflow_core::process::peak_rss_bytes;
@@ -440,6 +445,7 @@ fn run_single(spec: &str, repeats: usize) -> Result<serde_json::Value, String> {
         "fma_peak_gflops": peak,
         "fma_peak_vector": vector,
         "fraction_of_peak": conv_gflop / seconds / peak,
+        "flop_count": FLOP_COUNT,
         "runs": times,
         "breakdown": breakdown,
         "correlation_seconds": corr_auto,

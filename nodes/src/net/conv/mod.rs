@@ -13,7 +13,8 @@
 //!
 //! Where the CPU has AVX2 and FMA (checked at run time), kernels without
 //! an im2col matrix take the shapes they suit, forward and backward:
-//! `pointwise` (1x1 without padding: a matrix product on the NCHW data),
+//! `winograd` (3x3, stride 1, padding 1, at least 48 channels each side:
+//! Winograd's F(2x2, 3x3), 4/9 of the multiply-adds), `pointwise` (1x1 without padding: a matrix product on the NCHW data),
 //! `direct` (at least 8 output channels: a blocked padded input, 6 pixels
 //! x 16 channels in registers; also the weight gradient and the input
 //! gradient of stride-1 convolutions) and `narrow` (fewer than 8 output
@@ -64,8 +65,9 @@ pub fn path_from_env() -> ConvPath {
 /// Which CPU convolution runs (benchmarks and tests compare them).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ConvPath {
-    /// The direct kernel where the CPU has it and the shape suits it, else
-    /// im2col + GEMM; burn's own where neither applies.
+    /// The Winograd, pointwise or direct kernel where the CPU has them and
+    /// the shape suits one, else im2col + GEMM; burn's own where neither
+    /// applies.
     Auto,
     /// The direct AVX2 kernels: the pointwise one for 1x1s without
     /// padding, else the blocked one (falls back to `Auto` where neither
@@ -256,8 +258,50 @@ fn fast(
     )
 }
 
-/// The convolution on host NCHW data by `path` (`Burn` is not a host path:
-/// it means `Auto` here).
+/// The host kernels, in the order [`kernel_for`] tries them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kernel {
+    Winograd,
+    Pointwise,
+    Direct,
+    Narrow,
+    Gemm,
+}
+
+/// The kernel that runs `g` on `path` (`Burn` is not a host path: it means
+/// `Auto` here). Winograd only on `Auto`: `Direct` keeps the direct kernel,
+/// the reference the others are measured against.
+fn kernel_for(g: &Geometry, path: ConvPath) -> Kernel {
+    if path == ConvPath::Gemm {
+        Kernel::Gemm
+    } else if path != ConvPath::Direct && winograd::suits(g) {
+        Kernel::Winograd
+    } else if pointwise::suits(g) {
+        Kernel::Pointwise
+    } else if direct::suits(g) {
+        Kernel::Direct
+    } else if narrow::suits(g) {
+        Kernel::Narrow
+    } else {
+        Kernel::Gemm
+    }
+}
+
+/// The kernel `conv2d` runs for `conv` on `x`, for benchmarks to report:
+/// `winograd`, `pointwise`, `direct`, `narrow`, `gemm` (im2col + GEMM) or
+/// `burn` (where the fast path does not apply).
+pub fn auto_kernel(conv: &Conv2d, x: &Tensor<4>) -> &'static str {
+    match fast_geometry(conv, x).map(|g| kernel_for(&g, ConvPath::Auto)) {
+        None => "burn",
+        Some(Kernel::Winograd) => "winograd",
+        Some(Kernel::Pointwise) => "pointwise",
+        Some(Kernel::Direct) => "direct",
+        Some(Kernel::Narrow) => "narrow",
+        Some(Kernel::Gemm) => "gemm",
+    }
+}
+
+/// The convolution on host NCHW data by `path`.
 fn conv_on_host(
     input: &[f32],
     weight: &[f32],
@@ -265,16 +309,14 @@ fn conv_on_host(
     g: &Geometry,
     path: ConvPath,
 ) -> Vec<f32> {
-    if path == ConvPath::Auto && winograd::suits(g) {
-        winograd::conv2d_winograd(input, weight, bias, g)
-    } else if path != ConvPath::Gemm && pointwise::suits(g) {
-        pointwise::conv2d_pointwise(input, weight, bias, g)
-    } else if path != ConvPath::Gemm && direct::suits(g) {
-        let packed = direct::pack_weights(weight, g);
-        direct::conv2d_direct(input, &packed, bias, g)
-    } else if path != ConvPath::Gemm && narrow::suits(g) {
-        narrow::conv2d_narrow(input, weight, bias, g)
-    } else {
-        conv2d_host(input, weight, bias, g)
+    match kernel_for(g, path) {
+        Kernel::Winograd => winograd::conv2d_winograd(input, weight, bias, g),
+        Kernel::Pointwise => pointwise::conv2d_pointwise(input, weight, bias, g),
+        Kernel::Direct => {
+            let packed = direct::pack_weights(weight, g);
+            direct::conv2d_direct(input, &packed, bias, g)
+        }
+        Kernel::Narrow => narrow::conv2d_narrow(input, weight, bias, g),
+        Kernel::Gemm => conv2d_host(input, weight, bias, g),
     }
 }

@@ -96,6 +96,8 @@ fn winograd_matches_burn() {
         ([1, 241, 7, 9], 128),
         ([2, 64, 6, 5], 256),
         ([1, 64, 11, 140], 64),
+        // Jobs of 64 tiles across tile rows (12 x 10 tiles, two images).
+        ([2, 64, 23, 19], 64),
     ];
     for &(dims, c_out) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [3, 3])
