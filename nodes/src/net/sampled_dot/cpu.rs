@@ -88,12 +88,18 @@ impl DotCache {
         }
     }
 
+    /// The dot of neighbour row `row`, computing it with `dot_portable(a,
+    /// b)` on a miss. No closure: a closure called from the
+    /// `multiversion!` wrappers is compiled for the baseline CPU and not
+    /// inlined into them (perf showed the dot products in SSE, a fifth
+    /// of a 640x480 scene's time), whereas this inlines into each
+    /// wrapper's `target_feature` code.
     #[inline(always)]
-    pub(super) fn get(&mut self, row: usize, compute: impl FnOnce() -> f32) -> f32 {
+    pub(super) fn dot(&mut self, row: usize, a: &[f32], b: &[f32]) -> f32 {
         if let Some(i) = self.rows.iter().position(|&r| r == row) {
             return self.dots[i];
         }
-        let d = compute();
+        let d = dot_portable(a, b);
         self.rows[self.next] = row;
         self.dots[self.next] = d;
         self.next = (self.next + 1) % 8;
@@ -248,7 +254,7 @@ pub(super) fn forward_block(
             let at = d.bkp(b, k, p);
             let mut total: Option<f32> = None;
             for (row, w) in corners(x[at], y[at], d).into_iter().flatten() {
-                let dot = cache.get(row, || dot_portable(r, &nbr[row * c..][..c]));
+                let dot = cache.dot(row, r, &nbr[row * c..][..c]);
                 let term = dot * w;
                 total = Some(total.map_or(term, |t| t + term));
             }
