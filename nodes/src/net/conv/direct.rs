@@ -356,13 +356,14 @@ pub(super) fn input_gradient(weight: &[f32], dy: &[f32], g: &Geometry) -> Option
             }
         }
     }
-    Some(if super::winograd::suits(&t) {
-        super::winograd::conv2d_winograd(dy, &flipped, None, &t)
-    } else if super::pointwise::suits(&t) {
-        super::pointwise::conv2d_pointwise(dy, &flipped, None, &t)
-    } else {
-        conv2d_direct(dy, &pack_weights(&flipped, &t), None, &t)
-    })
+    // The forward dispatch: Winograd, pointwise or (as `suits` holds) direct.
+    Some(super::conv_on_host(
+        dy,
+        &flipped,
+        None,
+        &t,
+        super::ConvPath::Auto,
+    ))
 }
 
 /// Rows of the implicit im2col matrix (input channel and tap) per weight
