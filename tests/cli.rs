@@ -250,9 +250,13 @@ fn validate_lists_the_files_a_graph_reads_and_writes() {
 
 /// A long sharded run keeps its memory flat: `mvsflow-bench --soak` runs
 /// the demo graph on 256 views (48x64, network and writers, `--shard 0/1`)
-/// with a 2 MB per-image feature store, full after a few dozen views, so
-/// growth over the last quarter is a leak. A leak of 32 KB per view (one
-/// 48x64 RGB image) would add 2 MiB.
+/// with a 2 MB per-image feature store, full after a few dozen views, and
+/// fits the slope of the anonymous RSS after the first quarter (Theil-Sen,
+/// per view). A leak of 32 KB per view (one 48x64 RGB image in f32s would
+/// be 36 KB) adds 32 KiB per view to it; glibc's heap fragmentation and the
+/// store's per-image bookkeeping measured 2-15 KiB per view here (the
+/// highest RSS per quarter, the measure before, moves in allocator steps
+/// of up to 1.8 MiB).
 #[test]
 fn a_long_sharded_run_keeps_its_memory_flat() {
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_mvsflow-bench"))
@@ -271,14 +275,14 @@ fn a_long_sharded_run_keeps_its_memory_flat() {
     assert!(o.status.success(), "{}", stderr(&o));
     let line = stdout(&o);
     let r: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
-    let growth = r["growth_mib"].as_f64().unwrap();
+    let growth = r["anon_growth_kib_per_view"].as_f64().unwrap();
     assert!(
         r["peak_rss_mib"].as_f64().unwrap() > 10.0,
         "the RSS was sampled: {r}"
     );
     assert!(
-        growth < 1.5,
-        "RSS grew {growth:.1} MiB over the last quarter of the run: {r}"
+        growth < 24.0,
+        "the anonymous RSS grew {growth:.1} KiB per view after the first quarter: {r}"
     );
 }
 

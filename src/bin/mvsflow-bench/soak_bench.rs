@@ -2,11 +2,17 @@
 //! stitch, writers) on a generated scene of many views, as one shard
 //! (`--shard 0/1`: every view streams through the network and the
 //! writers, the gather's inputs go to the shard store), in a child
-//! `mvsflow`, its RSS (`VmRSS`) sampled every 50 ms. A leak shows as RSS
-//! that keeps rising with the views done; a flat run has its last
-//! quarter's highest RSS no higher than its third quarter's. (The
-//! per-image feature store grows until it is full: `--soak-store` small
-//! enough that it is full by half-way.)
+//! `mvsflow`, its resident memory sampled every 50 ms. A leak shows as
+//! memory that keeps rising with the views done. The measure is the
+//! Theil-Sen slope of the anonymous resident memory (`RssAnon`: the
+//! heap and stacks, not the binary's pages, which page in as new code
+//! runs) over the last three quarters of the run, per view: the highest
+//! RSS per quarter moves in steps of the allocator's heap growth (glibc's
+//! heap grows by 3-9 KiB per view here by fragmentation while the live heap
+//! grows by about 1 KiB, as heaptrack shows); a leak rises with every
+//! view, which moves most of the pairwise slopes.
+//! (The per-image feature store grows until it is full: `--soak-store`
+//! small enough that it is full within the first quarter.)
 //!
 //! ```text
 //! cargo run --release --bin mvsflow-bench -- --soak [--soak-views 256]
@@ -32,17 +38,48 @@ pub struct ChildRun<'a> {
     pub store: Option<&'a str>,
 }
 
-/// The resident set of process `pid` in bytes (Linux `/proc`).
-fn rss(pid: u32) -> Option<u64> {
+/// The resident set of process `pid` and its anonymous part, in bytes
+/// (Linux `/proc`; the anonymous part is the whole set on kernels without
+/// `RssAnon`).
+fn rss(pid: u32) -> Option<(u64, u64)> {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let kb: u64 = s
-        .lines()
-        .find(|l| l.starts_with("VmRSS:"))?
-        .split_whitespace()
-        .nth(1)?
-        .parse()
-        .ok()?;
-    Some(kb * 1024)
+    let field = |name: &str| -> Option<u64> {
+        let kb: u64 = s
+            .lines()
+            .find(|l| l.starts_with(name))?
+            .split_whitespace()
+            .nth(1)?
+            .parse()
+            .ok()?;
+        Some(kb * 1024)
+    };
+    let all = field("VmRSS:")?;
+    Some((all, field("RssAnon:").unwrap_or(all)))
+}
+
+/// Theil-Sen slope of `y` over `x`: the median of the pairwise slopes (0
+/// for fewer than two distinct x). Robust to a few jumps: memory that
+/// rises with every view moves most pairs, a heap that grew in two or
+/// three steps moves few.
+fn slope(points: &[(f64, f64)]) -> f64 {
+    let mut slopes: Vec<f64> = Vec::new();
+    for (i, &(x0, y0)) in points.iter().enumerate() {
+        for &(x1, y1) in &points[i + 1..] {
+            if x1 != x0 {
+                slopes.push((y1 - y0) / (x1 - x0));
+            }
+        }
+    }
+    if slopes.is_empty() {
+        return 0.0;
+    }
+    slopes.sort_by(f64::total_cmp);
+    let n = slopes.len();
+    if n % 2 == 1 {
+        slopes[n / 2]
+    } else {
+        0.5 * (slopes[n / 2 - 1] + slopes[n / 2])
+    }
 }
 
 impl ChildRun<'_> {
@@ -161,17 +198,25 @@ pub fn run(s: &ChildRun) -> Result<serde_json::Value, String> {
         samples
             .iter()
             .filter(|(t, _)| ((t / end * 4.0) as usize).min(3) == q)
-            .map(|&(_, r)| r)
+            .map(|&(_, (r, _))| r)
             .max()
             .unwrap_or(0)
     };
+    // Anonymous memory after the first quarter, per view (views assumed
+    // to take equal time: one scene, one size).
+    let settled: Vec<(f64, f64)> = samples
+        .iter()
+        .filter(|(t, _)| *t >= end / 4.0)
+        .map(|&(t, (_, anon))| (t, anon as f64 / 1024.0))
+        .collect();
+    let kib_per_view = slope(&settled) * seconds / s.views as f64;
     let quarters: Vec<f64> = (0..4).map(|q| mib(quarter_max(q))).collect();
     // A tenth of the samples, for a plot.
     let step = (samples.len() / 40).max(1);
     let trace: Vec<[f64; 2]> = samples
         .iter()
         .step_by(step)
-        .map(|&(t, r)| [(t * 10.0).round() / 10.0, (mib(r) * 10.0).round() / 10.0])
+        .map(|&(t, (r, _))| [(t * 10.0).round() / 10.0, (mib(r) * 10.0).round() / 10.0])
         .collect();
     Ok(s.describe(
         "soak",
@@ -183,6 +228,9 @@ pub fn run(s: &ChildRun) -> Result<serde_json::Value, String> {
         // Growth from the third quarter to the last: a leak of x MiB per
         // view shows as about x * views / 4.
         "growth_mib": quarters[3] - quarters[2],
+        // Slope of the anonymous RSS after the first quarter: a leak of x
+        // KiB per view shows as x more.
+        "anon_growth_kib_per_view": (kib_per_view * 100.0).round() / 100.0,
         "rss_trace_s_mib": trace,
         }),
     ))

@@ -55,6 +55,12 @@ pub(super) struct Packed {
     offset: usize,
 }
 
+impl Drop for Packed {
+    fn drop(&mut self) {
+        give_buffer(std::mem::take(&mut self.buf));
+    }
+}
+
 impl std::ops::Deref for Packed {
     type Target = [f32];
 
@@ -72,13 +78,15 @@ pub(super) fn pack_weights(weight: &[f32], g: &Geometry) -> Packed {
     let blocks = g.c_out.div_ceil(CO_BLOCK);
     let taps = g.kh * g.kw;
     let per_block = g.c_in * taps * CO_BLOCK;
-    // 15 values of room to start on a 64-byte boundary.
-    let mut buf = vec![0.0f32; blocks * per_block + 15];
+    // 15 values of room to start on a 64-byte boundary; this thread's
+    // reused buffer (a fresh allocation per call fragments the heap).
+    let mut buf = take_buffer(blocks * per_block + 15);
     let offset = buf.as_ptr().align_offset(64).min(15);
     buf[offset..offset + blocks * per_block]
         .par_chunks_mut(per_block.max(1))
         .enumerate()
         .for_each(|(blk, dst)| {
+            dst.fill(0.0);
             let lanes = CO_BLOCK.min(g.c_out - blk * CO_BLOCK);
             for lane in 0..lanes {
                 let src = &weight[(blk * CO_BLOCK + lane) * g.c_in * taps..][..g.c_in * taps];
@@ -207,22 +215,26 @@ impl Drop for Padded {
 }
 
 thread_local! {
-    /// Buffers this thread used before (padded inputs, the backward's
-    /// im2col matrices), for the next call: a fresh buffer per call costs
-    /// page faults on every convolution.
+    /// Buffers this thread used before (padded inputs, packed weights, the
+    /// backward's transposed gradients and im2col matrices), for the next
+    /// call: a fresh buffer per call costs page faults on every
+    /// convolution, and fresh multi-megabyte buffers of varying sizes grow
+    /// glibc's heap by fragmentation over a long run.
     static BUFFERS: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// Buffers kept per thread (a padded input and an im2col matrix of the
-/// backward).
-const KEPT_BUFFERS: usize = 2;
+/// Buffers kept per thread (a call holds up to three: packed weights, a
+/// padded input and a transposed gradient or im2col matrix).
+const KEPT_BUFFERS: usize = 3;
 
-/// A buffer of `len` values (contents unspecified), reused when this thread
-/// has one large enough.
+/// A buffer of `len` values (contents unspecified): the smallest of this
+/// thread's kept buffers that holds `len`, else a new one.
 pub(super) fn take_buffer(len: usize) -> Vec<f32> {
     let reused = BUFFERS.with(|b| {
         let mut b = b.borrow_mut();
-        let i = b.iter().position(|v| v.capacity() >= len)?;
+        let i = (0..b.len())
+            .filter(|&i| b[i].capacity() >= len)
+            .min_by_key(|&i| b[i].capacity())?;
         Some(b.swap_remove(i))
     });
     let mut v = reused.unwrap_or_default();

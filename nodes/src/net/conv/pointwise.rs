@@ -34,10 +34,12 @@ pub(super) fn suits(g: &Geometry) -> bool {
     g.kh == 1 && g.kw == 1 && g.pad == [0, 0] && g.c_out >= 8 && direct::available()
 }
 
-/// `weight` (c_out, c_in) as `[block][c_in][ROWS]`, zero past `c_out`.
+/// `weight` (c_out, c_in) as `[block][c_in][ROWS]`, zero past `c_out`, in
+/// this thread's reused buffer (given back by the caller).
 fn pack(weight: &[f32], g: &Geometry) -> Vec<f32> {
     let blocks = g.c_out.div_ceil(ROWS);
-    let mut packed = vec![0.0f32; blocks * g.c_in * ROWS];
+    let mut packed = take_buffer(blocks * g.c_in * ROWS);
+    packed.fill(0.0);
     for co in 0..g.c_out {
         let (blk, r) = (co / ROWS, co % ROWS);
         for ci in 0..g.c_in {
@@ -146,6 +148,7 @@ pub(super) fn conv2d_pointwise(
             give_buffer(s);
         }
     }
+    give_buffer(packed);
     // SAFETY: the jobs wrote all `len` values (every image, tile, channel
     // and pixel of the tile), and f32 has no invalid bit patterns.
     unsafe { out.set_len(len) };

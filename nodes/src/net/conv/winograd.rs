@@ -59,15 +59,18 @@ pub(super) fn suits(g: &Geometry) -> bool {
 
 /// `G g Gᵀ` of every (c_out, c_in) 3x3 kernel `g` of `weight`, packed as
 /// `[block of ROWS][ξ][c_in][ROWS]` (zero past c_out), blocks in parallel
-/// (training transforms every call's weights, forward and backward).
+/// (training transforms every call's weights, forward and backward), in
+/// this thread's reused buffer ([`take_buffer`]; a fresh multi-megabyte
+/// allocation per call grew glibc's heap by fragmentation, view after view).
 fn transform_weights(weight: &[f32], g: &Geometry) -> Vec<f32> {
     let blocks = g.c_out.div_ceil(ROWS);
     let per_block = 16 * g.c_in * ROWS;
-    let mut packed = vec![0.0f32; blocks * per_block];
+    let mut packed = take_buffer(blocks * per_block);
     packed
         .par_chunks_mut(per_block.max(1))
         .enumerate()
         .for_each(|(blk, dst)| {
+            dst.fill(0.0);
             for r in 0..ROWS.min(g.c_out - blk * ROWS) {
                 let co = blk * ROWS + r;
                 for ci in 0..g.c_in {
@@ -134,6 +137,7 @@ pub(super) fn conv2d_winograd(
             )
         };
     });
+    give_buffer(packed);
     // SAFETY: the jobs wrote all `len` values (the jobs of an image cover
     // its tiles, which cover its pixels, in every channel), and f32 has no
     // invalid bit patterns.
