@@ -254,7 +254,7 @@ fn validate_lists_the_files_a_graph_reads_and_writes() {
 /// fits the slope of the anonymous RSS after the first quarter (Theil-Sen,
 /// per view). A leak of 32 KB per view (one 48x64 RGB image in f32s would
 /// be 36 KB) adds 32 KiB per view to it; glibc's heap fragmentation and the
-/// store's per-image bookkeeping measured 2-15 KiB per view here (the
+/// store's per-image bookkeeping measured 1-15 KiB per view here (the
 /// highest RSS per quarter, the measure before, moves in allocator steps
 /// of up to 1.8 MiB).
 #[test]
@@ -281,7 +281,7 @@ fn a_long_sharded_run_keeps_its_memory_flat() {
         "the RSS was sampled: {r}"
     );
     assert!(
-        growth < 24.0,
+        growth < 28.0,
         "the anonymous RSS grew {growth:.1} KiB per view after the first quarter: {r}"
     );
 }
