@@ -4,7 +4,15 @@
 /// `/proc/self/status`); `None` where that is not available (not Linux).
 pub fn peak_rss_bytes() -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    status_bytes(&status, "VmHWM")
+}
+
+/// The kB field `name` (e.g. `VmRSS`, `RssAnon`) of a `/proc/PID/status`
+/// text, in bytes.
+pub fn status_bytes(status: &str, name: &str) -> Option<u64> {
+    let line = status
+        .lines()
+        .find(|l| l.strip_prefix(name).is_some_and(|r| r.starts_with(':')))?;
     let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib * 1024)
 }

@@ -7,10 +7,11 @@
 //! Theil-Sen slope of the anonymous resident memory (`RssAnon`: the
 //! heap and stacks, not the binary's pages, which page in as new code
 //! runs) over the last three quarters of the run, per view: the highest
-//! RSS per quarter moves in steps of the allocator's heap growth (glibc's
-//! heap grows by 3-9 KiB per view here by fragmentation while the live heap
-//! grows by about 1 KiB, as heaptrack shows); a leak rises with every
-//! view, which moves most of the pairwise slopes.
+//! RSS per quarter moves in steps of the allocator's heap growth (the
+//! anonymous RSS grew 1-15 KiB per view over sixteen runs here while the
+//! live heap grew by about 1 KiB, as heaptrack shows: fragmentation of the
+//! heap that `process::keep_freed_memory` tells glibc never to trim); a
+//! leak rises with every view, which moves most of the pairwise slopes.
 //! (The per-image feature store grows until it is full: `--soak-store`
 //! small enough that it is full within the first quarter.)
 //!
@@ -43,18 +44,11 @@ pub struct ChildRun<'a> {
 /// `RssAnon`).
 fn rss(pid: u32) -> Option<(u64, u64)> {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let field = |name: &str| -> Option<u64> {
-        let kb: u64 = s
-            .lines()
-            .find(|l| l.starts_with(name))?
-            .split_whitespace()
-            .nth(1)?
-            .parse()
-            .ok()?;
-        Some(kb * 1024)
-    };
-    let all = field("VmRSS:")?;
-    Some((all, field("RssAnon:").unwrap_or(all)))
+    let all = mvsflow_core::process::status_bytes(&s, "VmRSS")?;
+    Some((
+        all,
+        mvsflow_core::process::status_bytes(&s, "RssAnon").unwrap_or(all),
+    ))
 }
 
 /// Theil-Sen slope of `y` over `x`: the median of the pairwise slopes (0
