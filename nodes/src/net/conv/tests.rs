@@ -82,9 +82,9 @@ fn fast_conv_matches_burn() {
     }
 }
 
-/// Winograd's F(2x2, 3x3) on the network's gate, head and motion shapes,
-/// called directly (so a change of the dispatch cannot route around it),
-/// against burn's convolution.
+/// Winograd's F(2x2, 3x3) and F(4x4, 3x3) on the network's gate, head and
+/// motion shapes, called directly (so a change of the dispatch cannot route
+/// around them), against burn's convolution.
 #[test]
 fn winograd_matches_burn() {
     if !direct::available() {
@@ -96,8 +96,12 @@ fn winograd_matches_burn() {
         ([1, 241, 7, 9], 128),
         ([2, 64, 6, 5], 256),
         ([1, 64, 11, 140], 64),
-        // Jobs of 64 tiles across tile rows (12 x 10 tiles, two images).
+        // Jobs across tile rows (12 x 10 and 6 x 5 tiles, two images).
         ([2, 64, 23, 19], 64),
+        // Sizes that are not multiples of 4 (partial tiles at the ends),
+        // a tile row longer than a job.
+        ([1, 64, 10, 150], 64),
+        ([1, 48, 3, 2], 48),
     ];
     for &(dims, c_out) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [3, 3])
@@ -112,23 +116,31 @@ fn winograd_matches_burn() {
         assert!(winograd::suits(&g), "{dims:?} -> {c_out}");
         let bias = conv.bias.as_ref().expect("bias").val().into_data();
         let bias = bias.try_into_vec::<f32>().expect("f32");
-        let got = winograd::conv2d_winograd(
-            &values(x.clone()),
-            &values(conv.weight.val()),
-            Some(&bias),
-            &g,
-        );
-        let expected = values(conv.forward(x));
-        check(
-            &format!("winograd {dims:?} -> {c_out}"),
-            &got,
-            &Recorded {
-                shape: vec![expected.len()],
-                data: expected,
-                data_f64: None,
-            },
-            1e-5,
-        );
+        let expected = values(conv.forward(x.clone()));
+        let expected = Recorded {
+            shape: vec![expected.len()],
+            data: expected,
+            data_f64: None,
+        };
+        let (input, weight) = (values(x.clone()), values(conv.weight.val()));
+        for variant in [&winograd::F2, &winograd::F4] {
+            let m = variant.m;
+            let got = winograd::conv2d_winograd_with(variant, &input, &weight, Some(&bias), &g);
+            check(
+                &format!("winograd F({m}x{m}) {dims:?} -> {c_out}"),
+                &got,
+                &expected,
+                1e-5,
+            );
+            let generic =
+                winograd::conv2d_winograd_generic(variant, &input, &weight, Some(&bias), &g);
+            check(
+                &format!("winograd F({m}x{m}) generic {dims:?} -> {c_out}"),
+                &generic,
+                &expected,
+                1e-5,
+            );
+        }
     }
 }
 
