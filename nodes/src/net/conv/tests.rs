@@ -43,8 +43,8 @@ fn fast_conv_matches_burn() {
         ([2, 33, 7, 9], 64, 1, 1, 0, 1, true),
         ([1, 20, 12, 23], 13, 1, 1, 0, 1, false),
         ([1, 32, 15, 21], 64, 1, 2, 0, 1, true),
-        // Winograd F(2x2, 3x3) (3x3, stride 1, padding 1, >= 48 channels
-        // each side): odd sizes (half tiles at the ends), a 1x1 image,
+        // Winograd (3x3, stride 1, padding 1, >= 48 channels each side):
+        // sizes that are not multiples of the tile (partial tiles at the ends), a 1x1 image,
         // several jobs along a tile row, a short last block of 6 channels.
         ([2, 49, 9, 11], 50, 3, 1, 1, 1, true),
         ([1, 48, 1, 1], 48, 3, 1, 1, 1, false),

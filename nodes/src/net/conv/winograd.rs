@@ -495,10 +495,7 @@ macro_rules! six {
 }
 
 /// `Bᵀ x` for [`F4_BT`], written out (the test against the table-driven
-/// job checks it).
-///
-/// # Safety
-/// The CPU has AVX2 and FMA.
+/// job checks it); callable where AVX2 and FMA are enabled.
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2,fma")]
@@ -538,10 +535,8 @@ fn bt4(x: [std::arch::x86_64::__m256; 6]) -> [std::arch::x86_64::__m256; 6] {
     ]
 }
 
-/// `Aᵀ x` for [`F4_AT`], written out.
-///
-/// # Safety
-/// The CPU has AVX2 and FMA.
+/// `Aᵀ x` for [`F4_AT`], written out; callable where AVX2 and FMA are
+/// enabled.
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2,fma")]
