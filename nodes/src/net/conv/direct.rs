@@ -51,14 +51,8 @@ pub(super) fn suits(g: &Geometry) -> bool {
 /// of the two could straddle two lines (a split load takes a second load
 /// slot). No speed difference measured on AMD EPYC; it rules the split out.
 pub(super) struct Packed {
-    buf: Vec<f32>,
+    buf: Pooled,
     offset: usize,
-}
-
-impl Drop for Packed {
-    fn drop(&mut self) {
-        give_buffer(std::mem::take(&mut self.buf));
-    }
 }
 
 impl std::ops::Deref for Packed {
@@ -114,16 +108,10 @@ const CB: usize = 8;
 /// last group past `c_in` unspecified (never read), with slack after it so
 /// a microkernel call past the end of a row reads inside the buffer.
 struct Blocked {
-    data: Vec<f32>,
+    data: Pooled,
     wp: usize,
     groups: usize,
     lanes: usize,
-}
-
-impl Drop for Blocked {
-    fn drop(&mut self) {
-        give_buffer(std::mem::take(&mut self.data));
-    }
 }
 
 /// `x` (c_in, height, width) as a [`Blocked`] padded input for `g`.
@@ -179,7 +167,7 @@ fn pad_blocked(x: &[f32], g: &Geometry) -> Blocked {
 /// contiguous regions (not c_in·kh pages apart), with `slack` values after
 /// it so a microkernel call past the end of a row reads inside the buffer.
 pub(super) struct Padded {
-    pub(super) data: Vec<f32>,
+    pub(super) data: Pooled,
     pub(super) wp: usize,
 }
 
@@ -208,12 +196,6 @@ pub(super) fn pad_with_slack(x: &[f32], g: &Geometry, slack: usize) -> Padded {
     Padded { data, wp }
 }
 
-impl Drop for Padded {
-    fn drop(&mut self) {
-        give_buffer(std::mem::take(&mut self.data));
-    }
-}
-
 thread_local! {
     /// Buffers this thread used before (padded inputs, packed weights, the
     /// backward's transposed gradients and im2col matrices), for the next
@@ -227,9 +209,32 @@ thread_local! {
 /// padded input and a transposed gradient or im2col matrix).
 const KEPT_BUFFERS: usize = 3;
 
+/// A buffer of this thread's pool ([`take_buffer`]); dropping it gives it
+/// back to the pool of the thread that drops it.
+pub(super) struct Pooled(Vec<f32>);
+
+impl std::ops::Deref for Pooled {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Pooled {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.0
+    }
+}
+
+impl Drop for Pooled {
+    fn drop(&mut self) {
+        give_buffer(std::mem::take(&mut self.0));
+    }
+}
+
 /// A buffer of `len` values (contents unspecified): the smallest of this
 /// thread's kept buffers that holds `len`, else a new one.
-pub(super) fn take_buffer(len: usize) -> Vec<f32> {
+pub(super) fn take_buffer(len: usize) -> Pooled {
     let reused = BUFFERS.with(|b| {
         let mut b = b.borrow_mut();
         let i = (0..b.len())
@@ -239,10 +244,10 @@ pub(super) fn take_buffer(len: usize) -> Vec<f32> {
     });
     let mut v = reused.unwrap_or_default();
     v.resize(len, 0.0);
-    v
+    Pooled(v)
 }
 
-pub(super) fn give_buffer(v: Vec<f32>) {
+fn give_buffer(v: Vec<f32>) {
     if v.capacity() == 0 {
         return;
     }
@@ -454,7 +459,6 @@ pub(super) fn weight_gradient(x: &[f32], dy: &[f32], g: &Geometry) -> Option<Vec
                 }
             }
         });
-        give_buffer(dyt);
     }
     Some(dw)
 }

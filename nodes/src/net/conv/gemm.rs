@@ -131,7 +131,6 @@ pub(super) fn conv2d_grads_host(
                 .for_each(|(dst, rows)| col2im_channel(rows, g, dst));
         }
     }
-    super::direct::give_buffer(cols);
     (dx.or(direct_dx), dw, db)
 }
 

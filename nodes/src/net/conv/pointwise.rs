@@ -18,7 +18,7 @@
 use rayon::prelude::*;
 
 use super::Geometry;
-use super::direct::{self, give_buffer, take_buffer};
+use super::direct::{self, Pooled, take_buffer};
 
 /// Output channels per microkernel call (broadcast weights).
 pub(super) const ROWS: usize = 6;
@@ -36,7 +36,7 @@ pub(super) fn suits(g: &Geometry) -> bool {
 
 /// `weight` (c_out, c_in) as `[block][c_in][ROWS]`, zero past `c_out`, in
 /// this thread's reused buffer (given back by the caller).
-fn pack(weight: &[f32], g: &Geometry) -> Vec<f32> {
+fn pack(weight: &[f32], g: &Geometry) -> Pooled {
     let blocks = g.c_out.div_ceil(ROWS);
     let mut packed = take_buffer(blocks * g.c_in * ROWS);
     packed.fill(0.0);
@@ -144,11 +144,9 @@ pub(super) fn conv2d_pointwise(
                 }
             }
         });
-        if let Some(s) = sampled {
-            give_buffer(s);
-        }
+        drop(sampled);
     }
-    give_buffer(packed);
+    drop(packed);
     // SAFETY: the jobs wrote all `len` values (every image, tile, channel
     // and pixel of the tile), and f32 has no invalid bit patterns.
     unsafe { out.set_len(len) };

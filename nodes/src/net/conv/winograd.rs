@@ -32,7 +32,7 @@
 use rayon::prelude::*;
 
 use super::Geometry;
-use super::direct::{self, give_buffer, take_buffer};
+use super::direct::{self, Pooled, take_buffer};
 use super::pointwise::{LANES, ROWS, kernel_avx2};
 
 /// Fewest input and output channels for which the transforms pay: the
@@ -144,7 +144,7 @@ pub(super) fn suits(g: &Geometry) -> bool {
 /// (training transforms every call's weights, forward and backward), in
 /// this thread's reused buffer ([`take_buffer`]; a fresh multi-megabyte
 /// allocation per call grew glibc's heap by fragmentation, view after view).
-fn transform_weights(v: &Variant, weight: &[f32], g: &Geometry) -> Vec<f32> {
+fn transform_weights(v: &Variant, weight: &[f32], g: &Geometry) -> Pooled {
     let points = (v.m + 2) * (v.m + 2);
     let blocks = g.c_out.div_ceil(ROWS);
     let per_block = points * g.c_in * ROWS;
@@ -261,7 +261,7 @@ fn conv2d_jobs(
             }
         };
     });
-    give_buffer(packed);
+    drop(packed);
     // SAFETY: the jobs wrote all `len` values (the jobs of an image cover
     // its tiles, which cover its pixels, in every channel), and f32 has no
     // invalid bit patterns.
@@ -459,7 +459,6 @@ unsafe fn tile_job(
             }
         }
     }
-    give_buffer(scratch);
 }
 
 /// `[e(0), .., e(5)]` with `k` = 0..5 spelled out (unrolled for sure).
@@ -710,7 +709,6 @@ unsafe fn tile_job4(
                 }
             }
         }
-        give_buffer(scratch);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
