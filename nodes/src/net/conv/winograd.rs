@@ -567,6 +567,8 @@ fn at4(x: [std::arch::x86_64::__m256; 6]) -> [std::arch::x86_64::__m256; 4] {
 ///
 /// # Safety
 /// As [`tile_job`].
+// The transposed reads (`cols[c][i]`, `z[i][b]`) index both axes.
+#[allow(clippy::needless_range_loop)]
 #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2,fma"))]
 unsafe fn tile_job4(
     image: &[f32],
