@@ -279,6 +279,29 @@ struct Segment {
     at: usize,
 }
 
+impl Segment {
+    /// The segment's patch columns for tiles of side `m` in an image `w`
+    /// wide: (span, first column c0 (padding 1, so possibly -1), and the
+    /// range lo..hi of the span that lies inside the image).
+    fn columns(&self, m: usize, w: usize) -> (usize, isize, usize, usize) {
+        let span = m * self.n + 2;
+        let c0 = (m * self.tx0) as isize - 1;
+        let lo = (-c0).max(0) as usize;
+        let hi = ((w as isize - c0).max(0) as usize).min(span);
+        (span, c0, lo, hi)
+    }
+}
+
+/// `buf` cut into consecutive slices of the given lengths (the rest last).
+fn carve<const N: usize>(buf: &mut [f32], lens: [usize; N]) -> [&mut [f32]; N] {
+    let mut rest = buf;
+    lens.map(|len| {
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
+        rest = tail;
+        head
+    })
+}
+
 /// The runs along tile rows of the `n` tiles from `first` (row-major over
 /// a grid `tiles_x` tiles wide).
 fn segments(tiles_x: usize, first: usize, n: usize) -> Vec<Segment> {
@@ -331,10 +354,7 @@ unsafe fn tile_job(
         (c_in * m * half, c_in * np, c_out * np, c_out * m * m * np);
     let row_len = m * n + 2;
     let mut scratch = take_buffer(ph_len + v_len + m_len + y_len + row_len);
-    let (phases, rest) = scratch.split_at_mut(ph_len);
-    let (vt, rest) = rest.split_at_mut(v_len);
-    let (mt, rest) = rest.split_at_mut(m_len);
-    let (y, row) = rest.split_at_mut(y_len);
+    let [phases, vt, mt, y, row] = carve(&mut scratch, [ph_len, v_len, m_len, y_len, row_len]);
     y.fill(0.0);
     vt.fill(0.0);
     let zero_bias = [0.0f32; ROWS];
@@ -344,10 +364,7 @@ unsafe fn tile_job(
         // (c0 = the segment's first patch column, padding 1). A segment's
         // phases sit at m·(at + index) in the channel's run, n + 1 apart.
         for (si, seg) in segments.iter().enumerate() {
-            let span = m * seg.n + 2;
-            let c0 = (m * seg.tx0) as isize - 1;
-            let lo = (-c0).max(0) as usize;
-            let hi = ((w as isize - c0).max(0) as usize).min(span);
+            let (span, c0, lo, hi) = seg.columns(m, w);
             let base = m * (seg.at + si);
             for ci in 0..c_in {
                 let plane = &image[ci * h * w..][..h * w];
@@ -600,10 +617,7 @@ unsafe fn tile_job4(
             4 * n + 2,
         );
         let mut scratch = take_buffer(ph_len + v_len + m_len + y_len + row_len);
-        let (ph, rest) = scratch.split_at_mut(ph_len);
-        let (vt, rest) = rest.split_at_mut(v_len);
-        let (mt, rest) = rest.split_at_mut(m_len);
-        let (yt, row) = rest.split_at_mut(y_len);
+        let [ph, vt, mt, yt, row] = carve(&mut scratch, [ph_len, v_len, m_len, y_len, row_len]);
         // Columns past the job's tiles multiply as zeros (their products
         // are not stored); the phases' stale tails reach only lanes past a
         // segment's tiles, which are not stored either.
@@ -611,10 +625,7 @@ unsafe fn tile_job4(
         ph.fill(0.0);
         const MASK: [i32; 16] = [-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0];
         for seg in &segments {
-            let span = 4 * seg.n + 2;
-            let c0 = (4 * seg.tx0) as isize - 1;
-            let lo = (-c0).max(0) as usize;
-            let hi = ((w as isize - c0).max(0) as usize).min(span);
+            let (span, c0, lo, hi) = seg.columns(4, w);
             for ci in 0..c_in {
                 let plane = &image[ci * h * w..][..h * w];
                 for r in 0..6 {
