@@ -35,7 +35,7 @@ pub(super) fn suits(g: &Geometry) -> bool {
 }
 
 /// `weight` (c_out, c_in) as `[block][c_in][ROWS]`, zero past `c_out`, in
-/// this thread's reused buffer (given back by the caller).
+/// this thread's reused buffer (back to the pool when dropped).
 fn pack(weight: &[f32], g: &Geometry) -> Pooled {
     let blocks = g.c_out.div_ceil(ROWS);
     let mut packed = take_buffer(blocks * g.c_in * ROWS);
@@ -144,9 +144,7 @@ pub(super) fn conv2d_pointwise(
                 }
             }
         });
-        drop(sampled);
     }
-    drop(packed);
     // SAFETY: the jobs wrote all `len` values (every image, tile, channel
     // and pixel of the tile), and f32 has no invalid bit patterns.
     unsafe { out.set_len(len) };

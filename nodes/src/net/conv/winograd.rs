@@ -13,8 +13,8 @@
 //! F(2x2)'s transforms only add and subtract (and halve, in G), so its
 //! result differs from the direct sum by rounding alone: relative to the
 //! largest output value about 1e-6 in the tests (the direct kernel about
-//! 3e-7). F(4x4)'s transforms multiply by up to 8 (and G by 1/24), which
-//! loses a little more: about 2e-6 in the tests (weights transformed in
+//! 3e-7). F(4x4)'s transforms multiply by up to 8 (and G by up to 16/15),
+//! which loses a little more: 2-5e-6 in the tests (weights transformed in
 //! f64). `MVSFLOW_WINOGRAD=2` selects F(2x2, 3x3) for the whole process.
 //!
 //! Work is split over jobs of a variant's number of tiles (row-major over
@@ -25,8 +25,11 @@
 //! each of the (m+2)² points forms `V_ξ` (c_in x tiles, in L2), multiplies
 //! it by the packed `U_ξ` and adds the product with its coefficients of
 //! `Aᵀ · A` into the job's m x m output blocks, which go to the NCHW
-//! output with the bias at the end. The weights are transformed and
-//! packed once per call (`[block of 6][ξ][c_in][6]`, zero past c_out).
+//! output with the bias at the end. That generic job runs any variant from
+//! its tables; F(4x4) runs [`tile_job4`] instead, with the transforms
+//! written out in registers (8 tiles per vector) and the generic job as
+//! its tested reference. The weights are transformed and packed once per
+//! call (`[block of 6][ξ][c_in][6]`, zero past c_out).
 //! x86-64 with AVX2 and FMA, chosen at run time like the direct kernel.
 
 use rayon::prelude::*;
@@ -50,8 +53,9 @@ pub(super) struct Variant {
     bt: &'static [[f32; 6]],
     g: &'static [[f64; 3]],
     at: &'static [[f32; 6]],
-    /// Tiles per job: `V_ξ` is c_in x tiles values (31 KB at 241 channels
-    /// and 32 tiles), the output blocks c_out x m² x tiles.
+    /// Tiles per job: F(2x2)'s generic job keeps one `V_ξ` of c_in x tiles
+    /// values (62 KB at 241 channels and 64 tiles) and c_out x 4 x tiles
+    /// output blocks; F(4x4)'s register job all 36 (555 KB at 16 tiles).
     tiles: usize,
 }
 
@@ -261,7 +265,6 @@ fn conv2d_jobs(
             }
         };
     });
-    drop(packed);
     // SAFETY: the jobs wrote all `len` values (the jobs of an image cover
     // its tiles, which cover its pixels, in every channel), and f32 has no
     // invalid bit patterns.
@@ -618,10 +621,15 @@ unsafe fn tile_job4(
         );
         let mut scratch = take_buffer(ph_len + v_len + m_len + y_len + row_len);
         let [ph, vt, mt, yt, row] = carve(&mut scratch, [ph_len, v_len, m_len, y_len, row_len]);
-        // Columns past the job's tiles multiply as zeros (their products
-        // are not stored); the phases' stale tails reach only lanes past a
+        // The masked stores below write columns 0..n of every V row; the
+        // columns past the job's tiles multiply as zeros (their products
+        // are not stored). The phases' stale tails reach only lanes past a
         // segment's tiles, which are not stored either.
-        vt.fill(0.0);
+        if n < np {
+            for row in vt.chunks_exact_mut(np) {
+                row[n..].fill(0.0);
+            }
+        }
         ph.fill(0.0);
         const MASK: [i32; 16] = [-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0];
         for seg in &segments {
