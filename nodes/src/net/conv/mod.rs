@@ -13,7 +13,7 @@
 //!
 //! Where the CPU has AVX2 and FMA (checked at run time), kernels without
 //! an im2col matrix take the shapes they suit, forward and backward:
-//! `winograd` (3x3, stride 1, padding 1, at least 48 channels each side:
+//! `winograd` (3x3, stride 1, padding 1, at least 32 channels each side:
 //! Winograd's F(4x4, 3x3), 1/4 of the multiply-adds; F(2x2, 3x3), 4/9, with
 //! `MVSFLOW_WINOGRAD=2`), `pointwise` (1x1
 //! without padding: a matrix product on the NCHW data),

@@ -10,10 +10,14 @@
 //! input channel as two vectors and broadcasting the 6 channels' weights,
 //! for every input channel; weights are packed as `[block of 6][c_in][6]`
 //! (zero past `c_out`). Work is split over tiles of [`TILE`] pixels, every
-//! output channel of a tile in one job, so the tile's input (c_in x 128
-//! values) stays in L1/L2 while every block of output channels reads it.
-//! A stride other than 1 gathers the sampled pixels into a contiguous
-//! buffer first. x86-64 with AVX2 and FMA, chosen at run time.
+//! output channel of a tile in one job: the job first copies the tile's
+//! input (the sampled pixels, where a stride skips some) into strips of
+//! `[c_in][16]`, contiguous, so that every block of output channels reads
+//! it in order from L1/L2. Read in place, the rows of one strip lie a
+//! channel plane apart, at 96x128 or 240x320 features a multiple of
+//! 4 KiB, and evict each other from the L1's sets: the copy made the
+//! encoders' 64-channel 1x1s about 1.4x faster (alternating runs on 2 AMD
+//! EPYC cores). x86-64 with AVX2 and FMA, chosen at run time.
 
 use rayon::prelude::*;
 
@@ -25,7 +29,7 @@ pub(super) const ROWS: usize = 6;
 /// Output pixels per microkernel call: two 8-lane vectors.
 pub(super) const LANES: usize = 16;
 /// Pixels per job.
-const TILE: usize = 128;
+const TILE: usize = 64;
 
 /// Whether this kernel suits `g` (and the CPU has it): a 1x1 without
 /// padding and enough output channels for the blocks (fewer go to the
@@ -75,70 +79,81 @@ pub(super) fn conv2d_pointwise(
     let tiles = pixels.div_ceil(TILE);
     for b in 0..g.batch {
         let image = &input[b * in_image..][..in_image];
-        // The sampled pixels, contiguous per channel, where the stride
-        // skips some.
-        let sampled = (g.stride != [1, 1]).then(|| {
-            let mut s = take_buffer(g.c_in * pixels);
-            s.par_chunks_mut(pixels.max(1))
-                .enumerate()
-                .for_each(|(c, dst)| {
-                    let plane = &image[c * g.height * g.width..];
-                    for (oy, row) in dst.chunks_exact_mut(g.out_w).enumerate() {
-                        let src = &plane[oy * g.stride[0] * g.width..];
-                        for (ox, d) in row.iter_mut().enumerate() {
-                            *d = src[ox * g.stride[1]];
-                        }
-                    }
-                });
-            s
-        });
-        let x: &[f32] = sampled.as_deref().unwrap_or(image);
         (0..tiles).into_par_iter().for_each(|tile| {
             let p0 = tile * TILE;
             let n = TILE.min(pixels - p0);
             // SAFETY: image b's planes start inside the output's capacity.
             let dst = unsafe { (out_addr as *mut f32).add(b * g.c_out * pixels) };
-            let full = n / LANES * LANES;
-            let rest = n - full;
-            // The tile's last pixels (fewer than 16), zero-padded to 16 per
-            // channel, for every block below.
-            let mut xs = vec![0.0f32; if rest > 0 { g.c_in * LANES } else { 0 }];
-            for (ci, d) in xs.chunks_exact_mut(LANES).enumerate() {
-                d[..rest].copy_from_slice(&x[ci * pixels + p0 + full..][..rest]);
+            // The tile's input as strips of 16 pixels, each [c_in][16] and
+            // contiguous (the last zero-padded): every block of output
+            // channels reads it from L1/L2 in order. Read in place, the
+            // channel rows lie `pixels` apart, often a multiple of 4 KiB,
+            // and thrash the L1's sets.
+            let strips = n.div_ceil(LANES);
+            let strip_len = g.c_in * LANES;
+            let mut xs = take_buffer(strips * strip_len);
+            let plane = g.height * g.width;
+            // Where a strided 1x1 samples the tile's pixels in a plane.
+            let mut offsets = [0usize; TILE];
+            if g.stride != [1, 1] {
+                for (k, o) in offsets[..n].iter_mut().enumerate() {
+                    let (oy, ox) = ((p0 + k) / g.out_w, (p0 + k) % g.out_w);
+                    *o = oy * g.stride[0] * g.width + ox * g.stride[1];
+                }
+            }
+            for ci in 0..g.c_in {
+                let src = &image[ci * plane..][..plane];
+                for s in 0..strips {
+                    let d = &mut xs[s * strip_len + ci * LANES..][..LANES];
+                    let first = p0 + s * LANES;
+                    let m = LANES.min(p0 + n - first);
+                    if g.stride == [1, 1] {
+                        d[..m].copy_from_slice(&src[first..][..m]);
+                    } else {
+                        for (v, &o) in d[..m].iter_mut().zip(&offsets[s * LANES..]) {
+                            *v = src[o];
+                        }
+                    }
+                    d[m..].fill(0.0);
+                }
             }
             for blk in 0..blocks {
                 let rows = ROWS.min(g.c_out - blk * ROWS);
                 let w = &packed[blk * g.c_in * ROWS..][..g.c_in * ROWS];
                 let bias: &[f32; ROWS] = bias[blk * ROWS..][..ROWS].try_into().expect("ROWS");
-                for q in (0..full).step_by(LANES) {
-                    // SAFETY: `suits` checked AVX2 and FMA; pixels p0 + q ..
-                    // + 16 <= pixels of every channel row of `x` and of
-                    // the `rows` output rows from blk·6; each job owns its
-                    // tile's pixels in every channel.
-                    unsafe {
-                        kernel_avx2(
-                            x.as_ptr().add(p0 + q),
-                            pixels,
-                            w,
-                            bias,
-                            dst.add(blk * ROWS * pixels + p0 + q),
-                            pixels,
-                            rows,
-                        );
-                    }
-                }
-                if rest > 0 {
-                    let mut sums = [0.0f32; ROWS * LANES];
-                    // SAFETY: as above, on the copies (row stride 16).
-                    unsafe {
-                        kernel_avx2(xs.as_ptr(), LANES, w, bias, sums.as_mut_ptr(), LANES, rows);
-                    }
-                    for r in 0..rows {
-                        let co = blk * ROWS + r;
-                        for (k, &v) in sums[r * LANES..][..rest].iter().enumerate() {
-                            // SAFETY: channel co < c_out, pixel < pixels,
-                            // inside this job's tile.
-                            unsafe { *dst.add(co * pixels + p0 + full + k) = v };
+                for s in 0..strips {
+                    let q = s * LANES;
+                    let m = LANES.min(n - q);
+                    let xp = xs[s * strip_len..].as_ptr();
+                    if m == LANES {
+                        // SAFETY: `suits` checked AVX2 and FMA; the strip
+                        // holds c_in rows of 16; pixels p0 + q .. + 16 <=
+                        // pixels of the `rows` output rows from blk·6, in
+                        // this job's tile.
+                        unsafe {
+                            kernel_avx2(
+                                xp,
+                                LANES,
+                                w,
+                                bias,
+                                dst.add(blk * ROWS * pixels + p0 + q),
+                                pixels,
+                                rows,
+                            );
+                        }
+                    } else {
+                        let mut sums = [0.0f32; ROWS * LANES];
+                        // SAFETY: as above, into a local block (row stride 16).
+                        unsafe {
+                            kernel_avx2(xp, LANES, w, bias, sums.as_mut_ptr(), LANES, rows);
+                        }
+                        for r in 0..rows {
+                            let co = blk * ROWS + r;
+                            for (k, &v) in sums[r * LANES..][..m].iter().enumerate() {
+                                // SAFETY: channel co < c_out, pixel < pixels,
+                                // inside this job's tile.
+                                unsafe { *dst.add(co * pixels + p0 + q + k) = v };
+                            }
                         }
                     }
                 }

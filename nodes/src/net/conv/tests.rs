@@ -43,13 +43,16 @@ fn fast_conv_matches_burn() {
         ([2, 33, 7, 9], 64, 1, 1, 0, 1, true),
         ([1, 20, 12, 23], 13, 1, 1, 0, 1, false),
         ([1, 32, 15, 21], 64, 1, 2, 0, 1, true),
-        // Winograd (3x3, stride 1, padding 1, >= 48 channels each side):
+        // Winograd (3x3, stride 1, padding 1, >= 32 channels each side):
         // sizes that are not multiples of the tile (partial tiles at the ends), a 1x1 image,
         // several jobs along a tile row, a short last block of 6 channels.
         ([2, 49, 9, 11], 50, 3, 1, 1, 1, true),
         ([1, 48, 1, 1], 48, 3, 1, 1, 1, false),
         ([1, 48, 5, 150], 53, 3, 1, 1, 1, true),
         ([1, 64, 4, 34], 256, 3, 1, 1, 1, true),
+        ([2, 32, 13, 10], 32, 3, 1, 1, 1, true),
+        // Just under the Winograd threshold: the direct kernel.
+        ([1, 31, 9, 10], 32, 3, 1, 1, 1, true),
     ];
     for &(dims, c_out, k, s, p, d, bias) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [k, k])
@@ -162,8 +165,9 @@ fn autodiff_conv_gradients_match_burn() {
         ([1, 12, 7, 10], 17, 3, 1, 1, 1, true),
         // A 1x1 whose dX is the pointwise kernel (Wᵀ · dY) with a tail.
         ([2, 20, 9, 13], 9, 1, 1, 0, 1, true),
-        // Winograd forward and dX (both sides >= 48 channels), odd sizes.
+        // Winograd forward and dX (both sides >= 32 channels), odd sizes.
         ([2, 56, 9, 13], 50, 3, 1, 1, 1, true),
+        ([1, 32, 11, 9], 32, 3, 1, 1, 1, false),
     ];
     for &(dims, c_out, k, s, p, d, bias) in cases {
         let conv = Conv2dConfig::new([dims[1], c_out], [k, k])

@@ -39,10 +39,13 @@ use super::direct::{self, Pooled, take_buffer};
 use super::pointwise::{LANES, ROWS, kernel_avx2};
 
 /// Fewest input and output channels for which the transforms pay: the
-/// 64-channel shapes run 1.5-1.8x faster than on the direct kernel, the
-/// encoders' 32-channel 3x3 no faster (the short sums over 32 channels
-/// leave the transforms and the output stores a larger share).
-const MIN_CHANNELS: usize = 48;
+/// 64-channel shapes run 1.5-1.8x faster than on the direct kernel; the
+/// encoders' 32-channel 3x3 (`encoder.layer1`) ran no faster with F(2x2)
+/// but about 1.3x faster with F(4x4) (six alternating runs on 2 AMD EPYC
+/// cores: 117-159 GFLOP/s-equivalent against the direct kernel's
+/// 80-131). Under 32 the short sums leave the transforms and the output
+/// stores too large a share.
+const MIN_CHANNELS: usize = 32;
 
 /// One Winograd variant F(m x m, 3x3): its matrices (rows padded to 6
 /// entries; `Bᵀ` and `G` have m + 2 rows, `Aᵀ` m) and its job size.
