@@ -66,8 +66,12 @@ impl MapNode for Cascade {
             let state = inputs.get(STATE)?;
             Hypotheses::around(state.disparity.clone(), self.count, self.increment)
         } else {
-            let [b, _, _, h, w] = features.maps.dims();
-            Hypotheses::first_stage(&features.maps.device(), b, h, w, self.count, self.increment)
+            let reference = features
+                .maps
+                .first()
+                .ok_or_else(|| NodeError::msg("the feature maps hold no view"))?;
+            let [b, _, h, w] = reference.dims();
+            Hypotheses::first_stage(&reference.device(), b, h, w, self.count, self.increment)
         };
         Ok(Outputs::new().with(HYPOTHESES, StagePlan { hypotheses }))
     }

@@ -66,7 +66,7 @@ impl MapNode for EpipolarVolume {
     fn run(&self, _ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
         let features = inputs.get(FEATURES)?;
         let plan = inputs.get(HYPOTHESES)?;
-        if features.maps.dims()[1] < 2 {
+        if features.maps.len() < 2 {
             return Err(NodeError::msg(
                 "the view set has no neighbour view: a cost volume needs at least one",
             ));
@@ -78,7 +78,7 @@ impl MapNode for EpipolarVolume {
         )
         .map_err(err)?;
         let pyramid = CorrelationPyramid::build(
-            features.maps.clone(),
+            &features.maps,
             &projections,
             plan.hypotheses.clone(),
             self.levels,

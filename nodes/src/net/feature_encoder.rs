@@ -102,14 +102,25 @@ impl EncoderNode {
     /// ones encoded together and stored. Exact, because the encoder sees
     /// one image at a time (convolutions and instance norm are per image).
     /// Training encodes every time (the outputs carry the step's graph).
+    ///
+    /// One (1, C, h, w) map per view: the stored ones are shared with the
+    /// store, not copied into a batch (at rescale 2 and 10 neighbours a
+    /// view's batch was 0.9 GB beside the store's copy).
     pub fn encode_stored(
         &self,
         ctx: &RunCtx,
         views: &ViewSet,
-    ) -> Result<(Tensor<4>, inputs::Cameras), NodeError> {
+    ) -> Result<(Vec<Tensor<4>>, inputs::Cameras), NodeError> {
         let store = match ctx.resources.get::<ImageStore>() {
             Some(store) if !self.device.is_autodiff() => store,
-            _ => return self.encode(views),
+            _ => {
+                let (maps, cameras) = self.encode(views)?;
+                let v = maps.dims()[0];
+                return Ok((
+                    (0..v).map(|j| maps.clone().narrow(0, j, 1)).collect(),
+                    cameras,
+                ));
+            }
         };
         let cameras = inputs::cameras(views, self.rescale)?;
         let slot = format!("{}@{}", ctx.node_id, self.rescale);
@@ -129,8 +140,7 @@ impl EncoderNode {
                     .collect(),
             )
         })?;
-        let maps: Vec<Tensor<4>> = maps.iter().map(|t| (**t).clone()).collect();
-        Ok((Tensor::cat(maps, 0), cameras))
+        Ok((maps.iter().map(|t| (**t).clone()).collect(), cameras))
     }
 }
 
@@ -164,8 +174,7 @@ impl MapNode for FeatureEncoder {
     fn run(&self, ctx: &RunCtx, inputs: &Inputs) -> Result<Outputs, NodeError> {
         let views = inputs.get(VIEWS)?;
         let (maps, cameras) = self.0.encode_stored(ctx, views)?;
-        let [v, c, h, w] = maps.dims();
-        let features = Features::new(maps.reshape([1, v, c, h, w]), &cameras, &self.0.device);
+        let features = Features::new(maps, &cameras, &self.0.device);
         Ok(Outputs::new().with(FEATURES_OUT, features))
     }
 

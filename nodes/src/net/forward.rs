@@ -126,6 +126,7 @@ pub fn forward(
     let features = fmaps.reshape([b, v, fc, h, w]);
     let (mut net, inp) = split_context(context.clone());
     let projections = pair_projections(cam_from_world, pixel_from_cam)?;
+    let maps = crate::net::correlation::per_view(&features);
 
     let mut out = ForwardOutput {
         features: features.clone(),
@@ -149,7 +150,7 @@ pub fn forward(
         out.origins.push(hypotheses.origin.clone());
         let pyramid = profile::timed(OpClass::Correlation, || {
             CorrelationPyramid::build(
-                features.clone(),
+                &maps,
                 &projections,
                 hypotheses,
                 config.pyramid_levels,

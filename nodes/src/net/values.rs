@@ -15,8 +15,10 @@ pub(crate) fn tensor_bytes<const D: usize>(t: &Tensor<D>) -> usize {
 /// Feature maps of every view with the cameras the volume needs.
 #[derive(Clone, Debug)]
 pub struct Features {
-    /// (1, V, 64, h, w), view 0 the reference.
-    pub maps: Tensor<5>,
+    /// One (1, C, h, w) map per view, view 0 the reference. Inference
+    /// shares them with the run's per-image store (no per-view copy of the
+    /// neighbours' features).
+    pub maps: Vec<Tensor<4>>,
     /// (1, V, 4, 4) world-to-camera, translations times the scene scale.
     pub cam_from_world: Tensor<4>,
     /// (1, V, 3, 3) intrinsics of the 1/4-resolution maps.
@@ -26,7 +28,7 @@ pub struct Features {
 }
 
 impl Features {
-    pub fn new(maps: Tensor<5>, cameras: &Cameras, device: &Device) -> Self {
+    pub fn new(maps: Vec<Tensor<4>>, cameras: &Cameras, device: &Device) -> Self {
         let (cam_from_world, pixel_from_cam) = cameras.camera_tensors(device);
         Features {
             maps,
@@ -39,8 +41,10 @@ impl Features {
 
 impl TypedValue for Features {
     const PORT_TYPE: PortType = PortType("Features");
+    /// The maps' bytes, those shared with the per-image store included
+    /// (an over-count where they are, so a memory budget errs safe).
     fn bytes(&self) -> usize {
-        tensor_bytes(&self.maps)
+        self.maps.iter().map(tensor_bytes).sum()
     }
 }
 

@@ -2,6 +2,19 @@
 
 use super::*;
 
+/// The (B, C, h, w) maps of every view of a (B, V, C, h, w) batch.
+pub fn per_view(features: &Tensor<5>) -> Vec<Tensor<4>> {
+    let [batch, views, channels, height, width] = features.dims();
+    (0..views)
+        .map(|v| {
+            features
+                .clone()
+                .narrow(1, v, 1)
+                .reshape([batch, channels, height, width])
+        })
+        .collect()
+}
+
 /// One pyramid level from the previous: average of hypothesis pairs along
 /// dim 2 of (B, N, D, h, w), flooring an odd count (64 → 32 → 16, 44 → 22 → 11;
 /// reference `F.avg_pool2d(corr, [1, 2], stride=[1, 2])`).
@@ -46,20 +59,20 @@ impl CorrelationPyramid {
         }
     }
 
-    /// `features` (B, V, C, h, w) feature maps of all views (view 0 the
-    /// reference), `projections` from the reference into views 1..V (see
+    /// `features` the (B, C, h, w) feature maps of all views (view 0 the
+    /// reference; [`per_view`] splits a (B, V, C, h, w) batch), `projections` from the reference into views 1..V (see
     /// [`pair_projections`]). With [`Neighbours::Mean`] the level-0 volume is
     /// the mean over neighbours, (B, 1, D, h, w): one neighbour's volume in
     /// memory at a time, whatever the neighbour count.
     pub fn build(
-        features: Tensor<5>,
+        features: &[Tensor<4>],
         projections: &[Projection],
         hypotheses: Hypotheses,
         pyramid_levels: usize,
         lookup_radius: usize,
         neighbours: Neighbours,
     ) -> Result<Self, CorrelationError> {
-        let [batch, views, channels, height, width] = features.dims();
+        let views = features.len();
         if views != projections.len() + 1 {
             return Err(CorrelationError::Shape(format!(
                 "{views} views need {} projections, got {}",
@@ -70,12 +83,7 @@ impl CorrelationPyramid {
         if projections.is_empty() {
             return Err(CorrelationError::NoNeighbour);
         }
-        let view = |v: usize| {
-            features
-                .clone()
-                .narrow(1, v, 1)
-                .reshape([batch, channels, height, width])
-        };
+        let view = |v: usize| features[v].clone();
         let fref = view(0);
         let volume_of = |j: usize, p: &Projection| {
             correlation_volume(fref.clone(), view(j + 1), p, &hypotheses)

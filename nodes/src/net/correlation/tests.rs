@@ -54,7 +54,7 @@ fn stage0_pyramid(v: &Vectors, dev: &Device, neighbours: Neighbours) -> Correlat
         FIRST_STAGE_INCREMENT,
     );
     CorrelationPyramid::build(
-        tensor(v.get("fnet.out"), dev),
+        &per_view(&tensor(v.get("fnet.out"), dev)),
         &scene_projections(v, dev),
         hyp,
         PYRAMID_LEVELS,
@@ -226,7 +226,7 @@ fn stage1_pyramid_and_lookup_match_reference() {
     assert_eq!(count, 44);
     let hyp = Hypotheses::around(origin, count, SECOND_STAGE_INCREMENT);
     let pyramid = CorrelationPyramid::build(
-        tensor(v.get("fnet.out"), &dev),
+        &per_view(&tensor(v.get("fnet.out"), &dev)),
         &scene_projections(&v, &dev),
         hyp,
         PYRAMID_LEVELS,
@@ -284,7 +284,7 @@ fn mean_volume_equals_mean_of_neighbour_lookups() {
     }
     assert!(matches!(
         CorrelationPyramid::build(
-            tensor::<5>(v.get("fnet.out"), &dev).narrow(1, 0, 1),
+            &per_view(&tensor::<5>(v.get("fnet.out"), &dev).narrow(1, 0, 1)),
             &[],
             Hypotheses::first_stage(&dev, 1, 24, 32, 64, FIRST_STAGE_INCREMENT),
             3,
