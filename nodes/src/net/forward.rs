@@ -89,13 +89,14 @@ pub fn iterate_stage(
     iterations: usize,
     mut on_iteration: impl FnMut(&Tensor<4>, &Tensor<4>, &Tensor<4>),
 ) -> Result<(Tensor<4>, Tensor<4>), CorrelationError> {
+    let context = profile::timed(OpClass::Update, || update.context(inp.clone()));
     for _ in 0..iterations {
         let d = disparity.detach();
         let corr = profile::timed(OpClass::Correlation, || {
             aggregate(pyramid.lookup(d.clone()), aggregations)
         })?;
         let (next, delta) = profile::timed(OpClass::Update, || {
-            update.forward(net, inp.clone(), corr, d.clone(), stage)
+            update.forward(net, &context, corr, d.clone(), stage)
         });
         net = next;
         disparity = d + delta.clone();

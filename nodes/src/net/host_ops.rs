@@ -37,19 +37,22 @@ pub trait HostOps: Backend {
     /// Instance norm of (B, C, H, W) over each plane (biased variance,
     /// `eps`), then ReLU when `relu`.
     fn instance_norm(x: FloatTensor<Self>, eps: f64, relu: bool) -> FloatTensor<Self>;
-    /// The ConvGRU's gates: `zr` (B, 2·N, H, W) the pre-activations of z and
-    /// r, `h` (B, N, H, W) the state, `hx` (B, N + C, H, W) the state and
-    /// the input: (B, N + N + C, H, W) = [σ(z) | σ(r)·h | hx without h].
+    /// The ConvGRU's gates: `zr` + `pre` (both (B, 2·N, H, W)) the
+    /// pre-activations of z and r, `h` (B, N, H, W) the state, `hx` (B, N +
+    /// C, H, W) the state and the input: (B, N + N + C, H, W) = [σ(z) |
+    /// σ(r)·h | hx without h].
     fn gru_gates(
         zr: FloatTensor<Self>,
+        pre: FloatTensor<Self>,
         h: FloatTensor<Self>,
         hx: FloatTensor<Self>,
     ) -> FloatTensor<Self>;
-    /// The ConvGRU's new state `h + z·(tanh(q) − h)`, all (B, N, H, W).
+    /// The ConvGRU's new state `h + z·(tanh(q + pre) − h)`, all (B, N, H, W).
     fn gru_blend(
         h: FloatTensor<Self>,
         z: FloatTensor<Self>,
         q: FloatTensor<Self>,
+        pre: FloatTensor<Self>,
     ) -> FloatTensor<Self>;
     /// One pyramid level's lookup: `index` (B, 1, H, W) the hypothesis
     /// index at level 0, `level` (B, N, D, H, W); (B, N, 2R+1, H, W) with
@@ -99,37 +102,42 @@ impl HostOps for Flex {
 
     fn gru_gates(
         zr: FloatTensor<Self>,
+        pre: FloatTensor<Self>,
         h: FloatTensor<Self>,
         hx: FloatTensor<Self>,
     ) -> FloatTensor<Self> {
-        let [zr, h, hx] = [zr, h, hx].map(contiguous_f32);
+        let [zr, pre, h, hx] = [zr, pre, h, hx].map(contiguous_f32);
         let (zs, hs, xs) = (zr.shape().to_vec(), h.shape().to_vec(), hx.shape().to_vec());
         let (b, n, c, plane) = (hs[0], hs[1], xs[1] - hs[1], hs[2] * hs[3]);
         assert!(
-            zs[1] == 2 * n && xs[1] >= n && zs[0] == b && xs[0] == b,
-            "gru_gates: zr {zs:?}, h {hs:?}, hx {xs:?}"
+            zs[1] == 2 * n && xs[1] >= n && zs[0] == b && xs[0] == b && pre.shape().to_vec() == zs,
+            "gru_gates: zr {zs:?}, pre {:?}, h {hs:?}, hx {xs:?}",
+            pre.shape().to_vec()
         );
-        let (zr, h, hx) = (slice(&zr), slice(&h), slice(&hx));
+        let (zr, pre, h, hx) = (slice(&zr), slice(&pre), slice(&h), slice(&hx));
         let per_image = (2 * n + c) * plane;
         let out = written(b * per_image, |out| {
             for (i, image) in out.chunks_mut(per_image.max(1)).enumerate() {
                 let (z, rest) = image.split_at_mut(n * plane);
                 let (rh, x) = rest.split_at_mut(n * plane);
                 let zr = &zr[i * 2 * n * plane..][..2 * n * plane];
+                let pre = &pre[i * 2 * n * plane..][..2 * n * plane];
                 let h = &h[i * n * plane..][..n * plane];
                 let (zs, rs) = zr.split_at(n * plane);
+                let (pz, pr) = pre.split_at(n * plane);
                 z.par_chunks_mut(PIECE)
-                    .zip(zs.par_chunks(PIECE))
-                    .for_each(|(d, s)| {
-                        for (d, &s) in d.iter_mut().zip(s) {
-                            d.write(sigmoid(s));
+                    .zip(zs.par_chunks(PIECE).zip(pz.par_chunks(PIECE)))
+                    .for_each(|(d, (s, p))| {
+                        for ((d, &s), &p) in d.iter_mut().zip(s).zip(p) {
+                            d.write(sigmoid(s + p));
                         }
                     });
                 rh.par_chunks_mut(PIECE)
-                    .zip(rs.par_chunks(PIECE).zip(h.par_chunks(PIECE)))
-                    .for_each(|(d, (r, h))| {
-                        for ((d, &r), &h) in d.iter_mut().zip(r).zip(h) {
-                            d.write(sigmoid(r) * h);
+                    .zip(rs.par_chunks(PIECE).zip(pr.par_chunks(PIECE)))
+                    .zip(h.par_chunks(PIECE))
+                    .for_each(|((d, (r, p)), h)| {
+                        for (((d, &r), &p), &h) in d.iter_mut().zip(r).zip(p).zip(h) {
+                            d.write(sigmoid(r + p) * h);
                         }
                     });
                 let src = &hx[(i * (n + c) + n) * plane..][..c * plane];
@@ -145,21 +153,22 @@ impl HostOps for Flex {
         h: FloatTensor<Self>,
         z: FloatTensor<Self>,
         q: FloatTensor<Self>,
+        pre: FloatTensor<Self>,
     ) -> FloatTensor<Self> {
-        let [h, z, q] = [h, z, q].map(contiguous_f32);
+        let [h, z, q, pre] = [h, z, q, pre].map(contiguous_f32);
         let shape = h.shape().to_vec();
         assert!(
-            z.shape().to_vec() == shape && q.shape().to_vec() == shape,
+            [&z, &q, &pre].iter().all(|t| t.shape().to_vec() == shape),
             "gru_blend: shapes differ"
         );
-        let (h, z, q) = (slice(&h), slice(&z), slice(&q));
+        let (h, z, q, pre) = (slice(&h), slice(&z), slice(&q), slice(&pre));
         let out = written(h.len(), |out| {
             out.par_chunks_mut(PIECE)
-                .zip(h.par_chunks(PIECE))
+                .zip(h.par_chunks(PIECE).zip(pre.par_chunks(PIECE)))
                 .zip(z.par_chunks(PIECE).zip(q.par_chunks(PIECE)))
-                .for_each(|((d, h), (z, q))| {
-                    for (((d, &h), &z), &q) in d.iter_mut().zip(h).zip(z).zip(q) {
-                        d.write(h + z * (q.tanh() - h));
+                .for_each(|((d, (h, p)), (z, q))| {
+                    for ((((d, &h), &p), &z), &q) in d.iter_mut().zip(h).zip(p).zip(z).zip(q) {
+                        d.write(h + z * ((q + p).tanh() - h));
                     }
                 });
         });
@@ -263,9 +272,10 @@ pub fn instance_norm(x: Tensor<4>, eps: f64, relu: bool) -> Tensor<4> {
 }
 
 /// [`HostOps::gru_gates`]; call where [`available`].
-pub fn gru_gates(zr: Tensor<4>, h: Tensor<4>, hx: Tensor<4>) -> Tensor<4> {
+pub fn gru_gates(zr: Tensor<4>, pre: Tensor<4>, h: Tensor<4>, hx: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as HostOps>::gru_gates(
         zr.into_dispatch(),
+        pre.into_dispatch(),
         h.into_dispatch(),
         hx.into_dispatch(),
     ))
@@ -287,11 +297,12 @@ pub fn pyramid_lookup(
 }
 
 /// [`HostOps::gru_blend`]; call where [`available`].
-pub fn gru_blend(h: Tensor<4>, z: Tensor<4>, q: Tensor<4>) -> Tensor<4> {
+pub fn gru_blend(h: Tensor<4>, z: Tensor<4>, q: Tensor<4>, pre: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as HostOps>::gru_blend(
         h.into_dispatch(),
         z.into_dispatch(),
         q.into_dispatch(),
+        pre.into_dispatch(),
     ))
 }
 
@@ -337,11 +348,13 @@ mod tests {
     fn gates_lay_out_z_rh_and_x() {
         let device = Device::flex();
         let t = |v: Vec<f32>, c| Tensor::<4>::from_data(TensorData::new(v, [1, c, 1, 2]), &device);
-        // N = 1, C = 2: zr = [z | r], h, hx = [h | x0 x1].
-        let zr = t(vec![0.0, 100.0, -100.0, 0.0], 2);
+        // N = 1, C = 2: zr = [z | r] (its second half in `pre`), h, hx =
+        // [h | x0 x1].
+        let zr = t(vec![0.0, 100.0, -101.0, -1.0], 2);
+        let pre = t(vec![0.0, 0.0, 1.0, 1.0], 2);
         let h = t(vec![3.0, 5.0], 1);
         let hx = t(vec![3.0, 5.0, 7.0, 8.0, 9.0, 10.0], 3);
-        let out = gru_gates(zr, h, hx).into_data();
+        let out = gru_gates(zr, pre, h, hx).into_data();
         assert_eq!(out.shape().to_vec(), vec![1, 4, 1, 2]);
         let v = out.try_to_vec::<f32>().unwrap();
         assert_eq!(&v[..2], &[0.5, 1.0]); // σ(z)

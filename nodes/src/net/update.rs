@@ -5,7 +5,7 @@
 //! `Vec` indices are renumbered contiguously by the loader, so the
 //! `nn.Sequential` slots 0 and 2 are elements 0 and 1 here).
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 
@@ -35,12 +35,6 @@ fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
     timed(OpClass::UpdateConvs, || conv::conv2d_stacked(convs, x))
 }
 
-fn conv2d_stacked_whole(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
-    timed(OpClass::UpdateConvs, || {
-        conv::conv2d_stacked_whole(convs, x)
-    })
-}
-
 fn new_conv(device: &Device, c_in: usize, c_out: usize, k: usize) -> Conv2d {
     let p = k / 2;
     Conv2dConfig::new([c_in, c_out], [k, k])
@@ -65,20 +59,68 @@ impl ConvGru {
         }
     }
 
-    /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w).
+    /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w) whose first
+    /// 64 channels are the context input (as the update block's are).
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
-        if host_ops::available(&h) {
-            // The same values, with the gates and the blend fused (CPU
-            // inference); the composition below is the reference.
-            let hx = Tensor::cat(vec![h.clone(), x], 1);
-            let zr = conv2d_stacked_whole(&[&self.convz, &self.convr], hx.clone());
-            let gates = host_ops::gru_gates(zr, h.clone(), hx);
-            let [_, c, _, _] = gates.dims();
-            let z = gates.clone().narrow(1, 0, HIDDEN);
-            let q = conv2d(&self.convq, gates.narrow(1, HIDDEN, c - HIDDEN));
-            return host_ops::gru_blend(h, z, q);
+        let c = x.dims()[1];
+        if host_ops::available(&h) && c > HIDDEN {
+            let context = self.context(x.clone().narrow(1, 0, HIDDEN));
+            return self.forward_fused(h, x.narrow(1, HIDDEN, c - HIDDEN), &context);
         }
         self.forward_composed(h, x)
+    }
+
+    /// The context input's share of the gates, for [`forward_fused`]
+    /// (Self::forward_fused): `inp` (B, 64, h, w), the first 64 channels of
+    /// the GRU's input.
+    fn context(&self, inp: Tensor<4>) -> FusedContext {
+        // Input channels of the gates: [h | inp | the rest].
+        let split = |w: Tensor<4>| {
+            let c = w.dims()[1];
+            let rest = Tensor::cat(
+                vec![
+                    w.clone().narrow(1, 0, HIDDEN),
+                    w.clone().narrow(1, 2 * HIDDEN, c - 2 * HIDDEN),
+                ],
+                1,
+            );
+            (rest, w.narrow(1, HIDDEN, HIDDEN))
+        };
+        let with = |template: &Conv2d, weight: Tensor<4>, bias: Option<Tensor<1>>| Conv2d {
+            weight: Param::from_tensor(weight),
+            bias: bias.map(Param::from_tensor),
+            ..template.clone()
+        };
+        let bias = |c: &Conv2d| c.bias.as_ref().map(|b| b.val());
+        let zr_weight = Tensor::cat(vec![self.convz.weight.val(), self.convr.weight.val()], 0);
+        let zr_bias = match (bias(&self.convz), bias(&self.convr)) {
+            (Some(z), Some(r)) => Some(Tensor::cat(vec![z, r], 0)),
+            _ => None,
+        };
+        let (zr_rest, zr_inp) = split(zr_weight);
+        let (q_rest, q_inp) = split(self.convq.weight.val());
+        FusedContext {
+            zr_pre: conv2d(&with(&self.convz, zr_inp, zr_bias), inp.clone()),
+            q_pre: conv2d(&with(&self.convq, q_inp, bias(&self.convq)), inp),
+            zr: with(&self.convz, zr_rest, None),
+            q: with(&self.convq, q_rest, None),
+        }
+    }
+
+    /// [`ConvGru::forward`] with the gates and the blend fused (CPU
+    /// inference): `rest` the input without its context channels, whose
+    /// share of the gates `context` holds. Convolutions are linear, so the
+    /// context's part of each gate is computed once per stage rather than
+    /// in every iteration (64 of the 241 input channels: a quarter of the
+    /// gates' multiply-adds). The composition below is the reference.
+    fn forward_fused(&self, h: Tensor<4>, rest: Tensor<4>, context: &FusedContext) -> Tensor<4> {
+        let hx = Tensor::cat(vec![h.clone(), rest], 1);
+        let zr = conv2d(&context.zr, hx.clone());
+        let gates = host_ops::gru_gates(zr, context.zr_pre.clone(), h.clone(), hx);
+        let [_, c, _, _] = gates.dims();
+        let z = gates.clone().narrow(1, 0, HIDDEN);
+        let q = conv2d(&context.q, gates.narrow(1, HIDDEN, c - HIDDEN));
+        host_ops::gru_blend(h, z, q, context.q_pre.clone())
     }
 
     /// [`ConvGru::forward`] composed from burn ops (autodiff, wgpu, and the
@@ -96,6 +138,29 @@ impl ConvGru {
         // (1 - z) * h + z * q
         h.clone() + z * (q - h)
     }
+}
+
+/// The context input's fixed share of the ConvGRU's gates (fused CPU path):
+/// the gate weights without their context columns, and the context
+/// columns' convolution of the context plus the biases.
+#[derive(Clone, Debug)]
+struct FusedContext {
+    /// z and r stacked (128 outputs) over [h | the rest], no bias.
+    zr: Conv2d,
+    /// q over [r·h | the rest], no bias.
+    q: Conv2d,
+    /// (B, 128, h, w): z's and r's pre-activations from the context.
+    zr_pre: Tensor<4>,
+    /// (B, 64, h, w): q's.
+    q_pre: Tensor<4>,
+}
+
+/// The context input of one cascade stage's iterations
+/// ([`UpdateBlock::context`]).
+#[derive(Clone, Debug)]
+pub struct GruContext {
+    inp: Tensor<4>,
+    fused: Option<FusedContext>,
 }
 
 #[derive(Module, Debug)]
@@ -130,14 +195,21 @@ impl UpdateBlock {
         }
     }
 
-    /// One update: GRU state `net` (B,64,h,w), context `inp` (B,64,h,w),
+    /// The context `inp` (B,64,h,w) prepared for a stage's iterations: on
+    /// the fused CPU path with its share of the GRU's gates computed.
+    pub fn context(&self, inp: Tensor<4>) -> GruContext {
+        let fused = host_ops::available(&inp).then(|| self.gru.context(inp.clone()));
+        GruContext { inp, fused }
+    }
+
+    /// One update: GRU state `net` (B,64,h,w), the stage's `context`,
     /// aggregated lookup `corr` (B,33·A,h,w), current disparity `disp`
     /// (B,1,h,w), cascade `stage` (0 or 1). Returns the new state and the
     /// disparity increment.
     pub fn forward(
         &self,
         net: Tensor<4>,
-        inp: Tensor<4>,
+        context: &GruContext,
         corr: Tensor<4>,
         disp: Tensor<4>,
         stage: usize,
@@ -147,8 +219,14 @@ impl UpdateBlock {
             c = relu(conv2d(conv, c));
         }
         let d = disparity_features(disp);
-        let x = Tensor::cat(vec![inp, d, c], 1);
-        let net = self.gru.forward(net, x);
+        let net = match &context.fused {
+            Some(fused) => self
+                .gru
+                .forward_fused(net, Tensor::cat(vec![d, c], 1), fused),
+            None => self
+                .gru
+                .forward_composed(net, Tensor::cat(vec![context.inp.clone(), d, c], 1)),
+        };
         let head = if stage == 0 {
             &self.delta0
         } else {
@@ -207,9 +285,14 @@ mod tests {
     #[test]
     fn fused_gru_matches_composition() {
         let device = Device::flex();
-        let gru = ConvGru::new(&device, 20);
+        // The context's 64 channels and 20 more.
+        let gru = ConvGru::new(&device, HIDDEN + 20);
         let h = Tensor::<4>::random([1, HIDDEN, 7, 9], Distribution::Uniform(-1.0, 1.0), &device);
-        let x = Tensor::<4>::random([1, 20, 7, 9], Distribution::Uniform(-1.0, 1.0), &device);
+        let x = Tensor::<4>::random(
+            [1, HIDDEN + 20, 7, 9],
+            Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
         assert!(host_ops::available(&h));
         let fused = gru.forward(h.clone(), x.clone()).into_data();
         let composed = gru.forward_composed(h, x).into_data();
@@ -223,8 +306,11 @@ mod tests {
             .zip(&b)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f32::max);
-        // The same operations; sigmoid composed differently (about an ulp).
-        assert!(worst < 1e-6, "worst difference {worst}");
+        // The gates' sums split in two (the context's 64 channels and the
+        // rest, each its own Winograd convolution) and sigmoid composed
+        // differently: rounding, 1e-6 at these magnitudes; a wrong channel
+        // split or layout is off by 1e-2 and more.
+        assert!(worst < 5e-6, "worst difference {worst}");
     }
 
     #[test]
