@@ -5,7 +5,7 @@
 //! `Vec` indices are renumbered contiguously by the loader, so the
 //! `nn.Sequential` slots 0 and 2 are elements 0 and 1 here).
 
-use burn::module::{Module, Param};
+use burn::module::{Module, Param, ParamId};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 
@@ -29,10 +29,6 @@ pub const DISP_FEATURE_SCALE: f64 = 100.0;
 /// The update block's convolutions, timed as their own op class.
 fn conv2d(c: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     timed(OpClass::UpdateConvs, || conv::conv2d(c, x))
-}
-
-fn conv2d_stacked(convs: &[&Conv2d], x: Tensor<4>) -> Vec<Tensor<4>> {
-    timed(OpClass::UpdateConvs, || conv::conv2d_stacked(convs, x))
 }
 
 fn new_conv(device: &Device, c_in: usize, c_out: usize, k: usize) -> Conv2d {
@@ -63,17 +59,18 @@ impl ConvGru {
     /// 64 channels are the context input (as the update block's are).
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let c = x.dims()[1];
-        if host_ops::available(&h) && c > HIDDEN {
-            let context = self.context(x.clone().narrow(1, 0, HIDDEN));
-            return self.forward_fused(h, x.narrow(1, HIDDEN, c - HIDDEN), &context);
-        }
-        self.forward_composed(h, x)
+        assert!(
+            c > HIDDEN,
+            "the GRU's input starts with the 64 context channels"
+        );
+        let context = self.context(x.clone().narrow(1, 0, HIDDEN));
+        self.forward_split(h, x.narrow(1, HIDDEN, c - HIDDEN), &context)
     }
 
-    /// The context input's share of the gates, for [`forward_fused`]
-    /// (Self::forward_fused): `inp` (B, 64, h, w), the first 64 channels of
+    /// The context input's share of the gates, for [`forward_split`]
+    /// (Self::forward_split): `inp` (B, 64, h, w), the first 64 channels of
     /// the GRU's input.
-    fn context(&self, inp: Tensor<4>) -> FusedContext {
+    fn context(&self, inp: Tensor<4>) -> SplitContext {
         // Input channels of the gates: [h | inp | the rest].
         let split = |w: Tensor<4>| {
             let c = w.dims()[1];
@@ -86,9 +83,12 @@ impl ConvGru {
             );
             (rest, w.narrow(1, HIDDEN, HIDDEN))
         };
+        // Modules around the derived weights, as they are: under autodiff
+        // they are not leaves, their gradients flow to the gates' own
+        // parameters (`Param::from_tensor` would make them new leaves).
         let with = |template: &Conv2d, weight: Tensor<4>, bias: Option<Tensor<1>>| Conv2d {
-            weight: Param::from_tensor(weight),
-            bias: bias.map(Param::from_tensor),
+            weight: Param::initialized(ParamId::new(), weight),
+            bias: bias.map(|b| Param::initialized(ParamId::new(), b)),
             ..template.clone()
         };
         let bias = |c: &Conv2d| c.bias.as_ref().map(|b| b.val());
@@ -99,7 +99,7 @@ impl ConvGru {
         };
         let (zr_rest, zr_inp) = split(zr_weight);
         let (q_rest, q_inp) = split(self.convq.weight.val());
-        FusedContext {
+        SplitContext {
             zr_pre: conv2d(&with(&self.convz, zr_inp, zr_bias), inp.clone()),
             q_pre: conv2d(&with(&self.convq, q_inp, bias(&self.convq)), inp),
             zr: with(&self.convz, zr_rest, None),
@@ -107,13 +107,23 @@ impl ConvGru {
         }
     }
 
-    /// [`ConvGru::forward`] with the gates and the blend fused (CPU
-    /// inference): `rest` the input without its context channels, whose
-    /// share of the gates `context` holds. Convolutions are linear, so the
-    /// context's part of each gate is computed once per stage rather than
-    /// in every iteration (64 of the 241 input channels: a quarter of the
-    /// gates' multiply-adds). The composition below is the reference.
-    fn forward_fused(&self, h: Tensor<4>, rest: Tensor<4>, context: &FusedContext) -> Tensor<4> {
+    /// [`ConvGru::forward`] on `rest`, the input without its context
+    /// channels, whose share of the gates `context` holds. Convolutions are
+    /// linear, so the context's part of each gate is computed once per
+    /// stage rather than in every iteration (64 of the 241 input channels:
+    /// a quarter of the gates' multiply-adds, forward and backward). On
+    /// the CPU in inference the gates and the blend are fused ops, else
+    /// burn compositions (autodiff, wgpu); [`forward_composed`]
+    /// (Self::forward_composed), without the split, is their reference.
+    fn forward_split(&self, h: Tensor<4>, rest: Tensor<4>, context: &SplitContext) -> Tensor<4> {
+        if host_ops::available(&h) {
+            self.forward_fused(h, rest, context)
+        } else {
+            self.forward_split_composed(h, rest, context)
+        }
+    }
+
+    fn forward_fused(&self, h: Tensor<4>, rest: Tensor<4>, context: &SplitContext) -> Tensor<4> {
         let hx = Tensor::cat(vec![h.clone(), rest], 1);
         let zr = conv2d(&context.zr, hx.clone());
         let gates = host_ops::gru_gates(zr, context.zr_pre.clone(), h.clone(), hx);
@@ -123,12 +133,28 @@ impl ConvGru {
         host_ops::gru_blend(h, z, q, context.q_pre.clone())
     }
 
-    /// [`ConvGru::forward`] composed from burn ops (autodiff, wgpu, and the
-    /// reference of the fused CPU path).
+    fn forward_split_composed(
+        &self,
+        h: Tensor<4>,
+        rest: Tensor<4>,
+        context: &SplitContext,
+    ) -> Tensor<4> {
+        let hx = Tensor::cat(vec![h.clone(), rest.clone()], 1);
+        let zr = conv2d(&context.zr, hx) + context.zr_pre.clone();
+        let z = sigmoid(zr.clone().narrow(1, 0, HIDDEN));
+        let r = sigmoid(zr.narrow(1, HIDDEN, HIDDEN));
+        let q = conv2d(&context.q, Tensor::cat(vec![r * h.clone(), rest], 1));
+        let q = tanh(q + context.q_pre.clone());
+        h.clone() + z * (q - h)
+    }
+
+    /// [`ConvGru::forward`] as the reference composes it (one convolution
+    /// over all input channels per gate): the reference of the split.
+    #[cfg(test)]
     pub(crate) fn forward_composed(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
         // z and r read the same input: one convolution with both weights.
-        let [z, r]: [Tensor<4>; 2] = conv2d_stacked(&[&self.convz, &self.convr], hx)
+        let [z, r]: [Tensor<4>; 2] = conv::conv2d_stacked(&[&self.convz, &self.convr], hx)
             .into_iter()
             .map(sigmoid)
             .collect::<Vec<_>>()
@@ -140,11 +166,11 @@ impl ConvGru {
     }
 }
 
-/// The context input's fixed share of the ConvGRU's gates (fused CPU path):
-/// the gate weights without their context columns, and the context
-/// columns' convolution of the context plus the biases.
+/// The context input's fixed share of the ConvGRU's gates: the gate
+/// weights without their context columns, and the context columns'
+/// convolution of the context plus the biases.
 #[derive(Clone, Debug)]
-struct FusedContext {
+struct SplitContext {
     /// z and r stacked (128 outputs) over [h | the rest], no bias.
     zr: Conv2d,
     /// q over [r·h | the rest], no bias.
@@ -158,10 +184,7 @@ struct FusedContext {
 /// The context input of one cascade stage's iterations
 /// ([`UpdateBlock::context`]).
 #[derive(Clone, Debug)]
-pub struct GruContext {
-    inp: Tensor<4>,
-    fused: Option<FusedContext>,
-}
+pub struct GruContext(SplitContext);
 
 #[derive(Module, Debug)]
 pub struct UpdateBlock {
@@ -195,11 +218,10 @@ impl UpdateBlock {
         }
     }
 
-    /// The context `inp` (B,64,h,w) prepared for a stage's iterations: on
-    /// the fused CPU path with its share of the GRU's gates computed.
+    /// The context `inp` (B,64,h,w) prepared for a stage's iterations: its
+    /// share of the GRU's gates.
     pub fn context(&self, inp: Tensor<4>) -> GruContext {
-        let fused = host_ops::available(&inp).then(|| self.gru.context(inp.clone()));
-        GruContext { inp, fused }
+        GruContext(self.gru.context(inp))
     }
 
     /// One update: GRU state `net` (B,64,h,w), the stage's `context`,
@@ -219,14 +241,9 @@ impl UpdateBlock {
             c = relu(conv2d(conv, c));
         }
         let d = disparity_features(disp);
-        let net = match &context.fused {
-            Some(fused) => self
-                .gru
-                .forward_fused(net, Tensor::cat(vec![d, c], 1), fused),
-            None => self
-                .gru
-                .forward_composed(net, Tensor::cat(vec![context.inp.clone(), d, c], 1)),
-        };
+        let net = self
+            .gru
+            .forward_split(net, Tensor::cat(vec![d, c], 1), &context.0);
         let head = if stage == 0 {
             &self.delta0
         } else {
@@ -283,7 +300,7 @@ mod tests {
     }
 
     #[test]
-    fn fused_gru_matches_composition() {
+    fn split_gru_matches_composition() {
         let device = Device::flex();
         // The context's 64 channels and 20 more.
         let gru = ConvGru::new(&device, HIDDEN + 20);
@@ -294,23 +311,30 @@ mod tests {
             &device,
         );
         assert!(host_ops::available(&h));
-        let fused = gru.forward(h.clone(), x.clone()).into_data();
-        let composed = gru.forward_composed(h, x).into_data();
-        assert_eq!(fused.shape(), composed.shape());
-        let (a, b) = (
-            fused.try_to_vec::<f32>().unwrap(),
-            composed.try_to_vec::<f32>().unwrap(),
-        );
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f32::max);
-        // The gates' sums split in two (the context's 64 channels and the
-        // rest, each its own Winograd convolution) and sigmoid composed
-        // differently: rounding, 1e-6 at these magnitudes; a wrong channel
-        // split or layout is off by 1e-2 and more.
-        assert!(worst < 5e-6, "worst difference {worst}");
+        let reference = gru.forward_composed(h.clone(), x.clone()).into_data();
+        let context = gru.context(x.clone().narrow(1, 0, HIDDEN));
+        let rest = x.clone().narrow(1, HIDDEN, 20);
+        for (path, ours) in [
+            ("fused", gru.forward(h.clone(), x)),
+            ("composed", gru.forward_split_composed(h, rest, &context)),
+        ] {
+            let ours = ours.into_data();
+            assert_eq!(ours.shape(), reference.shape());
+            let (a, b) = (
+                ours.try_to_vec::<f32>().unwrap(),
+                reference.try_to_vec::<f32>().unwrap(),
+            );
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            // The gates' sums split in two (the context's 64 channels and
+            // the rest, each its own Winograd convolution) and sigmoid
+            // composed differently: rounding, 1e-6 at these magnitudes; a
+            // wrong channel split or layout is off by 1e-2 and more.
+            assert!(worst < 5e-6, "{path}: worst difference {worst}");
+        }
     }
 
     #[test]
