@@ -55,7 +55,7 @@ use std::time::Instant;
 /// How the benchmarks count a convolution's arithmetic (GFLOP/s and the
 /// fraction of peak): the direct sum's, so kernels compare on one scale;
 /// a Winograd kernel does fewer and can exceed the FMA peak on this scale.
-const FLOP_COUNT: &str = "direct convolution: 2 c_in c_out kh kw per output pixel (Winograd F(4x4,3x3), which runs the 3x3s with >= 48 channels, does 1/4 of them; F(2x2,3x3) under MVSFLOW_WINOGRAD=2 4/9)";
+const FLOP_COUNT: &str = "direct convolution: 2 c_in c_out kh kw per output pixel (Winograd F(4x4,3x3), which runs the 3x3s with >= 32 channels, does 1/4 of them; F(2x2,3x3) under MVSFLOW_WINOGRAD=2 4/9)";
 
 use burn::tensor::{Device, Tensor};
 use clap::Parser;
