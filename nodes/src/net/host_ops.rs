@@ -325,17 +325,8 @@ mod tests {
             if with_relu {
                 reference = relu(reference);
             }
-            let reference = reference.into_data();
-            assert_eq!(ours.shape(), reference.shape());
-            let (a, b) = (
-                ours.try_to_vec::<f32>().unwrap(),
-                reference.try_to_vec::<f32>().unwrap(),
-            );
-            let worst = a
-                .iter()
-                .zip(&b)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max);
+            let worst = crate::tensor::max_abs_difference(&ours, &reference.into_data());
+            let a = ours.to_vec::<f32>().unwrap();
             // f64 statistics against f32 ones of values near 40.
             assert!(worst < 1e-4, "relu {with_relu}: worst difference {worst}");
             if with_relu {

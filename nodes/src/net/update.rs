@@ -318,17 +318,7 @@ mod tests {
             ("fused", gru.forward(h.clone(), x)),
             ("composed", gru.forward_split_composed(h, rest, &context)),
         ] {
-            let ours = ours.into_data();
-            assert_eq!(ours.shape(), reference.shape());
-            let (a, b) = (
-                ours.try_to_vec::<f32>().unwrap(),
-                reference.try_to_vec::<f32>().unwrap(),
-            );
-            let worst = a
-                .iter()
-                .zip(&b)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max);
+            let worst = crate::tensor::max_abs_difference(&ours.into_data(), &reference);
             // The gates' sums split in two (the context's 64 channels and
             // the rest, each its own Winograd convolution) and sigmoid
             // composed differently: rounding, 1e-6 at these magnitudes; a

@@ -8,3 +8,21 @@ pub mod device;
 pub mod flex;
 #[cfg(any(test, feature = "parity"))]
 pub mod parity;
+
+/// The largest absolute difference between two f32 tensors of one shape
+/// (tests comparing a fast path with its reference).
+#[cfg(test)]
+pub(crate) fn max_abs_difference(
+    a: &burn::tensor::TensorData,
+    b: &burn::tensor::TensorData,
+) -> f32 {
+    assert_eq!(a.shape(), b.shape());
+    let (a, b) = (
+        a.to_vec::<f32>().expect("f32"),
+        b.to_vec::<f32>().expect("f32"),
+    );
+    a.iter()
+        .zip(&b)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max)
+}
