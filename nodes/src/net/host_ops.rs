@@ -326,7 +326,7 @@ mod tests {
                 reference = relu(reference);
             }
             let worst = crate::tensor::max_abs_difference(&ours, &reference.into_data());
-            let a = ours.to_vec::<f32>().unwrap();
+            let a = ours.try_to_vec::<f32>().unwrap();
             // f64 statistics against f32 ones of values near 40.
             assert!(worst < 1e-4, "relu {with_relu}: worst difference {worst}");
             if with_relu {

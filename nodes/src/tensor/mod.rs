@@ -18,8 +18,8 @@ pub(crate) fn max_abs_difference(
 ) -> f32 {
     assert_eq!(a.shape(), b.shape());
     let (a, b) = (
-        a.to_vec::<f32>().expect("f32"),
-        b.to_vec::<f32>().expect("f32"),
+        a.try_to_vec::<f32>().expect("f32"),
+        b.try_to_vec::<f32>().expect("f32"),
     );
     a.iter()
         .zip(&b)
