@@ -93,9 +93,14 @@ impl ConvGru {
         };
         let bias = |c: &Conv2d| c.bias.as_ref().map(|b| b.val());
         let zr_weight = Tensor::cat(vec![self.convz.weight.val(), self.convr.weight.val()], 0);
+        // One gate without a bias (not in any checkpoint) adds zeros.
+        let zeros = || Tensor::<1>::zeros([HIDDEN], &inp.device());
         let zr_bias = match (bias(&self.convz), bias(&self.convr)) {
-            (Some(z), Some(r)) => Some(Tensor::cat(vec![z, r], 0)),
-            _ => None,
+            (None, None) => None,
+            (z, r) => Some(Tensor::cat(
+                vec![z.unwrap_or_else(zeros), r.unwrap_or_else(zeros)],
+                0,
+            )),
         };
         let (zr_rest, zr_inp) = split(zr_weight);
         let (q_rest, q_inp) = split(self.convq.weight.val());
