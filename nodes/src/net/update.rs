@@ -55,18 +55,6 @@ impl ConvGru {
         }
     }
 
-    /// One ConvGRU step: `h` (B, 64, h, w), `x` (B, C, h, w) whose first
-    /// 64 channels are the context input (as the update block's are).
-    pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
-        let c = x.dims()[1];
-        assert!(
-            c > HIDDEN,
-            "the GRU's input starts with the 64 context channels"
-        );
-        let context = self.context(x.clone().narrow(1, 0, HIDDEN));
-        self.forward_split(h, x.narrow(1, HIDDEN, c - HIDDEN), &context)
-    }
-
     /// The context input's share of the gates, for [`forward_split`]
     /// (Self::forward_split): `inp` (B, 64, h, w), the first 64 channels of
     /// the GRU's input.
@@ -112,8 +100,9 @@ impl ConvGru {
         }
     }
 
-    /// [`ConvGru::forward`] on `rest`, the input without its context
-    /// channels, whose share of the gates `context` holds. Convolutions are
+    /// One ConvGRU step: `h` (B, 64, h, w), `rest` (B, C, h, w) the input
+    /// without its 64 context channels, whose share of the gates `context`
+    /// holds. Convolutions are
     /// linear, so the context's part of each gate is computed once per
     /// stage rather than in every iteration (64 of the 241 input channels:
     /// a quarter of the gates' multiply-adds, forward and backward). On
@@ -153,8 +142,9 @@ impl ConvGru {
         h.clone() + z * (q - h)
     }
 
-    /// [`ConvGru::forward`] as the reference composes it (one convolution
-    /// over all input channels per gate): the reference of the split.
+    /// The ConvGRU step as the reference composes it, `x` the whole input
+    /// (context first), one convolution over all input channels per gate:
+    /// the reference of the split.
     #[cfg(test)]
     pub(crate) fn forward_composed(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
@@ -318,9 +308,12 @@ mod tests {
         assert!(host_ops::available(&h));
         let reference = gru.forward_composed(h.clone(), x.clone()).into_data();
         let context = gru.context(x.clone().narrow(1, 0, HIDDEN));
-        let rest = x.clone().narrow(1, HIDDEN, 20);
+        let rest = x.narrow(1, HIDDEN, 20);
         for (path, ours) in [
-            ("fused", gru.forward(h.clone(), x)),
+            (
+                "fused",
+                gru.forward_fused(h.clone(), rest.clone(), &context),
+            ),
             ("composed", gru.forward_split_composed(h, rest, &context)),
         ] {
             let worst = crate::tensor::max_abs_difference(&ours.into_data(), &reference);
