@@ -1,19 +1,20 @@
 //! Materials of the world: solid (3D) procedural patterns with
 //! natural-image statistics at several scales — fractal noise, stripes,
 //! bricks, cells, checkers, dot grids, near-uniform paint and mixtures —
-//! under a fine multiplicative grain, plus a Blinn–Phong specular lobe.
+//! under a fine multiplicative grain down to the pixel, plus a Blinn–Phong specular lobe.
 //!
 //! Every pattern is band-limited by the pixel footprint (the world size of
 //! one pixel at the hit): edges are blurred over a pixel and periods under
 //! two pixels fade to their mean. Unresolvable detail would alias
 //! differently in each view, which no camera does and no stereo method can
-//! match.
+//! match. An oblique footprint is averaged over taps along its long axis
+//! ([`Footprint`]), so grazing floors keep their detail across the view.
 
 use std::f64::consts::PI;
 
 use nalgebra::{Rotation3, Vector3};
 
-use mvsflow_core::rng::{SplitMix64, mix64, unit_f64};
+use mvsflow_core::rng::{GOLDEN_GAMMA, SplitMix64, mix64, unit_f64};
 
 use crate::synthetic::texture::{fbm_lowpass as fbm, value_noise};
 
@@ -26,9 +27,7 @@ pub(crate) struct Material {
     /// Texture coordinates: `frame * world + offset`.
     frame: Rotation3<f64>,
     offset: V,
-    /// Amplitude and frequency of the multiplicative grain.
-    grain: (f64, f64),
-    grain_seed: u64,
+    grain: Grain,
     /// Blinn–Phong specular strength (0 = matte) and exponent.
     pub specular: f32,
     pub shininess: f32,
@@ -368,26 +367,133 @@ impl Material {
             pattern,
             frame,
             offset,
-            grain: (
-                rng.range(0.0, 0.25),
-                1.0 / (scale * 10f64.powf(rng.range(-2.7, -1.7))),
-            ),
-            grain_seed: rng.next_u64(),
+            grain: Grain::random(rng, scale),
             specular,
             shininess,
         }
     }
 
-    /// Diffuse reflectance at a world point, band-limited by `footprint`.
+    /// Mean diffuse reflectance over a pixel's footprint on the surface.
+    pub fn albedo_over(&self, footprint: &Footprint) -> V {
+        let taps = footprint.taps.max(1);
+        let mut sum = V::zeros();
+        for i in 0..taps {
+            let t = (i as f64 + 0.5) / taps as f64 - 0.5;
+            sum += self.albedo(&(footprint.centre + footprint.along * t), footprint.tap);
+        }
+        sum / taps as f64
+    }
+
+    /// Diffuse reflectance at a world point, band-limited by `footprint`
+    /// (isotropic, world units).
     pub fn albedo(&self, point: &V, footprint: f64) -> V {
         let q = self.frame * point + self.offset;
         let c = self.pattern.eval(&q, footprint);
-        let g = if self.grain.0 > 0.0 {
-            1.0 + self.grain.0 * 2.0 * (fbm(q, self.grain.1, self.grain_seed, footprint) - 0.5)
+        (c * self.grain.factor(&q, footprint)).map(|x| x.clamp(0.0, 1.0))
+    }
+}
+
+/// Most taps an oblique footprint is averaged over.
+const MAX_TAPS: u32 = 8;
+
+/// Where a pixel's footprint lies on a surface: a strip `across` world
+/// units wide (the pixel's size at the hit), stretched along the surface
+/// by 1 / cos of the viewing angle. Textures are averaged over `taps`
+/// points spaced along the long axis, each band-limited to its share of
+/// it, as a lens integrates the pixel: an oblique surface keeps its detail
+/// across the view (where the epipolar lines of a stereo rig run) instead
+/// of blurring it by the long axis in every direction (an isotropic
+/// footprint flattens grazing floors and ground to their mean colour).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Footprint {
+    pub centre: V,
+    /// The long axis on the surface, full length (zero when the view is
+    /// head-on).
+    pub along: V,
+    /// Isotropic band limit of each tap, world units.
+    pub tap: f64,
+    pub taps: u32,
+}
+
+impl Footprint {
+    /// The footprint at `centre` of a pixel `across` world units wide,
+    /// seen along `view` (unit, towards the camera) on a surface of unit
+    /// `normal`.
+    pub fn new(centre: V, normal: &V, view: &V, across: f64) -> Self {
+        let cos = normal.dot(view).abs().max(1e-3);
+        let long = across / cos;
+        let taps = ((1.0 / cos).round() as u32).clamp(1, MAX_TAPS);
+        let tangent = view - normal * normal.dot(view);
+        let along = if taps > 1 && tangent.norm() > 1e-9 {
+            tangent.normalize() * long
         } else {
-            1.0
+            V::zeros()
         };
-        (c * g).map(|x| x.clamp(0.0, 1.0))
+        Footprint {
+            centre,
+            along,
+            tap: (long / taps as f64).max(across),
+            taps,
+        }
+    }
+}
+
+/// Octaves of the grain: ten factors of ~2 below its base period (1-12 %
+/// of the surface's scale), so it still has detail at the pixel scale of
+/// a view a few centimetres from the surface.
+const GRAIN_OCTAVES: u32 = 10;
+
+/// The fine multiplicative variation every real surface has (wear, dust,
+/// pores, fibres, speckle), down to the pixel at any distance: fractal
+/// value noise whose octaves keep `gain` of the previous one's amplitude
+/// (0.55: smooth mottling; 0.85: near-white speckle).
+#[derive(Clone, Copy, Debug)]
+struct Grain {
+    /// Amplitude of the coarsest octave (0 = no grain).
+    amplitude: f64,
+    /// Frequency of the coarsest octave, per world unit.
+    freq: f64,
+    gain: f64,
+    seed: u64,
+}
+
+impl Grain {
+    fn random(rng: &mut SplitMix64, scale: f64) -> Self {
+        let amplitude = if rng.unit() < 0.05 {
+            0.0
+        } else {
+            rng.range(0.05, 0.25)
+        };
+        Grain {
+            amplitude,
+            freq: 1.0 / (scale * 10f64.powf(rng.range(-2.0, -0.9))),
+            gain: rng.range(0.55, 0.85),
+            seed: rng.next_u64(),
+        }
+    }
+
+    /// The albedo's factor at texture point `q`: 1 plus the octaves, each
+    /// zero-mean and faded from four to two pixels per period as
+    /// [`resolved`] does, so an unresolved octave leaves the mean albedo
+    /// and a point has the same albedo in views with the same footprint.
+    fn factor(&self, q: &V, footprint: f64) -> f64 {
+        let (mut sum, mut freq, mut amp) = (0.0, self.freq, self.amplitude);
+        if amp <= 0.0 {
+            return 1.0;
+        }
+        for o in 0..GRAIN_OCTAVES {
+            let w = resolved(1.0 / freq, footprint);
+            if w <= 0.0 {
+                break;
+            }
+            let seed = self
+                .seed
+                .wrapping_add(u64::from(o).wrapping_mul(GOLDEN_GAMMA));
+            sum += amp * w * 2.0 * (value_noise(q * freq, seed) - 0.5);
+            freq *= 2.03;
+            amp *= self.gain;
+        }
+        (1.0 + sum).max(0.0)
     }
 }
 
@@ -430,6 +536,58 @@ mod tests {
             "most materials are textured: {textured} of 60"
         );
         assert!(plain >= 1, "some are near-uniform: {plain} of 60");
+    }
+
+    /// A floor seen 81 degrees off its normal (cos 0.15): each pixel
+    /// covers a strip `across` wide and 6.7 times as long. What a lens
+    /// integrates is the mean over that strip; the tapped footprint comes
+    /// close to it, an isotropic band limit by the long axis does not (it
+    /// blurs the detail across the view too).
+    #[test]
+    fn an_oblique_footprint_keeps_the_detail_across_the_view() {
+        let (normal, cos) = (V::z(), 0.15f64);
+        let view = V::new(0.0, -(1.0 - cos * cos).sqrt(), cos);
+        let (across, long) = (2e-3, 2e-3 / cos);
+        let (cross, along) = (V::x(), -V::y());
+        let mut rng = SplitMix64::new(11);
+        let (mut taps_err, mut iso_err, mut detail) = (0.0, 0.0, 0.0);
+        for _ in 0..20 {
+            let m = Material::random(&mut rng, 1.0);
+            let row: Vec<(f64, f64, f64)> = (0..50)
+                .map(|i| {
+                    let centre = V::new(i as f64 * across, 0.3, 0.0);
+                    let taps = m.albedo_over(&Footprint::new(centre, &normal, &view, across));
+                    let iso = m.albedo(&centre, long);
+                    let mut truth = V::zeros();
+                    for a in 0..6 {
+                        for b in 0..30 {
+                            let p = centre
+                                + cross * across * ((a as f64 + 0.5) / 6.0 - 0.5)
+                                + along * long * ((b as f64 + 0.5) / 30.0 - 0.5);
+                            truth += m.albedo(&p, across / 4.0);
+                        }
+                    }
+                    (taps.sum() / 3.0, iso.sum() / 3.0, truth.sum() / 540.0)
+                })
+                .collect();
+            let mean = row.iter().map(|r| r.2).sum::<f64>() / row.len() as f64;
+            for (t, i, truth) in row {
+                taps_err += (t - truth).powi(2);
+                iso_err += (i - truth).powi(2);
+                detail += (truth - mean).powi(2);
+            }
+        }
+        let n = 20.0 * 50.0;
+        let (taps_err, iso_err, detail) = (
+            (taps_err / n).sqrt(),
+            (iso_err / n).sqrt(),
+            (detail / n).sqrt(),
+        );
+        assert!(
+            taps_err < 0.5 * iso_err && taps_err < 0.5 * detail,
+            "rms error to the footprint's mean: taps {taps_err:.4}, isotropic {iso_err:.4} \
+             (detail across the view {detail:.4})"
+        );
     }
 
     #[test]

@@ -28,7 +28,7 @@ use crate::scene::{Camera, View};
 use crate::synthetic::{SyntheticScene, rendered_view};
 use bvh::{Bvh, Ray, V3};
 pub use layout::SceneKind;
-use material::Material;
+use material::{Footprint, Material};
 pub use sensor::Sensor;
 
 /// The sun: direction towards it, radiance and angular radius (soft shadows).
@@ -121,23 +121,21 @@ impl World {
     /// specular lobe depends on the surface point alone, never on the view
     /// or the pixel: soft shadows average a fixed, scene-wide set of
     /// samples on each light, so a point is lit alike in every view.
-    fn shade(&self, ray: &Ray, hit: &bvh::Hit, footprint: f64) -> V3 {
+    /// `across` = the pixel's size at the hit, world units across the ray.
+    fn shade(&self, ray: &Ray, hit: &bvh::Hit, across: f64) -> V3 {
         let point = ray.origin + ray.dir * hit.t;
         let view = -ray.dir.normalize();
-        let mut geo_normal = self.bvh.geometric_normal(hit.triangle);
-        if geo_normal.dot(&view) < 0.0 {
-            geo_normal = -geo_normal;
-        }
-        let [n0, n1, n2] = self.normals[hit.triangle as usize];
-        let mut normal = (n0 * (1.0 - hit.u - hit.v) + n1 * hit.u + n2 * hit.v).normalize();
-        if normal.dot(&geo_normal) < 0.0 || !normal.x.is_finite() {
-            normal = geo_normal;
-        }
+        let (_, normal) = self.normals_at(hit, &view);
+        self.shade_over(ray, hit, &Self::footprint(&point, &normal, &view, across))
+    }
+
+    /// [`Self::shade`] with the textures averaged over `footprint`.
+    fn shade_over(&self, ray: &Ray, hit: &bvh::Hit, footprint: &Footprint) -> V3 {
+        let point = ray.origin + ray.dir * hit.t;
+        let view = -ray.dir.normalize();
+        let (geo_normal, normal) = self.normals_at(hit, &view);
         let material = &self.materials[self.material_of[hit.triangle as usize] as usize];
-        let cos_view = normal.dot(&view).abs().max(0.2) as f64;
-        let albedo = material
-            .albedo(&point.cast::<f64>(), footprint / cos_view)
-            .cast::<f32>();
+        let albedo = material.albedo_over(footprint).cast::<f32>();
         let l = &self.lighting;
         let up = 0.5 + 0.5 * normal.z;
         let mut radiance = albedo.component_mul(&(l.ambient_up * up + l.ambient_down * (1.0 - up)));
@@ -192,12 +190,61 @@ impl World {
         radiance
     }
 
+    /// The geometric normal (facing `view`) and the interpolated shading
+    /// normal at a hit.
+    fn normals_at(&self, hit: &bvh::Hit, view: &V3) -> (V3, V3) {
+        let mut geo_normal = self.bvh.geometric_normal(hit.triangle);
+        if geo_normal.dot(view) < 0.0 {
+            geo_normal = -geo_normal;
+        }
+        let [n0, n1, n2] = self.normals[hit.triangle as usize];
+        let normal = (n0 * (1.0 - hit.u - hit.v) + n1 * hit.u + n2 * hit.v).normalize();
+        if normal.dot(&geo_normal) < 0.0 || !normal.x.is_finite() {
+            return (geo_normal, geo_normal);
+        }
+        (geo_normal, normal)
+    }
+
+    /// A pixel's footprint on the surface at `point`: `across` world units
+    /// wide across the ray, stretched by the viewing angle.
+    fn footprint(point: &V3, normal: &V3, view: &V3, across: f64) -> Footprint {
+        Footprint::new(
+            point.cast::<f64>(),
+            &normal.cast::<f64>(),
+            &view.cast::<f64>(),
+            across,
+        )
+    }
+
     /// Sample `s` of light `light`'s fixed set: a point in the unit ball,
     /// the same for every pixel of every view.
     fn light_sample(&self, light: u64, s: usize) -> V3 {
         jitter(mix64(
             self.seed ^ light.wrapping_mul(GOLDEN) ^ (s as u64 + 1).wrapping_mul(0x5EED),
         ))
+    }
+
+    /// The ray through (sub-)pixel (col, row) of `camera`: what it hits and
+    /// the radiance it brings back, textures band-limited to a footprint of
+    /// `footprint_px` pixels (1 = the whole pixel).
+    pub(crate) fn trace(
+        &self,
+        camera: &Camera,
+        world_from_cam: &Matrix4<f64>,
+        col: f64,
+        row: f64,
+        footprint_px: f64,
+    ) -> (Ray, Option<bvh::Hit>, V3) {
+        let ray = Self::pixel_ray(camera, world_from_cam, col, row);
+        let hit = self.bvh.closest(&ray, f32::INFINITY);
+        let radiance = match &hit {
+            Some(hit) => {
+                let fx = camera.pixel_from_cam[(0, 0)];
+                self.shade(&ray, hit, hit.t as f64 / fx * footprint_px)
+            }
+            None => self.sky(&ray.dir),
+        };
+        (ray, hit, radiance)
     }
 
     /// Render view `index` through `camera` (the rig's camera or a rescaled,
@@ -214,17 +261,12 @@ impl World {
         let world_from_cam = camera.world_from_cam()?;
         let (w, h) = (camera.width as usize, camera.height as usize);
         let s = supersample.max(1) as usize;
-        let fx = camera.pixel_from_cam[(0, 0)];
         let mut rgb = vec![0f32; w * h * 3];
         let mut depth = vec![0f32; w * h];
         // The surface each pixel centre sees (material, u16::MAX = sky),
         // to find the edges that need more rays.
         let mut surface = vec![u16::MAX; w * h];
         let seed = mix64(self.seed ^ mix64(index as u64 + 0x5EED));
-        let radiance = |ray: &Ray, hit: Option<bvh::Hit>, footprint_px: f64| match hit {
-            Some(hit) => self.shade(ray, &hit, hit.t as f64 / fx * footprint_px),
-            None => self.sky(&ray.dir),
-        };
         // Pass 1: one ray through every pixel centre (textures are band-
         // limited to the pixel footprint, so inside a surface that is the
         // pixel's average already).
@@ -236,8 +278,8 @@ impl World {
             .map(|(row, ((rgb_row, d_row), s_row))| {
                 let (mut valid, mut back) = (0, 0);
                 for col in 0..w {
-                    let centre = Self::pixel_ray(&camera, &world_from_cam, col as f64, row as f64);
-                    let hit = self.bvh.closest(&centre, f32::INFINITY);
+                    let (centre, hit, px) =
+                        self.trace(&camera, &world_from_cam, col as f64, row as f64, 1.0);
                     if let Some(hit) = hit {
                         d_row[col] = hit.t;
                         s_row[col] = self.material_of[hit.triangle as usize];
@@ -245,7 +287,6 @@ impl World {
                         back += (self.bvh.geometric_normal(hit.triangle).dot(&centre.dir) > 0.0)
                             as usize;
                     }
-                    let px = radiance(&centre, hit, 1.0);
                     rgb_row[col * 3..col * 3 + 3].copy_from_slice(px.as_slice());
                 }
                 (valid, back)
@@ -278,14 +319,15 @@ impl World {
                                         .wrapping_mul(GOLDEN);
                                 let jx = (sx as f64 + unit_f64(mix64(key))) / s as f64 - 0.5;
                                 let jy = (sy as f64 + unit_f64(mix64(key ^ 1))) / s as f64 - 0.5;
-                                let ray = Self::pixel_ray(
-                                    &camera,
-                                    &world_from_cam,
-                                    col as f64 + jx,
-                                    row as f64 + jy,
-                                );
-                                let hit = self.bvh.closest(&ray, f32::INFINITY);
-                                acc += radiance(&ray, hit, 1.0 / s as f64);
+                                acc += self
+                                    .trace(
+                                        &camera,
+                                        &world_from_cam,
+                                        col as f64 + jx,
+                                        row as f64 + jy,
+                                        1.0 / s as f64,
+                                    )
+                                    .2;
                             }
                         }
                         let px = acc / (s * s) as f32;

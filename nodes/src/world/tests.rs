@@ -1,5 +1,6 @@
 use super::*;
 use crate::scene::DepthMap;
+use crate::world::material::Footprint;
 
 const KINDS: [SceneKind; 4] = [
     SceneKind::Table,
@@ -208,73 +209,92 @@ fn supersampling_smooths_edges_but_keeps_the_picture() {
     assert!(diff > 0.0 && diff < 20.0, "mean abs difference {diff}");
 }
 
-/// Bilinear colour of `img` at (col, row), or `None` outside.
-fn sample_rgb(img: &image::RgbImage, col: f64, row: f64) -> Option<[f64; 3]> {
-    let (x0, y0) = (col.floor(), row.floor());
-    if x0 < 0.0 || y0 < 0.0 || x0 + 1.0 >= img.width() as f64 || y0 + 1.0 >= img.height() as f64 {
-        return None;
-    }
-    let (fx, fy) = (col - x0, row - y0);
-    let px = |x: f64, y: f64| img.get_pixel(x as u32, y as u32).0.map(|v| v as f64);
-    let (a, b, c, d) = (
-        px(x0, y0),
-        px(x0 + 1.0, y0),
-        px(x0, y0 + 1.0),
-        px(x0 + 1.0, y0 + 1.0),
-    );
-    Some(std::array::from_fn(|k| {
-        (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
-    }))
+/// The footprint of pixel (col, row) of `camera`, seen along `ray`, at `hit`.
+fn footprint_of(world: &World, camera: &Camera, ray: &Ray, hit: &bvh::Hit) -> Footprint {
+    let view = -ray.dir.normalize();
+    let (_, normal) = world.normals_at(hit, &view);
+    let point = ray.origin + ray.dir * hit.t;
+    World::footprint(
+        &point,
+        &normal,
+        &view,
+        hit.t as f64 / camera.pixel_from_cam[(0, 0)],
+    )
 }
 
 /// A surface point looks the same from two views (ideal camera, specular
 /// lobes off): textures are solid, shading and soft shadows depend on the
-/// point alone. Stereo has nothing to match otherwise.
+/// point alone. Stereo has nothing to match otherwise. The neighbour's
+/// colour is shaded at the exact reprojection rather than interpolated
+/// from its image: detail a few pixels across (which photos have) would
+/// make the interpolation, not the renderer, disagree.
 #[test]
 fn a_surface_point_has_one_colour_in_every_view() {
     for kind in KINDS {
         let mut world = World::generate(kind, 21, 6, 128, 96);
         world.materials.iter_mut().for_each(|m| m.specular = 0.0);
         let (r, n) = (2, 3);
-        let gain = world.exposure(&world.cameras[r]);
-        let sensor = |v| Sensor::draw(world.seed, v, gain, false);
-        let (vr, _) = world
-            .render(r, world.cameras[r].clone(), &sensor(r), 1)
-            .unwrap();
-        let (vn, _) = world
-            .render(n, world.cameras[n].clone(), &sensor(n), 1)
-            .unwrap();
-        let (dr, dn) = (vr.gt_depth.unwrap(), vn.gt_depth.unwrap());
         let (cam_r, cam_n) = (&world.cameras[r], &world.cameras[n]);
-        let mut diffs = Vec::new();
+        let (wr, wn) = (
+            cam_r.world_from_cam().unwrap(),
+            cam_n.world_from_cam().unwrap(),
+        );
+        let (mut seen_r, mut seen_n) = (Vec::new(), Vec::new());
         for row in (2..94).step_by(2) {
             for col in (2..126).step_by(2) {
-                let d = dr.data[row * 128 + col] as f64;
-                if d <= 0.0 {
-                    continue;
-                }
-                let Some((c, rr, z)) = reproject(cam_r, cam_n, col, row, d) else {
+                let (ray_r, Some(hit), a) = world.trace(cam_r, &wr, col as f64, row as f64, 1.0)
+                else {
                     continue;
                 };
-                // Visible in the neighbour, inside one smooth surface.
-                let Some(dz) = sample_depth(&dn, c, rr) else {
+                let Some((c, rr, z)) = reproject(cam_r, cam_n, col, row, hit.t as f64) else {
                     continue;
                 };
-                if (dz - z).abs() > 1e-3 * z {
+                if !(0.0..128.0).contains(&c) || !(0.0..96.0).contains(&rr) {
                     continue;
                 }
-                let a = vr.image.get_pixel(col as u32, row as u32).0;
-                if let Some(b) = sample_rgb(&vn.image, c, rr) {
-                    diffs.push((0..3).map(|i| (a[i] as f64 - b[i]).abs()).sum::<f64>() / 3.0);
+                // Visible in the neighbour: its ray there hits the same point.
+                let (ray_n, Some(there), _) = world.trace(cam_n, &wn, c, rr, 1.0) else {
+                    continue;
+                };
+                if (there.t as f64 - z).abs() > 1e-3 * z {
+                    continue;
                 }
+                // Averaged over the same footprint (a nearer or more
+                // head-on view resolves finer detail, as a camera does):
+                // the point's colour is what must agree.
+                let footprint = Footprint {
+                    centre: (ray_n.origin + ray_n.dir * there.t).cast::<f64>(),
+                    ..footprint_of(&world, cam_r, &ray_r, &hit)
+                };
+                let b = world.shade_over(&ray_n, &there, &footprint);
+                seen_r.extend_from_slice(a.as_slice());
+                seen_n.extend_from_slice(b.as_slice());
             }
         }
-        assert!(diffs.len() > 100, "{kind:?}: overlap ({})", diffs.len());
+        let samples = seen_r.len() / 3;
+        assert!(samples > 100, "{kind:?}: overlap ({samples})");
+        // Both developed by the reference's ideal camera (one exposure).
+        let sensor = Sensor::draw(world.seed, r, world.exposure(cam_r), false);
+        let (a, b) = (
+            sensor.develop(&mut seen_r, samples, 1, (0.0, 0.0, 1.0)),
+            sensor.develop(&mut seen_n, samples, 1, (0.0, 0.0, 1.0)),
+        );
+        let mut diffs: Vec<f64> = a
+            .as_raw()
+            .chunks_exact(3)
+            .zip(b.as_raw().chunks_exact(3))
+            .map(|(a, b)| {
+                (0..3)
+                    .map(|i| (a[i] as f64 - b[i] as f64).abs())
+                    .sum::<f64>()
+                    / 3.0
+            })
+            .collect();
         diffs.sort_by(f64::total_cmp);
         let median = diffs[diffs.len() / 2];
         let p90 = diffs[diffs.len() * 9 / 10];
         assert!(
-            median < 1.5 && p90 < 6.0,
+            median < 0.5 && p90 < 1.0,
             "{kind:?}: colour differences median {median:.1}, 90th percentile {p90:.1} (8-bit levels)"
         );
     }
