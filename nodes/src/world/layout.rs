@@ -318,7 +318,7 @@ fn table(s: &mut Scene, views: usize) -> Layout {
     };
     let focus = V::new(0.0, 0.0, 0.15 * radius as f64);
     let dist = radius as f64 * s.rng.range(1.4, 2.8) + 0.3;
-    let (elevation, step) = (s.rng.range(15.0, 55.0), s.rng.range(4.0, 12.0));
+    let (elevation, step) = (s.rng.range(15.0, 55.0), s.rng.range(4.0, 24.0));
     let poses = rig::orbit(s.rng, focus, dist, elevation, step, views);
     (lighting, poses, dist * 0.01)
 }
@@ -611,7 +611,7 @@ fn room(s: &mut Scene, views: usize) -> Layout {
     let poses = if s.chance(0.5) {
         // Around the middle of the room, looking at it.
         let r = (lx.min(ly) as f64 / 2.0 - 0.3).max(0.8);
-        let (elevation, step) = (s.rng.range(10.0, 35.0), s.rng.range(5.0, 12.0));
+        let (elevation, step) = (s.rng.range(10.0, 35.0), s.rng.range(5.0, 20.0));
         rig::orbit(s.rng, centre, r, elevation, step, views)
     } else {
         // Walking along one wall, looking across the room.
@@ -758,7 +758,7 @@ fn terrain(s: &mut Scene, views: usize) -> Layout {
     } else {
         let focus = at(s.r(-5.0, 5.0), s.r(-5.0, 5.0)).cast::<f64>() + V::new(0.0, 0.0, 0.5);
         let r = s.rng.range(4.0, 12.0);
-        let (elevation, step) = (s.rng.range(10.0, 40.0), s.rng.range(3.0, 8.0));
+        let (elevation, step) = (s.rng.range(10.0, 40.0), s.rng.range(3.0, 16.0));
         let mut poses = rig::orbit(s.rng, focus, r, elevation, step, views);
         for p in &mut poses {
             let ground = height(p.eye.x as f32, p.eye.y as f32) as f64 + 1.0;
