@@ -9,7 +9,9 @@
 //! reference: the tests compare the two. Values are computed as the
 //! compositions compute them (same operations in the same order, f32),
 //! except instance norm's statistics, accumulated in f64 (the composition
-//! accumulates in f32; the difference is within the parity tolerances).
+//! accumulates in f32), and the GRU's sigmoid and tanh, vectorized
+//! polynomials within a few ulp of libm's ([`crate::net::vmath`]); the
+//! differences are within the parity tolerances.
 
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
@@ -18,6 +20,7 @@ use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
+use crate::net::vmath::{sigmoid, tanh, vectorized_fn};
 use crate::tensor::device::on_cpu;
 use crate::tensor::flex::{contiguous_f32, slice};
 
@@ -127,19 +130,11 @@ impl HostOps for Flex {
                 let (pz, pr) = pre.split_at(n * plane);
                 z.par_chunks_mut(PIECE)
                     .zip(zs.par_chunks(PIECE).zip(pz.par_chunks(PIECE)))
-                    .for_each(|(d, (s, p))| {
-                        for ((d, &s), &p) in d.iter_mut().zip(s).zip(p) {
-                            d.write(sigmoid(s + p));
-                        }
-                    });
+                    .for_each(|(d, (s, p))| sigmoid_of_sum(d, s, p));
                 rh.par_chunks_mut(PIECE)
                     .zip(rs.par_chunks(PIECE).zip(pr.par_chunks(PIECE)))
                     .zip(h.par_chunks(PIECE))
-                    .for_each(|((d, (r, p)), h)| {
-                        for (((d, &r), &p), &h) in d.iter_mut().zip(r).zip(p).zip(h) {
-                            d.write(sigmoid(r + p) * h);
-                        }
-                    });
+                    .for_each(|((d, (r, p)), h)| sigmoid_of_sum_times(d, r, p, h));
                 let src = &hx[(i * (n + c) + n) * plane..][..c * plane];
                 for (d, &s) in x.iter_mut().zip(src) {
                     d.write(s);
@@ -166,11 +161,7 @@ impl HostOps for Flex {
             out.par_chunks_mut(PIECE)
                 .zip(h.par_chunks(PIECE).zip(pre.par_chunks(PIECE)))
                 .zip(z.par_chunks(PIECE).zip(q.par_chunks(PIECE)))
-                .for_each(|((d, (h, p)), (z, q))| {
-                    for ((((d, &h), &p), &z), &q) in d.iter_mut().zip(h).zip(p).zip(z).zip(q) {
-                        d.write(h + z * ((q + p).tanh() - h));
-                    }
-                });
+                .for_each(|((d, (h, p)), (z, q))| blend(d, h, p, z, q));
         });
         output(out, shape)
     }
@@ -238,10 +229,31 @@ fn lookup_level(
         });
 }
 
-/// The logistic function `1 / (1 + exp(-x))` (burn composes it from exp
-/// and log; the two agree to about an ulp).
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+vectorized_fn! {
+    /// `d = σ(s + p)`.
+    fn sigmoid_of_sum(d: &mut [MaybeUninit<f32>], s: &[f32], p: &[f32]) {
+        for ((d, &s), &p) in d.iter_mut().zip(s).zip(p) {
+            d.write(sigmoid(s + p));
+        }
+    }
+}
+
+vectorized_fn! {
+    /// `d = σ(r + p)·h`.
+    fn sigmoid_of_sum_times(d: &mut [MaybeUninit<f32>], r: &[f32], p: &[f32], h: &[f32]) {
+        for (((d, &r), &p), &h) in d.iter_mut().zip(r).zip(p).zip(h) {
+            d.write(sigmoid(r + p) * h);
+        }
+    }
+}
+
+vectorized_fn! {
+    /// The GRU's new state `d = h + z·(tanh(q + p) − h)`.
+    fn blend(d: &mut [MaybeUninit<f32>], h: &[f32], p: &[f32], z: &[f32], q: &[f32]) {
+        for ((((d, &h), &p), &z), &q) in d.iter_mut().zip(h).zip(p).zip(z).zip(q) {
+            d.write(h + z * (tanh(q + p) - h));
+        }
+    }
 }
 
 fn instance_norm_plane(src: &[f32], dst: &mut [MaybeUninit<f32>], eps: f64, relu: bool) {

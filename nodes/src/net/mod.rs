@@ -21,4 +21,5 @@ pub mod sampled_dot;
 pub mod sampled_dot_gpu;
 pub mod update;
 pub mod values;
+pub mod vmath;
 pub mod weights;
