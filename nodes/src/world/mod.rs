@@ -227,7 +227,7 @@ impl World {
     /// The ray through (sub-)pixel (col, row) of `camera`: what it hits and
     /// the radiance it brings back, textures band-limited to a footprint of
     /// `footprint_px` pixels (1 = the whole pixel).
-    pub(crate) fn trace(
+    fn trace(
         &self,
         camera: &Camera,
         world_from_cam: &Matrix4<f64>,
