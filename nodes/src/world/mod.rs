@@ -123,10 +123,7 @@ impl World {
     /// samples on each light, so a point is lit alike in every view.
     /// `across` = the pixel's size at the hit, world units across the ray.
     fn shade(&self, ray: &Ray, hit: &bvh::Hit, across: f64) -> V3 {
-        let point = ray.origin + ray.dir * hit.t;
-        let view = -ray.dir.normalize();
-        let (_, normal) = self.normals_at(hit, &view);
-        self.shade_over(ray, hit, &Self::footprint(&point, &normal, &view, across))
+        self.shade_over(ray, hit, &self.footprint(ray, hit, across))
     }
 
     /// [`Self::shade`] with the textures averaged over `footprint`.
@@ -205,11 +202,13 @@ impl World {
         (geo_normal, normal)
     }
 
-    /// A pixel's footprint on the surface at `point`: `across` world units
+    /// A pixel's footprint on the surface `ray` hits: `across` world units
     /// wide across the ray, stretched by the viewing angle.
-    fn footprint(point: &V3, normal: &V3, view: &V3, across: f64) -> Footprint {
+    fn footprint(&self, ray: &Ray, hit: &bvh::Hit, across: f64) -> Footprint {
+        let view = -ray.dir.normalize();
+        let (_, normal) = self.normals_at(hit, &view);
         Footprint::new(
-            point.cast::<f64>(),
+            (ray.origin + ray.dir * hit.t).cast::<f64>(),
             &normal.cast::<f64>(),
             &view.cast::<f64>(),
             across,
@@ -356,14 +355,9 @@ impl World {
         let Some(world_from_cam) = camera.world_from_cam() else {
             return 1.0;
         };
-        let fx = camera.pixel_from_cam[(0, 0)];
         let mut lum: Vec<f32> = grid(camera, 24, 18)
             .map(|(col, row)| {
-                let ray = Self::pixel_ray(camera, &world_from_cam, col, row);
-                let c = match self.bvh.closest(&ray, f32::INFINITY) {
-                    Some(h) => self.shade(&ray, &h, h.t as f64 / fx),
-                    None => self.sky(&ray.dir),
-                };
+                let c = self.trace(camera, &world_from_cam, col, row, 1.0).2;
                 0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
             })
             .collect();

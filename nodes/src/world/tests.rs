@@ -209,19 +209,6 @@ fn supersampling_smooths_edges_but_keeps_the_picture() {
     assert!(diff > 0.0 && diff < 20.0, "mean abs difference {diff}");
 }
 
-/// The footprint of pixel (col, row) of `camera`, seen along `ray`, at `hit`.
-fn footprint_of(world: &World, camera: &Camera, ray: &Ray, hit: &bvh::Hit) -> Footprint {
-    let view = -ray.dir.normalize();
-    let (_, normal) = world.normals_at(hit, &view);
-    let point = ray.origin + ray.dir * hit.t;
-    World::footprint(
-        &point,
-        &normal,
-        &view,
-        hit.t as f64 / camera.pixel_from_cam[(0, 0)],
-    )
-}
-
 /// A surface point looks the same from two views (ideal camera, specular
 /// lobes off): textures are solid, shading and soft shadows depend on the
 /// point alone. Stereo has nothing to match otherwise. The neighbour's
@@ -264,7 +251,7 @@ fn a_surface_point_has_one_colour_in_every_view() {
                 // the point's colour is what must agree.
                 let footprint = Footprint {
                     centre: (ray_n.origin + ray_n.dir * there.t).cast::<f64>(),
-                    ..footprint_of(&world, cam_r, &ray_r, &hit)
+                    ..world.footprint(&ray_r, &hit, hit.t as f64 / cam_r.pixel_from_cam[(0, 0)])
                 };
                 let b = world.shade_over(&ray_n, &there, &footprint);
                 seen_r.extend_from_slice(a.as_slice());
