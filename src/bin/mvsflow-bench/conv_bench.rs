@@ -1,8 +1,9 @@
 //! `mvsflow-bench --convs`: every convolution shape of the CER-MVS network
 //! at one input size, timed on each CPU path (the default, the direct AVX2
 //! kernel, im2col + GEMM, burn's own convolution) and, when Python has
-//! `torch`, PyTorch's conv2d on the same shapes in the same run. One JSON
-//! line per shape, with GFLOP/s and the ratio to PyTorch.
+//! `torch`, PyTorch's conv2d on the same shapes in the same run, taking
+//! turns with them (three calls a turn). One JSON line per shape, with GFLOP/s and
+//! the ratio to PyTorch.
 
 use std::io::Write;
 use std::process::{Command, Stdio};
@@ -117,37 +118,83 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// PyTorch's seconds per shape name, or why there are none.
-fn torch_seconds(
-    shapes: &[Shape],
-    threads: usize,
-    repeats: usize,
-) -> Result<serde_json::Value, String> {
-    let script = std::env::temp_dir().join(format!("mvsflow-torch-conv-{}.py", std::process::id()));
-    std::fs::write(&script, include_str!("torch_conv.py")).map_err(|e| e.to_string())?;
-    let mut child = Command::new("python3")
-        .arg(&script)
-        .arg(threads.to_string())
-        .arg(repeats.to_string())
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .map_err(|e| format!("cannot run python3: {e}"))?;
-    let input = serde_json::to_vec(shapes).map_err(|e| e.to_string())?;
-    child
-        .stdin
-        .take()
-        .ok_or("no stdin")?
-        .write_all(&input)
-        .map_err(|e| e.to_string())?;
-    let out = child.wait_with_output().map_err(|e| e.to_string())?;
-    let _ = std::fs::remove_file(&script);
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        return Err(err.lines().last().unwrap_or("torch failed").to_string());
+/// Calls per turn of each side in the comparison.
+const TURN: usize = 3;
+
+/// PyTorch's conv2d in a child python3 (`torch_conv.py`), timing one call
+/// of a shape per request.
+struct Torch {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    stdout: std::io::BufReader<std::process::ChildStdout>,
+    version: serde_json::Value,
+}
+
+impl Torch {
+    /// The server started with `threads` threads, or why it cannot run.
+    fn start(threads: usize) -> Result<Torch, String> {
+        let script =
+            std::env::temp_dir().join(format!("mvsflow-torch-conv-{}.py", std::process::id()));
+        std::fs::write(&script, include_str!("torch_conv.py")).map_err(|e| e.to_string())?;
+        let child = Command::new("python3")
+            .arg(&script)
+            .arg(threads.to_string())
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn();
+        let mut child = child.map_err(|e| format!("cannot run python3: {e}"))?;
+        let stdin = child.stdin.take().ok_or("no stdin")?;
+        let stdout = std::io::BufReader::new(child.stdout.take().ok_or("no stdout")?);
+        let mut torch = Torch {
+            child,
+            stdin,
+            stdout,
+            version: serde_json::Value::Null,
+        };
+        let hello = torch.line();
+        // python3 has read the script by now (or failed to import torch).
+        let _ = std::fs::remove_file(&script);
+        torch.version = hello?["torch"].clone();
+        Ok(torch)
     }
-    serde_json::from_slice(&out.stdout).map_err(|e| e.to_string())
+
+    /// The next JSON line of the server, or its last error line.
+    fn line(&mut self) -> Result<serde_json::Value, String> {
+        use std::io::{BufRead, Read};
+        let mut line = String::new();
+        self.stdout
+            .read_line(&mut line)
+            .map_err(|e| e.to_string())?;
+        if line.is_empty() {
+            let _ = self.child.wait();
+            let mut err = String::new();
+            if let Some(mut e) = self.child.stderr.take() {
+                let _ = e.read_to_string(&mut err);
+            }
+            return Err(err.lines().last().unwrap_or("torch failed").to_string());
+        }
+        serde_json::from_str(&line).map_err(|e| e.to_string())
+    }
+
+    /// The seconds of `calls` conv2d calls on `shape`, back to back (the
+    /// first request of a shape builds it first, untimed).
+    fn seconds(&mut self, shape: &Shape, calls: usize) -> Result<Vec<f64>, String> {
+        let mut request = serde_json::to_value(shape).map_err(|e| e.to_string())?;
+        request["calls"] = calls.into();
+        writeln!(self.stdin, "{request}").map_err(|e| e.to_string())?;
+        self.stdin.flush().map_err(|e| e.to_string())?;
+        let reply = self.line()?;
+        let seconds = reply["seconds"].as_array().ok_or("torch: no seconds")?;
+        Ok(seconds.iter().filter_map(|s| s.as_f64()).collect())
+    }
+}
+
+impl Drop for Torch {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }
 
 /// Time every shape on every path; print one JSON line each.
@@ -174,10 +221,13 @@ pub fn run(
             ));
         }
     }
-    let torch = torch_seconds(&shapes, threads, repeats);
-    if let Err(why) = &torch {
-        eprintln!("note: no PyTorch comparison: {why}");
-    }
+    let mut torch = match Torch::start(threads) {
+        Ok(t) => Some(t),
+        Err(why) => {
+            eprintln!("note: no PyTorch comparison: {why}");
+            None
+        }
+    };
     let paths = [
         ("auto", ConvPath::Auto),
         ("direct", ConvPath::Direct),
@@ -205,9 +255,9 @@ pub fn run(
             "flop_count": super::FLOP_COUNT,
             "cpu": super::cpu_model(),
         });
-        // The paths take turns, repeat after repeat, so a slow spell of a
-        // shared machine hits them alike; the minimum is reported (the
-        // median beside it).
+        // The paths and PyTorch take turns, repeat after repeat, so a slow
+        // spell of a shared machine hits them alike; the minimum is
+        // reported (the median beside it).
         let paths: Vec<_> = paths
             .iter()
             .filter(|(_, p)| *p != ConvPath::Direct || mvsflow_nodes::net::conv::direct_available())
@@ -222,10 +272,29 @@ pub fn run(
         for (_, path) in &paths {
             once(*path);
         }
+        let mut theirs = Vec::new();
         let mut times = vec![Vec::new(); paths.len()];
-        for _ in 0..repeats.max(1) {
+        // Turns of TURN calls each: PyTorch's, then each path's. Within a
+        // turn the calls after the first find the shape's data in the
+        // caches, as back-to-back repeats do; the turns put both sides in
+        // the same spells of the machine.
+        for turn in 0..repeats.max(1).div_ceil(TURN) {
+            if let Some(t) = &mut torch {
+                // The first turn's first call builds and warms up.
+                match t.seconds(shape, TURN + usize::from(turn == 0)) {
+                    Ok(s) if turn == 0 => theirs.extend_from_slice(&s[1..]),
+                    Ok(s) => theirs.extend(s),
+                    Err(why) => {
+                        eprintln!("note: PyTorch stopped: {why}");
+                        torch = None;
+                        theirs.clear();
+                    }
+                }
+            }
             for (t, (_, path)) in times.iter_mut().zip(&paths) {
-                t.push(once(*path));
+                for _ in 0..TURN {
+                    t.push(once(*path));
+                }
             }
         }
         let mut auto_seconds = None;
@@ -239,13 +308,15 @@ pub fn run(
                 auto_seconds = Some(best);
             }
         }
-        if let (Ok(t), Some(ours)) = (&torch, auto_seconds)
-            && let Some(theirs) = t["seconds"][shape.name].as_f64()
+        if let (Some(t), Some(ours)) = (&torch, auto_seconds)
+            && !theirs.is_empty()
         {
-            json["torch_seconds"] = theirs.into();
-            json["torch_gflops"] = (shape.flop() / theirs / 1e9).into();
-            json["torch_version"] = t["torch"].clone();
-            json["speedup_vs_torch"] = (theirs / ours).into();
+            let best = theirs.iter().copied().fold(f64::INFINITY, f64::min);
+            json["torch_seconds"] = best.into();
+            json["torch_median_seconds"] = median(theirs).into();
+            json["torch_gflops"] = (shape.flop() / best / 1e9).into();
+            json["torch_version"] = t.version.clone();
+            json["speedup_vs_torch"] = (best / ours).into();
         }
         println!("{json}");
     }

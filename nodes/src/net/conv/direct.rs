@@ -106,59 +106,110 @@ const CB: usize = 8;
 /// wp, lanes) with `lanes` = min(CB, c_in) (an input of fewer channels, such
 /// as an image's 3, is stored without empty lanes), the lanes of a short
 /// last group past `c_in` unspecified (never read), with slack after it so
-/// a microkernel call past the end of a row reads inside the buffer.
+/// a microkernel call past the end of a row reads inside the buffer. Holds
+/// the padded rows from `y0` on (all of them, or a band of them).
 struct Blocked {
     data: Pooled,
     wp: usize,
     groups: usize,
     lanes: usize,
+    y0: usize,
 }
 
-/// `x` (c_in, height, width) as a [`Blocked`] padded input for `g`.
+/// Values per padded row of a [`Blocked`] input for `g` (all groups).
+fn blocked_row_len(g: &Geometry) -> usize {
+    g.c_in.div_ceil(CB) * (g.width + 2 * g.pad[1]) * CB.min(g.c_in)
+}
+
+/// `x` (c_in, height, width) as a [`Blocked`] padded input for `g`, every
+/// row, rows in parallel.
 fn pad_blocked(x: &[f32], g: &Geometry) -> Blocked {
-    let (hp, wp) = (g.height + 2 * g.pad[0], g.width + 2 * g.pad[1]);
-    let groups = g.c_in.div_ceil(CB);
+    let hp = g.height + 2 * g.pad[0];
+    let mut padded = blocked_buffer(g, 0..hp);
+    let row = blocked_row_len(g);
+    padded.data[..hp * row]
+        .par_chunks_mut(row)
+        .enumerate()
+        .for_each(|(y, dst)| fill_blocked_row(x, g, y, dst));
+    padded
+}
+
+/// Padded rows `rows` of `x` as a [`Blocked`] input, on this thread.
+fn pad_blocked_rows(x: &[f32], g: &Geometry, rows: std::ops::Range<usize>) -> Blocked {
+    let mut padded = blocked_buffer(g, rows.clone());
+    let row = blocked_row_len(g);
+    for (y, dst) in rows.zip(padded.data.chunks_exact_mut(row)) {
+        fill_blocked_row(x, g, y, dst);
+    }
+    padded
+}
+
+/// An unfilled [`Blocked`] buffer for padded rows `rows`, with its slack
+/// zeroed.
+fn blocked_buffer(g: &Geometry, rows: std::ops::Range<usize>) -> Blocked {
     let lanes = CB.min(g.c_in);
     let slack = (PX * g.stride[1] + (g.kw - 1) * g.dilation[1] + 1) * lanes;
-    let row_group = groups * wp * lanes;
-    let mut data = take_buffer(hp * row_group + slack);
-    let plane = g.height * g.width;
-    let (top, left) = (g.pad[0], g.pad[1]);
-    let avx2 = available();
-    // Only the border is zeroed: the buffer is reused. Rows in parallel.
-    let (head, body) = data.split_at_mut(top * row_group);
-    head.fill(0.0);
-    let (body, tail) = body.split_at_mut(g.height * row_group);
-    tail.fill(0.0);
-    body.par_chunks_mut(row_group)
-        .enumerate()
-        .for_each(|(y, row)| {
-            for (group, dst) in row.chunks_exact_mut(wp * lanes).enumerate() {
-                let c0 = group * CB;
-                let n = CB.min(g.c_in - c0);
-                dst[..left * lanes].fill(0.0);
-                dst[(left + g.width) * lanes..].fill(0.0);
-                let body = &mut dst[left * lanes..(left + g.width) * lanes];
-                let rows = |c: usize| &x[(c0 + c) * plane + y * g.width..][..g.width];
-                if n == CB && avx2 {
-                    let rows: [&[f32]; CB] = std::array::from_fn(rows);
-                    // SAFETY: `available` checked AVX2; `body` holds
-                    // width pixels of CB values.
-                    unsafe { interleave8_avx2(rows, body) };
-                    continue;
-                }
-                for c in 0..n {
-                    for (px, &v) in body.chunks_exact_mut(lanes).zip(rows(c)) {
-                        px[c] = v;
-                    }
-                }
-            }
-        });
+    let len = rows.len() * blocked_row_len(g);
+    let mut data = take_buffer(len + slack);
+    data[len..].fill(0.0);
     Blocked {
         data,
-        wp,
-        groups,
+        wp: g.width + 2 * g.pad[1],
+        groups: g.c_in.div_ceil(CB),
         lanes,
+        y0: rows.start,
+    }
+}
+
+/// Padded row `y` of `x` (all groups) into `dst`: zeros in the border,
+/// the image's channels interleaved in groups of [`CB`] inside. Every value
+/// is written (the buffers are reused).
+fn fill_blocked_row(x: &[f32], g: &Geometry, y: usize, dst: &mut [f32]) {
+    let (top, left) = (g.pad[0], g.pad[1]);
+    if y < top || y >= top + g.height {
+        dst.fill(0.0);
+        return;
+    }
+    let y = y - top;
+    let lanes = CB.min(g.c_in);
+    let wp = g.width + 2 * left;
+    let plane = g.height * g.width;
+    for (group, dst) in dst.chunks_exact_mut(wp * lanes).enumerate() {
+        let c0 = group * CB;
+        let n = CB.min(g.c_in - c0);
+        dst[..left * lanes].fill(0.0);
+        dst[(left + g.width) * lanes..].fill(0.0);
+        let body = &mut dst[left * lanes..(left + g.width) * lanes];
+        let rows = |c: usize| &x[(c0 + c) * plane + y * g.width..][..g.width];
+        if n == CB && available() {
+            let rows: [&[f32]; CB] = std::array::from_fn(rows);
+            // SAFETY: `available` checked AVX2; `body` holds width
+            // pixels of CB values.
+            unsafe { interleave8_avx2(rows, body) };
+            continue;
+        }
+        match n {
+            1 => interleave_short::<1>(std::array::from_fn(rows), body, lanes),
+            2 => interleave_short::<2>(std::array::from_fn(rows), body, lanes),
+            3 => interleave_short::<3>(std::array::from_fn(rows), body, lanes),
+            4 => interleave_short::<4>(std::array::from_fn(rows), body, lanes),
+            5 => interleave_short::<5>(std::array::from_fn(rows), body, lanes),
+            6 => interleave_short::<6>(std::array::from_fn(rows), body, lanes),
+            7 => interleave_short::<7>(std::array::from_fn(rows), body, lanes),
+            _ => interleave_short::<8>(std::array::from_fn(rows), body, lanes),
+        }
+    }
+}
+
+/// `dst[stride·x + c] = rows[c][x]` for the N channels of a group (an
+/// image's 3, or a short last group), pixel by pixel: the channel loop
+/// unrolled (a loop per channel over strided stores was a tenth of the
+/// first layer's time).
+fn interleave_short<const N: usize>(rows: [&[f32]; N], dst: &mut [f32], stride: usize) {
+    for (x, px) in dst.chunks_exact_mut(stride).enumerate() {
+        for c in 0..N {
+            px[c] = rows[c][x];
+        }
     }
 }
 
@@ -519,6 +570,13 @@ unsafe fn weight_kernel_avx2(
     unreachable!("the direct kernel is chosen only on x86-64 with AVX2")
 }
 
+thread_local! {
+    /// One output row's sums (pixel block, pixel, lane) of
+    /// [`conv2d_direct`], reused from job to job: a fresh zeroed row per
+    /// job wrote as many values as the whole output.
+    static ROW: std::cell::RefCell<Vec<[[f32; CO_BLOCK]; PX]>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// Input channels per pass over an output row (4 groups): their weights
 /// (c·kh·kw·16 values, 18 KiB for 3x3) stay in L1 while the row's pixel
 /// blocks use them.
@@ -535,72 +593,149 @@ pub(super) fn conv2d_direct(
     let out_plane = g.out_h * g.out_w;
     let len = g.batch * g.c_out * out_plane;
     // Not zeroed: every value is written exactly once below (each job
-    // writes its block's channels of one output row, every column).
+    // writes its blocks' channels of its output rows, every column).
     let mut out: Vec<f32> = Vec::with_capacity(len);
     let blocks = g.c_out.div_ceil(CO_BLOCK);
     let in_image = g.c_in * g.height * g.width;
-    let taps = g.kh * g.kw;
-    let row_blocks = g.out_w.div_ceil(PX);
-    let avx2 = available();
-    for b in 0..g.batch {
-        let padded = pad_blocked(&input[b * in_image..][..in_image], g);
-        // SAFETY: the offset is inside the capacity (image b's planes).
-        let dst_addr = unsafe { out.as_mut_ptr().add(b * g.c_out * out_plane) } as usize;
-        (0..blocks * g.out_h).into_par_iter().for_each(|job| {
-            let (blk, oy) = (job / g.out_h, job % g.out_h);
-            let weights = &packed[blk * g.c_in * taps * CO_BLOCK..][..g.c_in * taps * CO_BLOCK];
-            let lanes = CO_BLOCK.min(g.c_out - blk * CO_BLOCK);
-            // The row's sums: pixel block, pixel, lane.
-            let mut row = vec![[[0.0f32; CO_BLOCK]; PX]; row_blocks];
-            for ci0 in (0..g.c_in).step_by(CI_CHUNK) {
-                let ci1 = (ci0 + CI_CHUNK).min(g.c_in);
-                let w = &weights[ci0 * taps * CO_BLOCK..ci1 * taps * CO_BLOCK];
-                for (rb, tile) in row.iter_mut().enumerate() {
-                    // SAFETY: `suits` checked AVX2 and FMA; the kernel reads
-                    // `PX` pixels of each padded row from this block's
-                    // first, inside the buffer thanks to its slack.
-                    unsafe { kernel_avx2(&padded, w, g, ci0..ci1, oy, rb * PX, tile) };
+    let image = |b: usize| &input[b * in_image..][..in_image];
+    // Image b's planes (inside the capacity).
+    let base = out.as_mut_ptr() as usize;
+    let planes = |b: usize| base + b * g.c_out * out_plane * std::mem::size_of::<f32>();
+    match band_rows(g) {
+        // Bands of output rows: a job blocks the input rows its band reads
+        // into a buffer that stays in L2, then runs every channel block on
+        // it (the whole image blocked first went out to memory and came
+        // back once per block: a tenth of a stride-2 3x3's time).
+        Some(band) => {
+            let bands = g.out_h.div_ceil(band);
+            (0..g.batch * bands).into_par_iter().for_each(|job| {
+                let (b, k) = (job / bands, job % bands);
+                let rows = k * band..((k + 1) * band).min(g.out_h);
+                let y0 = rows.start * g.stride[0];
+                let y1 = (rows.end - 1) * g.stride[0] + (g.kh - 1) * g.dilation[0] + 1;
+                let padded = pad_blocked_rows(image(b), g, y0..y1);
+                for blk in 0..blocks {
+                    for oy in rows.clone() {
+                        output_row(&padded, packed, bias, g, blk, oy, planes(b));
+                    }
                 }
+            });
+        }
+        None => {
+            for b in 0..g.batch {
+                let padded = pad_blocked(image(b), g);
+                let dst = planes(b);
+                // The blocks of one output row in a row: they read the same
+                // input rows, which stay in L2 from one block to the next.
+                (0..blocks * g.out_h).into_par_iter().for_each(|job| {
+                    let (blk, oy) = (job % blocks, job / blocks);
+                    output_row(&padded, packed, bias, g, blk, oy, dst);
+                });
             }
-            let dst = dst_addr as *mut f32;
-            // Full runs of 8 pixels by 8x8 transposes, the rest below.
-            let done = if avx2 {
-                let sums = row.as_flattened().as_flattened();
-                let co0 = blk * CO_BLOCK;
-                // SAFETY: AVX2 checked; channels co0 .. co0 + lanes < c_out,
-                // row oy, columns < out_w / 8 · 8 of this image's planes,
-                // this job's own (block, row).
-                unsafe {
-                    store_transposed_avx2(
-                        sums,
-                        lanes,
-                        bias.map(|b| &b[co0..co0 + lanes]),
-                        dst.add(co0 * out_plane + oy * g.out_w),
-                        out_plane,
-                        g.out_w,
-                    )
-                }
-            } else {
-                0
-            };
-            for lane in 0..lanes {
-                let co = blk * CO_BLOCK + lane;
-                let add = bias.map_or(0.0, |b| b[co]);
-                let sums = row.as_flattened();
-                for (x, px) in sums.iter().enumerate().take(g.out_w).skip(done) {
-                    // SAFETY: channel `co` < c_out, row oy, column x <
-                    // out_w of this image's planes; each job owns its
-                    // (block, row), so writes are disjoint.
-                    unsafe { *dst.add(co * out_plane + oy * g.out_w + x) = px[lane] + add };
-                }
-            }
-        });
+        }
     }
     // SAFETY: the jobs wrote all `len` values (every image, channel block,
     // channel of the block, output row and column), and f32 has no invalid
     // bit patterns.
     unsafe { out.set_len(len) };
     out
+}
+
+/// Bytes of blocked input rows a band of [`conv2d_direct`] holds at most:
+/// with the weights of a block, well inside a 512 KiB L2.
+const BAND_BYTES: usize = 384 << 10;
+
+/// Output rows per band where banding suits `g`: as many as fit
+/// [`BAND_BYTES`] of input rows, at most a quarter of the image (work for
+/// both threads), and `None` where the bands' overlapping input rows would
+/// block more than 1.25 times the input (large rows, stride 1).
+pub(super) fn band_rows(g: &Geometry) -> Option<usize> {
+    let row = blocked_row_len(g) * std::mem::size_of::<f32>();
+    let span = (g.kh - 1) * g.dilation[0] + 1;
+    let s = g.stride[0];
+    let fit = BAND_BYTES / row.max(1);
+    if fit < span {
+        return None;
+    }
+    let band = ((fit - span) / s + 1).min(g.out_h.div_ceil(4)).max(1);
+    let read = (band - 1) * s + span;
+    (read * 4 <= band * s * 5).then_some(band)
+}
+
+/// Output row `oy` of channel block `blk` into the planes of one image
+/// at address `planes`, from `padded` (which holds the rows it reads).
+fn output_row(
+    padded: &Blocked,
+    packed: &[f32],
+    bias: Option<&[f32]>,
+    g: &Geometry,
+    blk: usize,
+    oy: usize,
+    planes: usize,
+) {
+    let taps = g.kh * g.kw;
+    let out_plane = g.out_h * g.out_w;
+    let row_blocks = g.out_w.div_ceil(PX);
+    let weights = &packed[blk * g.c_in * taps * CO_BLOCK..][..g.c_in * taps * CO_BLOCK];
+    let lanes = CO_BLOCK.min(g.c_out - blk * CO_BLOCK);
+    ROW.with_borrow_mut(|row| {
+        // The row's sums: pixel block, pixel, lane (this thread's buffer;
+        // the first channel chunk overwrites it).
+        if row.len() < row_blocks {
+            row.resize(row_blocks, [[0.0; CO_BLOCK]; PX]);
+        }
+        let row = &mut row[..row_blocks];
+        for ci0 in (0..g.c_in).step_by(CI_CHUNK) {
+            let ci1 = (ci0 + CI_CHUNK).min(g.c_in);
+            let w = &weights[ci0 * taps * CO_BLOCK..ci1 * taps * CO_BLOCK];
+            for (rb, tile) in row.iter_mut().enumerate() {
+                let (cis, fresh, ox) = (ci0..ci1, ci0 == 0, rb * PX);
+                // SAFETY: `suits` checked AVX2 and FMA; the kernel reads
+                // `PX` pixels of each padded row from this block's first,
+                // inside the buffer thanks to its slack, of rows `padded`
+                // holds; the channel count is the one dispatched on.
+                unsafe {
+                    match (g.c_in % CB, g.c_in) {
+                        (0, _) => kernel_avx2::<CB>(padded, w, g, cis, oy, ox, tile, fresh),
+                        (_, 3) => kernel_avx2::<3>(padded, w, g, cis, oy, ox, tile, fresh),
+                        _ => kernel_avx2::<0>(padded, w, g, cis, oy, ox, tile, fresh),
+                    }
+                };
+            }
+        }
+        let dst = planes as *mut f32;
+        // Full runs of 8 pixels by 8x8 transposes, the rest below.
+        let done = if available() {
+            let sums = row.as_flattened().as_flattened();
+            let co0 = blk * CO_BLOCK;
+            // SAFETY: AVX2 checked; channels co0 .. co0 + lanes < c_out,
+            // row oy, columns < out_w / 8 · 8 of this image's planes, this
+            // job's own (block, row).
+            unsafe {
+                store_transposed_avx2(
+                    sums,
+                    lanes,
+                    bias.map(|b| &b[co0..co0 + lanes]),
+                    dst.add(co0 * out_plane + oy * g.out_w),
+                    out_plane,
+                    g.out_w,
+                )
+            }
+        } else {
+            0
+        };
+        for lane in 0..lanes {
+            let co = blk * CO_BLOCK + lane;
+            let add = bias.map_or(0.0, |b| b[co]);
+            let sums = row.as_flattened();
+            for (x, px) in sums.iter().enumerate().take(g.out_w).skip(done) {
+                // SAFETY: channel `co` < c_out, row oy, column x < out_w of
+                // this image's planes; each job owns its (block, row), so
+                // writes are disjoint.
+                unsafe { *dst.add(co * out_plane + oy * g.out_w + x) = px[lane] + add };
+            }
+        }
+    });
 }
 
 /// Writes `sums` (pixel, 16 lanes) of one output row as channel rows:
@@ -657,16 +792,19 @@ unsafe fn store_transposed_avx2(
     unreachable!("AVX2 is checked before")
 }
 
-/// `tile[p][lane]` += Σ over the channels `cis` (a run of whole groups of
+/// `tile[p][lane]` = Σ over the channels `cis` (a run of whole groups of
 /// [`CB`], the last one possibly short) and the taps of the input under
 /// output pixel (oy, ox0 + p) times the packed weight of channel `lane` of
-/// the block (`weights` starts at channel `cis.start`).
+/// the block (`weights` starts at channel `cis.start`), plus `tile`'s
+/// values unless `fresh`. Every group has `N` channels where `N` > 0 (the
+/// channel loop unrolled), else the last may be short.
 ///
 /// # Safety
-/// The CPU has AVX2 and FMA; `weights` holds the packed weights of `cis`.
+/// The CPU has AVX2 and FMA; `weights` holds the packed weights of `cis`;
+/// every group of `cis` has `N` channels if `N` > 0.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn kernel_avx2(
+unsafe fn kernel_avx2<const N: usize>(
     x: &Blocked,
     weights: &[f32],
     g: &Geometry,
@@ -674,6 +812,7 @@ unsafe fn kernel_avx2(
     oy: usize,
     ox0: usize,
     tile: &mut [[f32; CO_BLOCK]; PX],
+    fresh: bool,
 ) {
     use std::arch::x86_64::*;
     // SAFETY: the caller guarantees AVX2 and FMA and that every address
@@ -688,14 +827,20 @@ unsafe fn kernel_avx2(
         let base = x.data.as_ptr();
         let mut w = weights.as_ptr();
         let mut acc = [[_mm256_setzero_ps(); 2]; PX];
-        for (a, t) in acc.iter_mut().zip(tile.iter()) {
-            a[0] = _mm256_loadu_ps(t.as_ptr());
-            a[1] = _mm256_loadu_ps(t.as_ptr().add(8));
+        if !fresh {
+            for (a, t) in acc.iter_mut().zip(tile.iter()) {
+                a[0] = _mm256_loadu_ps(t.as_ptr());
+                a[1] = _mm256_loadu_ps(t.as_ptr().add(8));
+            }
         }
         for group in (cis.start / CB)..cis.end.div_ceil(CB) {
-            let n = CB.min(cis.end - group * CB);
+            let n = if N > 0 {
+                N
+            } else {
+                CB.min(cis.end - group * CB)
+            };
             for i in 0..g.kh {
-                let y = oy * g.stride[0] + i * dy;
+                let y = oy * g.stride[0] + i * dy - x.y0;
                 let row = base.add((y * x.groups + group) * row_values + ox0 * sx);
                 for j in 0..g.kw {
                     let px = row.add(j * dx);
@@ -720,7 +865,7 @@ unsafe fn kernel_avx2(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel_avx2(
+unsafe fn kernel_avx2<const N: usize>(
     _x: &Blocked,
     _weights: &[f32],
     _g: &Geometry,
@@ -728,6 +873,7 @@ unsafe fn kernel_avx2(
     _oy: usize,
     _ox0: usize,
     _tile: &mut [[f32; CO_BLOCK]; PX],
+    _fresh: bool,
 ) {
     unreachable!("the direct kernel is chosen only on x86-64 with AVX2")
 }

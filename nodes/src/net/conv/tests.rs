@@ -31,6 +31,7 @@ fn fast_conv_matches_burn() {
         ([1, 9, 13, 17], 16, 3, 1, 1, 1, true),
         ([2, 5, 11, 7], 20, 3, 1, 1, 1, false),
         ([1, 3, 23, 29], 32, 7, 2, 3, 1, true),
+        ([1, 8, 40, 12], 16, 3, 1, 1, 1, true), // stride 1 in bands
         ([1, 6, 14, 19], 37, 3, 2, 1, 1, true),
         ([1, 4, 15, 13], 8, 3, 1, 2, 2, true),
         ([1, 12, 9, 10], 24, 1, 2, 0, 1, true),
@@ -336,4 +337,36 @@ fn direct_weight_gradient_matches_gemm() {
             1e-5,
         );
     }
+}
+
+/// The direct kernel's bands: the network's stride-2 encoder layers and a
+/// long stride-1 image run in bands of output rows, a stride-1 3x3 on
+/// short images or with rows too large for L2 blocks the whole image (its
+/// bands would block more than 1.25 times the input).
+#[test]
+fn direct_bands_where_they_pay() {
+    let g = |c_in, height, width, c_out, k: usize, stride| {
+        let out = |n: usize| (n + 2 * (k / 2) - k) / stride + 1;
+        Geometry {
+            batch: 1,
+            c_in,
+            height,
+            width,
+            c_out,
+            kh: k,
+            kw: k,
+            stride: [stride, stride],
+            dilation: [1, 1],
+            pad: [k / 2, k / 2],
+            out_h: out(height),
+            out_w: out(width),
+        }
+    };
+    let bands = super::direct::band_rows;
+    assert_eq!(bands(&g(3, 384, 512, 32, 7, 2)), Some(29));
+    assert_eq!(bands(&g(32, 192, 256, 64, 3, 2)), Some(5));
+    assert_eq!(bands(&g(8, 40, 12, 16, 3, 1)), Some(10));
+    assert_eq!(bands(&g(32, 192, 256, 32, 3, 1)), Some(9));
+    assert_eq!(bands(&g(8, 12, 10, 6, 3, 1)), None);
+    assert_eq!(bands(&g(300, 40, 50, 3, 3, 1)), None);
 }
