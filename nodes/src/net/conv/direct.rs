@@ -1,8 +1,10 @@
 //! A direct convolution kernel for x86-64 with AVX2 and FMA, chosen at run
 //! time (`is_x86_feature_detected!`); other CPUs use the im2col + GEMM path.
 //!
-//! No im2col matrix: the input is copied once into a zero-padded buffer in
-//! groups of 8 channels (each pixel's 8 channels adjacent), and a
+//! No im2col matrix: the input is copied into a zero-padded buffer in
+//! groups of 8 channels (each pixel's 8 channels adjacent; per band of
+//! output rows the input rows the band reads, where those fit L2 and
+//! overlap little, else the whole image at once), and a
 //! register-blocked microkernel computes 6 output pixels of one row times
 //! 16 output channels (12 ymm accumulators) by broadcasting one input
 //! value per pixel and multiplying it with two vectors of packed weights,
@@ -10,10 +12,12 @@
 //! broadcast are 6 consecutive pixels' 48 values. The weights are packed
 //! once per call as `[channel block][group][kh][kw][channel][16]` (zero
 //! past `c_out`), which is c_out·c_in·kh·kw values, about 1/(2·pixels) of
-//! the call's arithmetic. Work is split over (channel block, output row)
-//! pairs; a job's sums (pixel, 16 channels) go to the NCHW output by 8x8
-//! transposes in registers, 8 pixels of 8 channels per store (the scalar
-//! scatter into 16 planes cost up to a quarter of a 64-channel 3x3's time).
+//! the call's arithmetic. Work is split over bands (a job blocks its rows,
+//! then runs every channel block over them) or, for the whole image, over
+//! (channel block, output row) pairs; a job's sums (pixel, 16 channels) go
+//! to the NCHW output by 8x8 transposes in registers, 8 pixels of 8
+//! channels per store (the scalar scatter into 16 planes cost up to a
+//! quarter of a 64-channel 3x3's time).
 //!
 //! Machines with AVX-512 run this AVX2 kernel too (a 16-lane variant is
 //! the next step where such a machine is at hand to measure it).
