@@ -1,6 +1,7 @@
 //! Materials of the world: solid (3D) procedural patterns with
 //! natural-image statistics at several scales — fractal noise, stripes,
-//! bricks, cells, checkers, dot grids, near-uniform paint and mixtures —
+//! bricks, cells, checkers, dot grids, sparse speckle, near-uniform paint
+//! and mixtures —
 //! under a fine multiplicative grain down to the pixel, plus a Blinn–Phong specular lobe.
 //!
 //! Every pattern is band-limited by the pixel footprint (the world size of
@@ -67,6 +68,18 @@ enum Pattern {
         dot: V,
         spacing: f64,
         radius: f64,
+    },
+    /// Sparse dots at random places and sizes on a near-uniform ground
+    /// (terrazzo, concrete, gravel, carpet): spheres jittered one per cell
+    /// of a lattice, kept inside their cell, present with `density`; a
+    /// surface cuts them into disks of many sizes.
+    Speckle {
+        ground: V,
+        dot: V,
+        spacing: f64,
+        radius: f64,
+        density: f64,
+        seed: u64,
     },
     Plain {
         color: V,
@@ -143,18 +156,18 @@ impl Pattern {
             };
         }
         match (kind * 100.0) as u32 {
-            0..=29 => Pattern::Noise {
+            0..=25 => Pattern::Noise {
                 colors: [base, variant(rng, &base), natural_color(rng)],
                 freq: 1.0 / period(rng),
                 seed: rng.next_u64(),
             },
-            30..=41 => Pattern::Stripes {
+            26..=37 => Pattern::Stripes {
                 colors: [base, variant(rng, &base)],
                 freq: 1.0 / period(rng),
                 warp: rng.range(0.0, 0.5),
                 seed: rng.next_u64(),
             },
-            42..=55 => {
+            38..=51 => {
                 let w = period(rng).max(scale * 0.03);
                 let mortar = natural_color(rng);
                 Pattern::Bricks {
@@ -165,22 +178,41 @@ impl Pattern {
                     seed: rng.next_u64(),
                 }
             }
-            56..=69 => Pattern::Cells {
+            52..=65 => Pattern::Cells {
                 palette: [base, variant(rng, &base), variant(rng, &base)],
                 size: period(rng),
                 seed: rng.next_u64(),
             },
-            70..=77 => Pattern::Checker {
+            66..=73 => Pattern::Checker {
                 colors: [base, variant(rng, &base)],
                 size: period(rng),
             },
-            78..=85 => {
+            74..=80 => {
                 let spacing = period(rng).max(scale * 0.02);
                 Pattern::Dots {
                     ground: base,
                     dot: natural_color(rng),
                     spacing,
                     radius: spacing * rng.range(0.15, 0.4),
+                }
+            }
+            81..=90 => {
+                // Dots a few pixels apart at table and room distances, a
+                // tenth to a third of their spacing across, darker than
+                // the ground or (less often) another colour.
+                let spacing = scale * 10f64.powf(rng.range(-2.3, -1.0));
+                let dot = if rng.unit() < 0.7 {
+                    base * rng.range(0.3, 0.75)
+                } else {
+                    natural_color(rng)
+                };
+                Pattern::Speckle {
+                    ground: base,
+                    dot,
+                    spacing,
+                    radius: spacing * rng.range(0.1, 0.3),
+                    density: rng.range(0.25, 0.9),
+                    seed: rng.next_u64(),
                 }
             }
             _ => Pattern::Plain {
@@ -284,6 +316,40 @@ impl Pattern {
                     + (1.0 - r) * (PI * radius * radius / (spacing * spacing)).min(1.0);
                 ground.lerp(dot, cover)
             }
+            Pattern::Speckle {
+                ground,
+                dot,
+                spacing,
+                radius,
+                density,
+                seed,
+            } => {
+                let cell = (q / *spacing).map(f64::floor);
+                let h = lattice_hash(*seed, &cell);
+                // Sizes 0.5-1.5x the radius; centres a largest radius in
+                // from the cell's faces, so only this cell's dot can cover q.
+                let size = radius * (0.5 + unit_f64(mix64(h ^ 3)));
+                let margin = 1.5 * radius / spacing;
+                let jitter = |k: u64| margin + (1.0 - 2.0 * margin) * unit_f64(mix64(h ^ k));
+                let centre = (cell + V::new(jitter(4), jitter(5), jitter(6))) * *spacing;
+                // A dot under the footprint spreads over it with its own
+                // share of the colour, as a pixel filter spreads it: the
+                // ball `band` blurs over `half` has the volume 4/3 pi
+                // half (half^2 + 0.6 fp^2), the dot's 4/3 pi size^3, and a
+                // surface cuts either with its volume share.
+                let spot = if unit_f64(h) < *density {
+                    let half = size.max(fp);
+                    band((q - centre).norm(), half, fp) * size.powi(3)
+                        / (half * (half * half + 0.6 * fp * fp))
+                } else {
+                    0.0
+                };
+                // Unresolved, the mean cover: a plane cuts a field of
+                // spheres with its volume fraction (E[(0.5 + U)^3] = 1.25).
+                let mean = density * 4.0 / 3.0 * PI * 1.25 * (radius / spacing).powi(3);
+                let r = resolved(*spacing, fp);
+                ground.lerp(dot, r * spot + (1.0 - r) * mean.min(1.0))
+            }
             Pattern::Plain { color, seed } => color * (0.93 + 0.14 * fbm(*q, 0.5, *seed, fp)),
             Pattern::Mix { a, b, freq, seed } => {
                 let m = smoothstep(0.4, 0.6, fbm(*q, *freq, *seed, fp));
@@ -291,6 +357,15 @@ impl Pattern {
             }
         }
     }
+}
+
+/// A hash of the lattice cell whose corner is `c` (integer coordinates).
+fn lattice_hash(seed: u64, c: &V) -> u64 {
+    mix64(
+        seed ^ (c.x as i64 as u64).wrapping_mul(0x8CB9_2BA7_2F3D_8DD7)
+            ^ (c.y as i64 as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
+            ^ (c.z as i64 as u64).wrapping_mul(0xA076_1D64_78BD_642F),
+    )
 }
 
 /// Worley noise on the unit lattice: the nearest feature point's cell hash
@@ -302,11 +377,7 @@ fn worley(p: &V, seed: u64) -> (u64, f64) {
         for dy in -1..=1 {
             for dx in -1..=1 {
                 let c = base + V::new(dx as f64, dy as f64, dz as f64);
-                let h = mix64(
-                    seed ^ (c.x as i64 as u64).wrapping_mul(0x8CB9_2BA7_2F3D_8DD7)
-                        ^ (c.y as i64 as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
-                        ^ (c.z as i64 as u64).wrapping_mul(0xA076_1D64_78BD_642F),
-                );
+                let h = lattice_hash(seed, &c);
                 let f = c + V::new(unit_f64(h), unit_f64(mix64(h ^ 1)), unit_f64(mix64(h ^ 2)));
                 let d = (f - p).norm();
                 if d < d1 {
@@ -588,6 +659,41 @@ mod tests {
             "rms error to the footprint's mean: taps {taps_err:.4}, isotropic {iso_err:.4} \
              (detail across the view {detail:.4})"
         );
+    }
+
+    /// Speckle covers the same share of a surface at every scale: dots
+    /// resolved, dots under the footprint (spread over it) and the whole
+    /// pattern unresolved (its mean).
+    #[test]
+    fn speckle_keeps_its_cover_at_every_scale() {
+        let (spacing, radius, density) = (0.01, 0.001, 0.6);
+        let speckle = Pattern::Speckle {
+            ground: V::zeros(),
+            dot: V::repeat(1.0),
+            spacing,
+            radius,
+            density,
+            seed: 7,
+        };
+        let expected = density * 4.0 / 3.0 * PI * 1.25 * (radius / spacing).powi(3);
+        let mut rng = SplitMix64::new(13);
+        let points: Vec<V> = (0..200_000)
+            .map(|_| {
+                V::new(
+                    rng.range(0.0, 2.0),
+                    rng.range(0.0, 2.0),
+                    rng.range(0.0, 0.05),
+                )
+            })
+            .collect();
+        for fp in [radius / 20.0, 1.5 * radius, 100.0 * spacing] {
+            let cover =
+                points.iter().map(|q| speckle.eval(q, fp).x).sum::<f64>() / points.len() as f64;
+            assert!(
+                (cover / expected - 1.0).abs() < 0.1,
+                "footprint {fp}: cover {cover:.5}, expected {expected:.5}"
+            );
+        }
     }
 
     #[test]

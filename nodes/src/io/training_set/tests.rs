@@ -342,6 +342,10 @@ fn samples_are_cropped_and_the_world_mixes_in() {
         ("augment", ParamValue::Bool(true)),
         ("crop_width", ParamValue::Int(24)),
         ("crop_height", ParamValue::Int(16)),
+        // A 24x16 window of a 640x480 world render rarely keeps two
+        // neighbours' views of it inside (the stream redraws up to 32
+        // times): a seed whose world sample has a usable draw.
+        ("seed", ParamValue::Int(1)),
     ])
     .unwrap();
     // samples = 0: the 3 DTU pairs once, and as many world samples.
