@@ -47,11 +47,13 @@ enum Pattern {
         warp: f64,
         seed: u64,
     },
+    /// Bricks, tiles or (long and thin, rows at random offsets) planks.
     Bricks {
         brick: V,
         mortar: V,
         size: (f64, f64),
         joint: f64,
+        planks: bool,
         seed: u64,
     },
     Cells {
@@ -170,11 +172,20 @@ impl Pattern {
             38..=51 => {
                 let w = period(rng).max(scale * 0.03);
                 let mortar = natural_color(rng);
+                // A third are floorboards: 4-12 times as long as wide, each
+                // row shifted at random.
+                let planks = rng.unit() < 0.33;
+                let aspect = if planks {
+                    1.0 / rng.range(4.0, 12.0)
+                } else {
+                    rng.range(0.3, 0.6)
+                };
                 Pattern::Bricks {
                     brick: base,
                     mortar: variant(rng, &mortar),
-                    size: (w, w * rng.range(0.3, 0.6)),
-                    joint: w * rng.range(0.03, 0.08),
+                    size: (w, w * aspect),
+                    joint: w * aspect * rng.range(0.06, 0.16),
+                    planks,
                     seed: rng.next_u64(),
                 }
             }
@@ -247,10 +258,13 @@ impl Pattern {
                 mortar,
                 size,
                 joint,
+                planks,
                 seed,
             } => {
                 let row = (q.z / size.1).floor();
-                let shift = if (row as i64).rem_euclid(2) == 1 {
+                let shift = if *planks {
+                    unit_f64(mix64(seed ^ 0xB0A2D ^ (row as i64 as u64)))
+                } else if (row as i64).rem_euclid(2) == 1 {
                     0.5
                 } else {
                     0.0

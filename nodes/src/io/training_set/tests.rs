@@ -334,34 +334,20 @@ fn weights_share_the_samples_and_the_list_is_seeded() {
 #[test]
 fn samples_are_cropped_and_the_world_mixes_in() {
     let dir = dtu_fixture();
-    let set = open(&[
-        ("dtu", path(dir.path())),
-        ("dtu_scans", strs(&["scan1"])),
-        ("dtu_lights", ParamValue::FloatList(vec![0.0])),
-        ("world_weight", ParamValue::Float(1.0)),
-        ("augment", ParamValue::Bool(true)),
-        ("crop_width", ParamValue::Int(24)),
-        ("crop_height", ParamValue::Int(16)),
-        // A 24x16 window of a 640x480 world render rarely keeps two
-        // neighbours' views of it inside (the stream redraws up to 32
-        // times): a seed whose world sample has a usable draw.
-        ("seed", ParamValue::Int(1)),
-    ])
-    .unwrap();
-    // samples = 0: the 3 DTU pairs once, and as many world samples.
-    assert_eq!(set.keys.len(), 6);
-    let world = set
-        .keys
-        .iter()
-        .position(|k| k.name.starts_with("world-"))
-        .unwrap();
-    let dtu = set
-        .keys
-        .iter()
-        .position(|k| k.name.starts_with("dtu-"))
-        .unwrap();
-    for k in [world, dtu] {
-        let (views, depth) = load(&set, k);
+    let open_seed = |seed: i64| {
+        open(&[
+            ("dtu", path(dir.path())),
+            ("dtu_scans", strs(&["scan1"])),
+            ("dtu_lights", ParamValue::FloatList(vec![0.0])),
+            ("world_weight", ParamValue::Float(1.0)),
+            ("augment", ParamValue::Bool(true)),
+            ("crop_width", ParamValue::Int(24)),
+            ("crop_height", ParamValue::Int(16)),
+            ("seed", ParamValue::Int(seed)),
+        ])
+        .unwrap()
+    };
+    let check = |set: &TrainingSet, k: usize, (views, depth): (ViewSet, DepthMap)| {
         assert_eq!(views.neighbours.len(), 2);
         for v in views.all() {
             assert_eq!(
@@ -373,7 +359,38 @@ fn samples_are_cropped_and_the_world_mixes_in() {
         }
         assert_eq!((depth.width, depth.height), (24, 16));
         assert!(depth.data.iter().any(|&z| z > 0.0));
+    };
+    let set = open_seed(0);
+    // samples = 0: the 3 DTU pairs once, and as many world samples.
+    assert_eq!(set.keys.len(), 6);
+    let dtu = set
+        .keys
+        .iter()
+        .position(|k| k.name.starts_with("dtu-"))
+        .unwrap();
+    check(&set, dtu, load(&set, dtu));
+    // A 24x16 window of a 640x480 world render often keeps no two
+    // neighbours' views of it inside, and a sample gives up after 32
+    // draws: the first world sample that has a usable draw, over a few
+    // seeds (any other error fails).
+    let mut loaded = false;
+    'seeds: for seed in 0..8 {
+        let set = open_seed(seed);
+        for k in (0..set.keys.len()).filter(|&k| set.keys[k].name.starts_with("world-")) {
+            match set.sample(k, 7) {
+                Ok(sample) => {
+                    check(&set, k, sample);
+                    loaded = true;
+                    break 'seeds;
+                }
+                Err(e) => assert!(e.to_string().contains("no usable scene"), "{e}"),
+            }
+        }
     }
+    assert!(
+        loaded,
+        "no world sample in 8 seeds x 3 samples had a usable draw"
+    );
     let e = err(&[("world_weight", ParamValue::Float(1.0))]);
     assert!(e.contains("set `samples`"), "{e}");
 }
