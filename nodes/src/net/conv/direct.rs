@@ -808,6 +808,7 @@ unsafe fn store_transposed_avx2(
 /// every group of `cis` has `N` channels if `N` > 0.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn kernel_avx2<const N: usize>(
     x: &Blocked,
     weights: &[f32],
@@ -869,6 +870,7 @@ unsafe fn kernel_avx2<const N: usize>(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
 unsafe fn kernel_avx2<const N: usize>(
     _x: &Blocked,
     _weights: &[f32],

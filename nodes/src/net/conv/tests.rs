@@ -306,21 +306,7 @@ fn direct_weight_gradient_matches_gemm() {
             .collect()
     };
     for &[batch, c_in, height, width, c_out, k, s, p, d] in cases {
-        let out = |n: usize| (n + 2 * p - d * (k - 1) - 1) / s + 1;
-        let g = Geometry {
-            batch,
-            c_in,
-            height,
-            width,
-            c_out,
-            kh: k,
-            kw: k,
-            stride: [s, s],
-            dilation: [d, d],
-            pad: [p, p],
-            out_h: out(height),
-            out_w: out(width),
-        };
+        let g = square(batch, c_in, (height, width), c_out, k, s, p, d);
         let x = random(batch * c_in * height * width);
         let w = random(c_out * c_in * k * k);
         let dy = random(batch * c_out * g.out_h * g.out_w);
@@ -346,21 +332,7 @@ fn direct_weight_gradient_matches_gemm() {
 #[test]
 fn direct_bands_where_they_pay() {
     let g = |c_in, height, width, c_out, k: usize, stride| {
-        let out = |n: usize| (n + 2 * (k / 2) - k) / stride + 1;
-        Geometry {
-            batch: 1,
-            c_in,
-            height,
-            width,
-            c_out,
-            kh: k,
-            kw: k,
-            stride: [stride, stride],
-            dilation: [1, 1],
-            pad: [k / 2, k / 2],
-            out_h: out(height),
-            out_w: out(width),
-        }
+        square(1, c_in, (height, width), c_out, k, stride, k / 2, 1)
     };
     let bands = super::direct::band_rows;
     assert_eq!(bands(&g(3, 384, 512, 32, 7, 2)), Some(29));
@@ -369,4 +341,34 @@ fn direct_bands_where_they_pay() {
     assert_eq!(bands(&g(32, 192, 256, 32, 3, 1)), Some(9));
     assert_eq!(bands(&g(8, 12, 10, 6, 3, 1)), None);
     assert_eq!(bands(&g(300, 40, 50, 3, 3, 1)), None);
+}
+
+/// The geometry of a square `k` x `k` convolution with `stride`, padding
+/// `pad` and dilation `d` on both axes.
+#[allow(clippy::too_many_arguments)]
+fn square(
+    batch: usize,
+    c_in: usize,
+    (height, width): (usize, usize),
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    d: usize,
+) -> Geometry {
+    let out = |n: usize| (n + 2 * pad - d * (k - 1) - 1) / stride + 1;
+    Geometry {
+        batch,
+        c_in,
+        height,
+        width,
+        c_out,
+        kh: k,
+        kw: k,
+        stride: [stride, stride],
+        dilation: [d, d],
+        pad: [pad, pad],
+        out_h: out(height),
+        out_w: out(width),
+    }
 }
