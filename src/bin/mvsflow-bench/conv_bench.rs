@@ -2,8 +2,8 @@
 //! at one input size, timed on each CPU path (the default, the direct AVX2
 //! kernel, im2col + GEMM, burn's own convolution) and, when Python has
 //! `torch`, PyTorch's conv2d on the same shapes in the same run, taking
-//! turns with them (three calls a turn). One JSON line per shape, with GFLOP/s and
-//! the ratio to PyTorch.
+//! turns with them (three calls a turn). One JSON line per shape, with
+//! GFLOP/s and the ratio to PyTorch.
 
 use std::io::Write;
 use std::process::{Command, Stdio};
@@ -113,6 +113,10 @@ pub fn network_conv_flop_split(
     (encoders, update)
 }
 
+fn minimum(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::INFINITY, f64::min)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -121,8 +125,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// Calls per turn of each side in the comparison.
 const TURN: usize = 3;
 
-/// PyTorch's conv2d in a child python3 (`torch_conv.py`), timing one call
-/// of a shape per request.
+/// PyTorch's conv2d in a child python3 (`torch_conv.py`), timing a turn of
+/// calls on a shape per request.
 struct Torch {
     child: std::process::Child,
     stdin: std::process::ChildStdin,
@@ -255,9 +259,7 @@ pub fn run(
             "flop_count": super::FLOP_COUNT,
             "cpu": super::cpu_model(),
         });
-        // The paths and PyTorch take turns, repeat after repeat, so a slow
-        // spell of a shared machine hits them alike; the minimum is
-        // reported (the median beside it).
+        // The minimum is reported (the median beside it).
         let paths: Vec<_> = paths
             .iter()
             .filter(|(_, p)| *p != ConvPath::Direct || mvsflow_nodes::net::conv::direct_available())
@@ -299,7 +301,7 @@ pub fn run(
         }
         let mut auto_seconds = None;
         for ((name, _), t) in paths.iter().zip(times) {
-            let best = t.iter().copied().fold(f64::INFINITY, f64::min);
+            let best = minimum(&t);
             json[format!("{name}_seconds")] = best.into();
             json[format!("{name}_median_seconds")] = median(t).into();
             json[format!("{name}_gflops")] = (shape.flop() / best / 1e9).into();
@@ -311,7 +313,7 @@ pub fn run(
         if let (Some(t), Some(ours)) = (&torch, auto_seconds)
             && !theirs.is_empty()
         {
-            let best = theirs.iter().copied().fold(f64::INFINITY, f64::min);
+            let best = minimum(&theirs);
             json["torch_seconds"] = best.into();
             json["torch_median_seconds"] = median(theirs).into();
             json["torch_gflops"] = (shape.flop() / best / 1e9).into();
