@@ -77,6 +77,12 @@ impl Scene<'_> {
         self.push(m)
     }
 
+    /// A plain, faintly grained material ([`Material::faint`]).
+    fn faint(&mut self, scale: f32) -> u16 {
+        let m = Material::faint(self.rng, scale as f64, Rotation3::identity());
+        self.push(m)
+    }
+
     fn push(&mut self, m: Material) -> u16 {
         self.materials.push(m);
         (self.materials.len() - 1).min(u16::MAX as usize) as u16
@@ -272,7 +278,16 @@ pub(crate) fn build(kind: SceneKind, seed: u64, views: usize, width: u32, height
 type Layout = (Lighting, Vec<Pose>, f64);
 
 fn table(s: &mut Scene, views: usize) -> Layout {
-    let ground = s.material(1.0);
+    // A third of the tables are sparse: one to three things on an empty
+    // floor, more often than not faintly textured (a sculpture on a
+    // plinth in a hall), where most of the picture is floor whose depth
+    // has to come from its edges and shading.
+    let sparse = s.chance(0.3);
+    let ground = if sparse && s.chance(0.6) {
+        s.faint(1.0)
+    } else {
+        s.material(1.0)
+    };
     s.soup.quad(
         V3::new(-20.0, -20.0, 0.0),
         V3::new(40.0, 0.0, 0.0),
@@ -302,14 +317,26 @@ fn table(s: &mut Scene, views: usize) -> Layout {
             side,
         );
     }
-    let n = 5 + (s.rng.next_u64() % 12) as usize;
+    let n = if sparse {
+        1 + (s.rng.next_u64() % 3) as usize
+    } else {
+        5 + (s.rng.next_u64() % 12) as usize
+    };
+    // Sparse: larger things, nearer the orbit's centre.
+    let (spread, sizes) = if sparse {
+        (0.5, (0.5, 1.2))
+    } else {
+        (1.0, (0.12, 0.5))
+    };
     for _ in 0..n {
-        let (a, r) = (s.r(0.0, 6.283), radius * s.r(0.0, 1.0).sqrt());
-        let size = s.r(0.12, 0.5) * radius.max(0.5);
+        let (a, r) = (s.r(0.0, 6.283), spread * radius * s.r(0.0, 1.0).sqrt());
+        let size = s.r(sizes.0, sizes.1) * radius.max(0.5);
         s.object(V3::new(r * a.cos(), r * a.sin(), 0.0), size);
     }
-    let pieces = 10 + (s.rng.next_u64() % 30) as usize;
-    clutter(s, V3::zeros(), radius * 2.5, radius * 0.08, pieces);
+    if !sparse {
+        let pieces = 10 + (s.rng.next_u64() % 30) as usize;
+        clutter(s, V3::zeros(), radius * 2.5, radius * 0.08, pieces);
+    }
     let lighting = if s.chance(0.5) {
         daylight(s.rng)
     } else {

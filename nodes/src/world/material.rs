@@ -429,6 +429,18 @@ impl Material {
         Self::with_pattern(rng, pattern, frame, scale)
     }
 
+    /// A plain, faintly grained material (painted walls, a smooth floor):
+    /// one colour with [`Grain::faint`] detail, axes along `frame`.
+    pub fn faint(rng: &mut SplitMix64, scale: f64, frame: Rotation3<f64>) -> Self {
+        let pattern = Pattern::Plain {
+            color: natural_color(rng),
+            seed: rng.next_u64(),
+        };
+        let mut m = Self::with_pattern(rng, pattern, frame, scale);
+        m.grain = Grain::faint(rng, scale);
+        m
+    }
+
     fn with_pattern(
         rng: &mut SplitMix64,
         pattern: Pattern,
@@ -542,13 +554,35 @@ struct Grain {
     seed: u64,
 }
 
+fn faint_amplitude(rng: &mut SplitMix64) -> f64 {
+    10f64.powf(rng.range(-2.7, -1.3))
+}
+
 impl Grain {
+    /// 5 % of surfaces bare, a fifth faint (see [`Grain::faint`]), the
+    /// rest 5-25 %.
     fn random(rng: &mut SplitMix64, scale: f64) -> Self {
-        let amplitude = if rng.unit() < 0.05 {
+        let kind = rng.unit();
+        let amplitude = if kind < 0.05 {
             0.0
+        } else if kind < 0.25 {
+            faint_amplitude(rng)
         } else {
             rng.range(0.05, 0.25)
         };
+        Self::with_amplitude(rng, scale, amplitude)
+    }
+
+    /// A faint grain, 0.2-5 % (log-uniform): painted plaster, smooth
+    /// stone, a worn floor seen from a few metres, whose detail is at the
+    /// level of a camera's noise; matching finds little there, and the
+    /// depth has to come from the surface's edges and shading.
+    fn faint(rng: &mut SplitMix64, scale: f64) -> Self {
+        let amplitude = faint_amplitude(rng);
+        Self::with_amplitude(rng, scale, amplitude)
+    }
+
+    fn with_amplitude(rng: &mut SplitMix64, scale: f64, amplitude: f64) -> Self {
         Grain {
             amplitude,
             freq: 1.0 / (scale * 10f64.powf(rng.range(-2.0, -0.9))),
@@ -708,6 +742,44 @@ mod tests {
                 "footprint {fp}: cover {cover:.5}, expected {expected:.5}"
             );
         }
+    }
+
+    /// Relative spread of a material's albedo (green) between neighbouring
+    /// pixels `footprint` apart, along a line: the detail matching sees.
+    fn pixel_contrast(m: &Material, footprint: f64) -> f64 {
+        let albedo: Vec<f64> = (0..400)
+            .map(|i| {
+                m.albedo(&V::new(0.3 + i as f64 * footprint, 0.7, 0.2), footprint)
+                    .y
+            })
+            .collect();
+        let mean = albedo.iter().sum::<f64>() / albedo.len() as f64;
+        let steps = albedo.windows(2).map(|w| (w[1] - w[0]).powi(2));
+        (steps.sum::<f64>() / (albedo.len() - 1) as f64).sqrt() / mean
+    }
+
+    #[test]
+    fn faint_materials_have_little_detail_at_the_pixel_scale() {
+        // 0.2-5 % grain on one colour: pixel-to-pixel steps of a few per
+        // cent at most, a fraction of what random materials have.
+        let mut rng = SplitMix64::new(21);
+        let fp = 0.004;
+        let median = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let faint: Vec<f64> = (0..40)
+            .map(|_| pixel_contrast(&Material::faint(&mut rng, 1.0, Rotation3::identity()), fp))
+            .collect();
+        let most = faint.iter().copied().fold(0.0, f64::max);
+        let typical: Vec<f64> = (0..40)
+            .map(|_| pixel_contrast(&Material::random(&mut rng, 1.0), fp))
+            .collect();
+        let (faint, typical) = (median(faint), median(typical));
+        assert!(
+            most < 0.05 && faint * 3.0 < typical,
+            "pixel contrast: faint median {faint:.4} (most {most:.4}), random median {typical:.4}"
+        );
     }
 
     #[test]
