@@ -549,8 +549,19 @@ fn facade(s: &mut Scene, views: usize) -> Layout {
 fn room(s: &mut Scene, views: usize) -> Layout {
     let (lx, ly, lz) = (s.r(3.0, 8.0), s.r(3.0, 8.0), s.r(2.4, 3.5));
     let floor = s.floor(0.8);
-    let wall = s.aligned(1.0, 0.0);
-    let ceiling = s.material(1.0);
+    // Painted plaster is what most rooms have: faint walls in 40 % of
+    // the rooms, a faint ceiling in 70 %.
+    let faint_walls = s.chance(0.4);
+    let wall = if faint_walls {
+        s.faint(1.0)
+    } else {
+        s.aligned(1.0, 0.0)
+    };
+    let ceiling = if s.chance(0.7) {
+        s.faint(1.0)
+    } else {
+        s.material(1.0)
+    };
     // Inward-facing box: floor, ceiling, four walls.
     s.soup.quad(
         V3::zeros(),
@@ -580,7 +591,11 @@ fn room(s: &mut Scene, views: usize) -> Layout {
         8,
         wall,
     );
-    let other = s.aligned(1.0, PI / 2.0);
+    let other = if faint_walls {
+        s.faint(1.0)
+    } else {
+        s.aligned(1.0, PI / 2.0)
+    };
     s.soup.quad(
         V3::zeros(),
         V3::new(0.0, ly, 0.0),
