@@ -250,7 +250,7 @@ fn lamps(rng: &mut SplitMix64, lo: V3, hi: V3) -> Lighting {
 }
 
 pub(crate) fn build(kind: SceneKind, seed: u64, views: usize, width: u32, height: u32) -> Built {
-    let mut rng = SplitMix64::new(mix64(seed ^ 0x776F_726C_64));
+    let mut rng = SplitMix64::new(mix64(seed ^ 0x0077_6F72_6C64));
     let mut scene = Scene {
         rng: &mut rng,
         soup: Soup::default(),
