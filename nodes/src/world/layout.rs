@@ -91,7 +91,12 @@ impl Scene<'_> {
     /// A random object of about `size` standing on the point `base`;
     /// returns the height of its top.
     fn object(&mut self, base: V3, size: f32) -> f32 {
-        let m = self.material(size);
+        // Some things are plain and smooth (a white vase, a painted box).
+        let m = if self.chance(0.12) {
+            self.faint(size)
+        } else {
+            self.material(size)
+        };
         let yaw = self.r(0.0, std::f64::consts::TAU);
         let up = V3::z();
         match (self.rng.unit() * 9.0) as u32 {
@@ -299,7 +304,13 @@ fn table(s: &mut Scene, views: usize) -> Layout {
     if s.chance(0.6) {
         // A corner of walls behind the objects.
         let d = radius + s.r(0.5, 2.5);
-        let wall = s.material(1.5);
+        // Plain painted walls in 40 % of the corners.
+        let painted = s.chance(0.4);
+        let wall = if painted {
+            s.faint(1.5)
+        } else {
+            s.material(1.5)
+        };
         let h = s.r(1.5, 4.0);
         s.soup.quad(
             V3::new(-8.0, d, 0.0),
@@ -308,7 +319,11 @@ fn table(s: &mut Scene, views: usize) -> Layout {
             12,
             wall,
         );
-        let side = s.material(1.5);
+        let side = if painted {
+            s.faint(1.5)
+        } else {
+            s.material(1.5)
+        };
         s.soup.quad(
             V3::new(d, -8.0, 0.0),
             V3::new(0.0, 0.0, h),
