@@ -16,8 +16,8 @@
 #   3. converts the per-view depth maps OpenMVS keeps (depthNNNN.dmap, the
 #      final geometric-consistent, post-processed maps) to PFM with the
 #      MVSNet naming: $OPENMVS_OUT/<scene>/depth/XXXXXXXX.pfm (0 = no depth),
-#      and writes the dense cloud (xyz + rgb, binary PLY, world frame) to
-#      $OPENMVS_OUT/<scene>/openmvs_dense.ply,
+#      and copies the dense cloud (scene_dense.ply as OpenMVS wrote it,
+#      world frame) to $OPENMVS_OUT/<scene>/openmvs_dense.ply,
 #   4. scores the depth (embedded Python scorer) vs depths/XXXXXXXX.pfm:
 #      completeness; within 1/2/5 % and abs-rel over pixels with both depths;
 #      within 1 % over all pixels with valid GT, missing = wrong; pooled over
@@ -101,8 +101,8 @@ SCORER="$WORK_ROOT/score.py"
 # ---------------------------------------------------------------- the scorer
 cat > "$SCORER" <<'PYEOF'
 #!/usr/bin/env python3
-"""OpenMVS .dmap -> MVSNet PFM, scene_dense.ply -> openmvs_dense.ply, and the
-held-out depth metrics (stage `convert`); then (stage `cloud`) the cloud
+"""OpenMVS .dmap -> MVSNet PFM and the held-out depth metrics (stage
+`convert`); then (stage `cloud`) the cloud
 metrics of `mvsflow eval` (cloud.json) merged into metrics.json.
 
 Depth pixel rules = nodes/src/eval/depth.rs (eval.depth): GT valid = finite
@@ -160,97 +160,6 @@ def read_cam(path):
     j = toks.index("intrinsic")
     K = np.array(toks[j + 1:j + 10], float).reshape(3, 3)
     return E, K
-
-
-def read_ply(path):
-    """Vertex xyz (float64) and rgb (uint8 or None) of a PLY; list properties
-    (OpenMVS writes view_indices / view_weights) are skipped."""
-    with open(path, "rb") as f:
-        header = []
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: truncated header")
-            line = line.decode("ascii", "replace").strip()
-            header.append(line)
-            if line == "end_header":
-                break
-        body = f.read()
-    fmt = next(l.split()[1] for l in header if l.startswith("format"))
-    types = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-             "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-             "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
-    elements, cur = [], None
-    for l in header:
-        p = l.split()
-        if p[0] == "element":
-            cur = [p[1], int(p[2]), []]
-            elements.append(cur)
-        elif p[0] == "property":
-            if p[1] == "list":
-                cur[2].append((p[4], types[p[2]], types[p[3]]))
-            else:
-                cur[2].append((p[2], types[p[1]]))
-    if elements[0][0] != "vertex":
-        raise ValueError(f"{path}: first element is not vertex")
-    _, count, props = elements[0]
-    names = [p[0] for p in props]
-    has_rgb = all(c in names for c in ("red", "green", "blue"))
-    if fmt == "ascii":
-        rows = [r.split() for r in body.decode().split("\n")[:count]]
-        cols = {}
-        for i in range(count):  # walk each row (lists have their length first)
-            r, k = rows[i], 0
-            for p in props:
-                if len(p) == 3:
-                    k += 1 + int(r[k])
-                else:
-                    cols.setdefault(p[0], []).append(float(r[k])); k += 1
-        xyz = np.stack([np.array(cols[a]) for a in "xyz"], 1)
-        rgb = np.stack([np.array(cols[c], np.uint8) for c in ("red", "green", "blue")], 1) if has_rgb else None
-        return xyz, rgb
-    end = "<" if fmt == "binary_little_endian" else ">"
-    if all(len(p) == 2 for p in props):
-        v = np.frombuffer(body, np.dtype([(n, end + t) for n, t in props]), count)
-    else:
-        # fixed-size leading scalars, then lists: find each row's start by walking the lists
-        lead = []
-        for p in props:
-            if len(p) == 3:
-                break
-            lead.append(p)
-        if any(len(p) == 2 for p in props[len(lead):]):
-            raise ValueError(f"{path}: scalar property after a list property is not supported")
-        lead_dt = np.dtype([(n, end + t) for n, t in lead])
-        lists = [(np.dtype(end + c).itemsize, np.dtype(end + c), np.dtype(end + t).itemsize) for _, c, t in props[len(lead):]]
-        starts = np.empty(count, np.int64)
-        off, ls = 0, lead_dt.itemsize
-        mv = memoryview(body)
-        for i in range(count):
-            starts[i] = off
-            off += ls
-            for csz, cdt, isz in lists:
-                n = int(np.frombuffer(mv[off:off + csz], cdt)[0]) if csz > 1 else mv[off]
-                off += csz + n * isz
-        raw = np.frombuffer(body, np.uint8)
-        idx = starts[:, None] + np.arange(ls)[None, :]
-        v = np.frombuffer(raw[idx].tobytes(), lead_dt, count)
-    xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
-    rgb = np.stack([v[c] for c in ("red", "green", "blue")], 1).astype(np.uint8) if has_rgb else None
-    return xyz, rgb
-
-
-def write_ply(path, xyz, rgb):
-    dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if rgb is not None else [])
-    v = np.empty(len(xyz), dt)
-    v["x"], v["y"], v["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    if rgb is not None:
-        v["red"], v["green"], v["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    head = ["ply", "format binary_little_endian 1.0", "comment OpenMVS DensifyPointCloud, scene world frame",
-            f"element vertex {len(xyz)}"] + [f"property {'float' if t == '<f4' else 'uchar'} {n}" for n, t in dt] + ["end_header"]
-    with open(path, "wb") as f:
-        f.write(("\n".join(head) + "\n").encode())
-        f.write(v.tobytes())
 
 
 def eval_args(scene):
@@ -374,13 +283,6 @@ def main():
                  pixels_valid_gt=pooled["valid"], pixels_both=pooled["have"],
                  frame_check_max_abs=frame_err, per_view=per_view)
 
-    # ---- dense cloud -> openmvs_dense.ply (xyz + rgb; scored afterwards by mvsflow eval)
-    pred, rgb = read_ply(os.path.join(work, "scene_dense.ply"))
-    ok = np.isfinite(pred).all(1)
-    if not ok.all():
-        notes.append(f"scene_dense.ply: {int((~ok).sum())} non-finite points dropped")
-    write_ply(os.path.join(out, "openmvs_dense.ply"), pred[ok], None if rgb is None else rgb[ok])
-
     times = {}
     for t in a.times:
         step = os.path.basename(t).replace("time_", "").replace(".txt", "")
@@ -452,7 +354,9 @@ for SCENE in "${SCENES[@]}"; do
     for t in "$W/time_interface.txt" "$W/time_densify.txt"; do
         [ -f "$t" ] && TIMES+=("$t")
     done
-    # dmap -> PFM, scene_dense.ply -> openmvs_dense.ply, depth metrics -> metrics.json
+    # dmap -> PFM, depth metrics -> metrics.json; the cloud as OpenMVS wrote it
+    # (mvsflow's PLY reader skips its normals and view lists)
+    cp "$W/scene_dense.ply" "$O/openmvs_dense.ply"
     nice -n 19 python3 "$SCORER" convert --scene "$SCENE" --work "$W" --out "$O" --times "${TIMES[@]}"
     # the cloud: mvsflow eval with eval-heldout.toml's eval.pointcloud settings
     read -r TAU SPACING MAX_DIST < <(python3 "$SCORER" eval-args "$SCENE") \
